@@ -1,0 +1,1 @@
+"""beatup_sim: the simulated narrow-loom beat-up mechanism (pure core plus the loom node)."""

@@ -1,0 +1,138 @@
+"""ROS parameters declared from the validated dataclasses of :mod:`beatup_sim.schema`.
+
+A node hands its parameter dataclasses to :class:`ParameterBinding`. Each field becomes a ROS
+parameter with a descriptor (type, range, unit in the description, ``read_only`` unless the
+field is ``live``); values given at start-up (``--params-file config/*.yaml`` or
+``parameter_overrides``) are validated by the dataclass, so a bad value fails with the field's
+name and its allowed range. At run time a ``set_parameters`` call is validated in the on-set
+callback without side effects (the dataclass, then the node's own cross-checks) and applied in
+the post-set callback, so a refused change leaves everything as it was.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from typing import Any, Callable
+
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                ParameterType, SetParametersResult)
+from rclpy.exceptions import ParameterException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from beatup_sim.schema import ParameterError, ParamSpec, replace, specs
+
+__all__ = ['ParameterBinding', 'descriptor']
+
+_TYPES = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
+          float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
+_BIG = sys.float_info.max
+#: A check across groups: given the candidate groups, raise ParameterError to refuse.
+Validator = Callable[[dict[str, Any]], None]
+
+
+def descriptor(spec: ParamSpec) -> ParameterDescriptor:
+    """Return the ROS parameter descriptor of one field: type, range, unit, read-only."""
+    unit = f' [{spec.unit}]' if spec.unit else ''
+    live = '' if spec.live else ' (read-only while running)'
+    d = ParameterDescriptor(
+        name=spec.name, type=_TYPES[spec.kind],
+        description=f'{spec.description}{unit}; allowed {spec.allowed()}{live}',
+        read_only=not spec.live)
+    if spec.kind is float and (spec.low is not None or spec.high is not None):
+        d.floating_point_range = [FloatingPointRange(
+            from_value=-_BIG if spec.low is None else float(spec.low),
+            to_value=_BIG if spec.high is None else float(spec.high), step=0.0)]
+    elif spec.kind is int and (spec.low is not None or spec.high is not None):
+        d.integer_range = [IntegerRange(
+            from_value=-(2**63) if spec.low is None else int(spec.low),
+            to_value=2**63 - 1 if spec.high is None else int(spec.high), step=1)]
+    if spec.choices:
+        d.additional_constraints = 'one of: ' + ', '.join(spec.choices)
+    return d
+
+
+class ParameterBinding:
+    """The parameters of a node, declared from dataclasses and kept valid.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+        The node that owns the parameters.
+    groups : dict
+        Group name to dataclass instance holding the defaults. Field names must be unique
+        across groups; they are the ROS parameter names.
+    validator : callable, optional
+        Cross-group check run on every candidate set (at start and on each change).
+    on_change : callable, optional
+        Called with ``(old_groups, new_groups)`` after a change has been accepted.
+    """
+
+    def __init__(self, node: Node, groups: dict[str, Any], *,
+                 validator: Validator | None = None,
+                 on_change: Callable[[dict[str, Any], dict[str, Any]], None] | None = None):
+        self._node = node
+        self._validator = validator
+        self._on_change = on_change
+        self._owner: dict[str, str] = {}
+        values: dict[str, dict[str, Any]] = {g: {} for g in groups}
+        for group, default in groups.items():
+            for spec in specs(default):
+                if spec.name in self._owner:
+                    raise ParameterError(spec.name, 'declared in two parameter groups')
+                self._owner[spec.name] = group
+                values[group][spec.name] = self._declare(spec, getattr(default, spec.name))
+        self.groups = {g: replace(groups[g], **values[g]) for g in groups}
+        if validator is not None:
+            validator(self.groups)
+        self._pending: dict[str, Any] | None = None
+        node.add_on_set_parameters_callback(self._on_set)
+        node.add_post_set_parameters_callback(self._post_set)
+
+    def _declare(self, spec: ParamSpec, default: Any) -> Any:
+        try:
+            value = self._node.declare_parameter(spec.name, default, descriptor(spec)).value
+        except (ParameterException, TypeError, ValueError) as err:
+            raise ParameterError(spec.name, f'{err}; allowed {spec.allowed()}') from None
+        return spec.check(value)
+
+    def __getitem__(self, group: str) -> Any:
+        """Return the dataclass instance of one group."""
+        return self.groups[group]
+
+    def candidate(self, params: list[Parameter]) -> dict[str, Any]:
+        """Return the groups as they would be after ``params``; raise ParameterError if bad."""
+        changes: dict[str, dict[str, Any]] = {}
+        for p in params:
+            group = self._owner.get(p.name)
+            if group is None:
+                continue  # not ours (use_sim_time and other rclpy parameters)
+            changes.setdefault(group, {})[p.name] = p.value
+        new = dict(self.groups)
+        for group, fields in changes.items():
+            new[group] = replace(self.groups[group], **fields)
+        if self._validator is not None:
+            self._validator(new)
+        return new
+
+    def _on_set(self, params: list[Parameter]) -> SetParametersResult:
+        try:
+            self._pending = self.candidate(params)
+        except ParameterError as err:
+            self._pending = None
+            return SetParametersResult(successful=False, reason=str(err))
+        return SetParametersResult(successful=True)
+
+    def _post_set(self, params: list[Parameter]) -> None:
+        new, self._pending = self._pending, None
+        if new is None:
+            return
+        old, self.groups = self.groups, new
+        changed = {g for g in new if not _same(old[g], new[g])}
+        if changed and self._on_change is not None:
+            self._on_change(old, new)
+
+
+def _same(a: Any, b: Any) -> bool:
+    return dataclasses.astuple(a) == dataclasses.astuple(b)
