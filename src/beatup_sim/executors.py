@@ -1,0 +1,50 @@
+"""The executor every beatup executable spins, and the loop that spins it.
+
+Measured on this stack (``bench/executors.py``, docs/performance.md): rclpy's
+``EventsExecutor`` serves a two-node ping-pong about five times faster than the
+``SingleThreadedExecutor``. Its ``spin()`` however ignores SIGINT and SIGTERM in these
+wheels, so :func:`spin` never calls it: it keeps one persistent executor and calls its
+``spin_once`` with a timeout until the context shuts down, which lets rclpy's signal handler
+end the loop. Timers fire under this loop (tested in ``tests/test_executors.py``).
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
+
+__all__ = ['EXECUTORS', 'make_executor', 'spin']
+
+#: Executor kinds a user can choose with ``BEATUP_EXECUTOR`` (default: events).
+EXECUTORS = ('events', 'single')
+
+
+def make_executor(context: Context | None = None, kind: str | None = None) -> Executor:
+    """Return a new executor of ``kind`` ('events' or 'single'; env ``BEATUP_EXECUTOR``)."""
+    kind = kind or os.environ.get('BEATUP_EXECUTOR', 'events')
+    if kind == 'events':
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor(context=context)
+    if kind == 'single':
+        return SingleThreadedExecutor(context=context)
+    raise ValueError(f'executor {kind!r} is not one of {", ".join(EXECUTORS)}')
+
+
+def spin(executor: Executor, context: Context | None = None, *,
+         poll_sec: float = 0.1) -> None:
+    """Spin ``executor`` until its context shuts down (SIGINT, SIGTERM or shutdown()).
+
+    The objects made during set-up are moved out of the garbage collector's generations
+    (``gc.freeze()``) so that collections in the control loop scan only what the loop makes.
+    """
+    context = context or rclpy.get_default_context()
+    gc.freeze()
+    try:
+        while context.ok():
+            executor.spin_once(timeout_sec=poll_sec)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
