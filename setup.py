@@ -23,6 +23,7 @@ def requirements(name: str) -> list[str]:
 
 EXECUTABLES = {
     'beatup_paper': 'beatup_sim.paper_cli:main',
+    'loom_sim': 'beatup_sim.node:main',
 }
 
 setup(

@@ -257,6 +257,7 @@ class LoomModel:
         self.impact_count = 0
         self.shaft = MainShaft(shaft)
         self._pending: dict[str, object] = {}
+        self._pending_due = False  # a pick boundary passed but the new fell was not clear
         self._set_beater(beater)
 
     @property
@@ -270,19 +271,26 @@ class LoomModel:
 
     def schedule(self, beater: BeaterParams | None = None,
                  shaft: ShaftParams | None = None) -> None:
-        """Apply new parameters at the start of the next pick, without a jump in state."""
+        """Apply new parameters at the start of the next pick, without a jump in state.
+
+        A fell moved behind a beater that is beyond it at that instant waits until the beater
+        is back behind the new fell (the cloth cannot move into the reed).
+        """
         if beater is not None:
             self._pending['beater'] = beater
         if shaft is not None:
             self._pending['shaft'] = shaft
 
-    def _apply_pending(self) -> None:
-        beater = self._pending.pop('beater', None)
-        if beater is not None:
+    def _apply_pending(self) -> bool:
+        """Apply what is pending; return False while a new fell would lie behind θ."""
+        beater = self._pending.get('beater')
+        if beater is not None and self.theta <= beater.fell_position:  # type: ignore[attr-defined]
+            del self._pending['beater']
             self._set_beater(beater)  # type: ignore[arg-type]
         shaft = self._pending.pop('shaft', None)
         if shaft is not None:
             self.shaft.params = shaft  # type: ignore[assignment]
+        return not self._pending
 
     def saturate(self, torque: float) -> float:
         """Return ``torque`` clipped to ``±torque_limit``; NaN or inf raise ValueError."""
@@ -299,8 +307,8 @@ class LoomModel:
         impacts = self._advance_beater(u, self.dt)
         self.shaft.advance(self.dt)
         self.time += self.dt
-        if self._pending and self.shaft.pick != pick_before:
-            self._apply_pending()
+        if self._pending and (self._pending_due or self.shaft.pick != pick_before):
+            self._pending_due = not self._apply_pending()
         return impacts
 
     # -- beater stepping with the unilateral fell --------------------------------------

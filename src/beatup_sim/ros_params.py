@@ -15,8 +15,13 @@ import dataclasses
 import sys
 from typing import Any, Callable
 
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                ParameterType, SetParametersResult)
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    ParameterType,
+    SetParametersResult,
+)
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -67,6 +72,7 @@ class ParameterBinding:
         Cross-group check run on every candidate set (at start and on each change).
     on_change : callable, optional
         Called with ``(old_groups, new_groups)`` after a change has been accepted.
+
     """
 
     def __init__(self, node: Node, groups: dict[str, Any], *,

@@ -16,7 +16,8 @@ import dataclasses
 import math
 from typing import Any, TypeVar
 
-__all__ = ['ParameterError', 'ParamSpec', 'param', 'spec_of', 'specs', 'validate', 'replace']
+__all__ = ['ParameterError', 'ParamSpec', 'param', 'spec_of', 'specs', 'validate', 'replace',
+           'markdown_table']
 
 T = TypeVar('T')
 
@@ -134,3 +135,38 @@ def replace(obj: T, **changes: Any) -> T:
     if unknown:
         raise ParameterError(unknown[0], f'unknown parameter; known: {", ".join(sorted(names))}')
     return dataclasses.replace(obj, **changes)
+
+
+def _cell(value: Any, bound: bool = False) -> str:
+    if isinstance(value, float):
+        text = f'{value:g}' if bound else repr(value)
+    elif isinstance(value, str):
+        text = value if value else "''"
+    else:
+        text = str(value)
+    return text.replace('|', '\\|')
+
+
+def markdown_table(*groups: Any) -> str:
+    """Return a markdown table of the parameters of dataclasses ``groups``, in order.
+
+    Columns: name, unit, default, range (or choices), live (may change while running) and
+    description, taken from the field specs, so documentation rendered from it cannot
+    drift from the code.
+    """
+    lines = ['| name | unit | default | range | live | description |',
+             '|---|---|---|---|---|---|']
+    for group in groups:
+        for s in specs(group):
+            if s.choices is not None:
+                allowed = ', '.join(f'`{c}`' for c in s.choices)
+            elif s.low is not None or s.high is not None:
+                low = '-inf' if s.low is None else _cell(s.low, True)
+                high = 'inf' if s.high is None else _cell(s.high, True)
+                allowed = f'[{low}, {high}]'
+            else:
+                allowed = 'any'
+            unit = f'`{s.unit}`' if s.unit else '-'
+            lines.append(f'| `{s.name}` | {unit} | `{_cell(s.default)}` | {allowed} | '
+                         f'{"yes" if s.live else "no"} | {_cell(s.description)} |')
+    return '\n'.join(lines) + '\n'

@@ -1,0 +1,419 @@
+"""The simulated loom: ``ros2 run beatup loom_sim``.
+
+:class:`LoomSimNode` is a translator around :class:`beatup_sim.model.LoomModel`: it decodes
+``joint_commands`` (:mod:`beatup_sim.ros_io`), steps the model, and publishes
+``joint_states``, ``beater/impact``, ``/diagnostics`` and, in lockstep, ``/clock``
+(names and QoS from :mod:`beatup_sim.interfaces`, timing as in docs/CONTRACT.md). No physics
+is computed here.
+
+Two clock modes (parameter ``mode``):
+
+``realtime``
+    A steady-clock timer at ``state_rate`` advances the model by every control period that
+    is due (``sim_rate / state_rate`` model steps each), catching up at most
+    ``max_catch_up`` periods in one tick; a longer lag is skipped and counted as an overrun.
+    ``header.stamp`` = start stamp (node clock) + k T. The torque over the period that
+    starts at state k+1 is the latest good command received by then (one-period delay),
+    or ``safe_torque`` while the watchdog is tripped: before the first command, and while
+    the last good command is more than ``command_timeout`` older than the state being
+    produced.
+``lockstep``
+    State k is published with ``/clock`` = k T (sim time from 0); the node then waits for
+    the command stamped k and steps k -> k+1 with the command answering state k-1 (for
+    k = 0, ``safe_torque``), keeping command k for the next period. Nothing steps while
+    it waits; the awaited state is published again every ``lockstep_resend`` seconds, and
+    ``/diagnostics`` says that it waits.
+
+Live parameters (loom speed, fell position, impact law, encoder, noise) take effect at the
+start of the next pick (:meth:`LoomModel.schedule`), with no jump in θ or θ'; the watchdog's
+``command_timeout`` and ``safe_torque`` take effect at once.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+import dataclasses
+import time
+from typing import Any
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+import rclpy
+from rclpy.clock import Clock as RclpyClock
+from rclpy.clock import ClockType
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import QoSProfile
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+
+from beatup_sim.executors import make_executor, spin
+from beatup_sim.interfaces import (
+    CLOCK,
+    DIAGNOSTICS,
+    IMPACT,
+    JOINT_COMMANDS,
+    JOINT_STATES,
+    QOS,
+    encode_impact,
+)
+from beatup_sim.model import BeaterParams, ImpactRecord, LoomModel, ShaftParams
+from beatup_sim.ros_io import (
+    Command,
+    Rejection,
+    RejectionCounter,
+    Watchdog,
+    decode_command,
+    diagnostic_status,
+    fill_state,
+    new_state_message,
+    ns_to_stamp,
+)
+from beatup_sim.ros_params import ParameterBinding
+from beatup_sim.schema import ParameterError
+from beatup_sim.sensor import Sensor
+from beatup_sim.sim_params import LoomNodeParams, check_groups, offset_ns, period_ns
+
+__all__ = ['LoomSimNode', 'main', 'NODE_NAME']
+
+NODE_NAME = 'loom_sim'
+#: Below this window real-time factor, realtime mode reports WARN.
+RTF_WARN = 0.9
+_HARDWARE_ID = 'beatup loom_sim'
+
+
+class LoomSimNode(Node):
+    """The simulated loom node (see the module docstring for the timing).
+
+    Parameters
+    ----------
+    node_name : str
+        Node name, ``loom_sim`` by default.
+    qos : mapping, optional
+        Topic name to QoS profile, replacing entries of :data:`beatup_sim.interfaces.QOS`
+        (the contract's profiles) for tests or other mains.
+    **kwargs
+        Passed to :class:`rclpy.node.Node` (``context``, ``namespace``,
+        ``parameter_overrides``, ``cli_args``...).
+
+    """
+
+    def __init__(self, node_name: str = NODE_NAME, *,
+                 qos: Mapping[str, QoSProfile] | None = None, **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        profiles = {**QOS, **(qos or {})}
+        self._params = ParameterBinding(
+            self, {'beater': BeaterParams(), 'shaft': ShaftParams(), 'node': LoomNodeParams()},
+            validator=check_groups, on_change=self._on_parameters)
+        p: LoomNodeParams = self._params['node']
+        self.mode = p.mode
+        self._lockstep = p.mode == 'lockstep'
+        self._substeps = p.substeps
+        self._period = period_ns(p.state_rate)  # control period T [ns], exact
+        self._model = LoomModel(self._params['beater'], self._params['shaft'], 1.0 / p.sim_rate)
+        self._sensor = Sensor(p.encoder_counts, p.velocity_noise, p.seed)
+        self._pending_sensor: tuple[int, float] | None = None
+        self._safe_torque = p.safe_torque
+        self._max_command = p.max_command
+        self._max_catch_up = p.max_catch_up
+
+        # Control-period bookkeeping: k counts stepped periods; j indexes the stamp
+        # timeline (j = k + periods skipped after overruns; always j = k in lockstep).
+        self._k = 0
+        self._j = 0
+        self._stamp_base_ns = 0 if self._lockstep else self.get_clock().now().nanoseconds
+        self._wall_base_ns = time.monotonic_ns()
+        self._held = p.safe_torque  # torque for the next period (command answering k-1)
+        self._latest: Command | None = None  # realtime: latest good command
+        self._previous_ns: int | None = None  # lockstep: stamp of the state stepped last
+        self.state_stamp_ns = self._stamp_ns()
+        self._last_step_wall_ns = self._wall_base_ns
+        self._last_command_wall_ns: int | None = None
+
+        self.watchdog = Watchdog(round(p.command_timeout * 1e9))
+        self.rejections = RejectionCounter()
+        self.commands_accepted = 0
+        self.commands_clamped = 0
+        self.impacts_published = 0
+        self.overruns = 0
+        self.skipped_periods = 0
+        self.real_time_factor = float('nan')
+        self._rtf_mark = (self._wall_base_ns, 0)
+        self._reported_rejections = 0
+
+        # Messages reused on the hot path.
+        self._state_msg = new_state_message()
+        self._clock_msg = Clock()
+        self._impact_msg = encode_impact(ImpactRecord(0.0, 0, 0.0, 0.0, 0.0, 0.0))
+
+        self.state_publisher = self.create_publisher(
+            JointState, JOINT_STATES, profiles[JOINT_STATES])
+        self.impact_publisher = self.create_publisher(
+            type(self._impact_msg), IMPACT, profiles[IMPACT])
+        self.diagnostics_publisher = self.create_publisher(
+            DiagnosticArray, DIAGNOSTICS, profiles[DIAGNOSTICS])
+        self.clock_publisher = (
+            self.create_publisher(Clock, CLOCK, profiles[CLOCK]) if self._lockstep else None)
+        self.command_subscription = self.create_subscription(
+            JointState, JOINT_COMMANDS, self._on_command, profiles[JOINT_COMMANDS])
+        steady = RclpyClock(clock_type=ClockType.STEADY_TIME)
+        self._diagnostics_timer = self.create_timer(
+            1.0 / p.diagnostics_rate, self._on_diagnostics, clock=steady)
+        if self._lockstep:
+            self._resend_timer = self.create_timer(
+                p.lockstep_resend, self._on_resend, clock=steady)
+            self._resend_mark = -1
+        else:
+            self._tick_timer = self.create_timer(1.0 / p.state_rate, self._on_tick, clock=steady)
+        self._publish_state()
+        self.get_logger().info(
+            f'{p.mode}: state {p.state_rate:g} Hz, model {p.sim_rate:g} Hz '
+            f'({self._substeps} step(s) a period), {self._params["shaft"].picks_per_minute:g} '
+            f'ppm, command_timeout {p.command_timeout:g} s')
+
+    # -- read-only views for tools and tests ----------------------------------------------
+
+    @property
+    def model(self) -> LoomModel:
+        """The model being stepped (read it, do not step it)."""
+        return self._model
+
+    @property
+    def step_index(self) -> int:
+        """Control periods stepped so far (k of the last published state)."""
+        return self._k
+
+    @property
+    def parameters(self) -> dict[str, Any]:
+        """The parameter groups in force (``beater``, ``shaft``, ``node``)."""
+        return dict(self._params.groups)
+
+    # -- stepping -------------------------------------------------------------------------
+
+    def _stamp_ns(self) -> int:
+        """Stamp of the current state: base + j T, rounded to whole ns."""
+        return self._stamp_base_ns + offset_ns(self._j, self._period)
+
+    def _advance(self, torque: float) -> None:
+        """Step the model over one control period with ``torque`` held."""
+        model = self._model
+        pick = model.shaft.pick
+        for _ in range(self._substeps):
+            impacts = model.step(torque)
+            if impacts:
+                for record in impacts:
+                    self._publish_impact(record)
+        self._k += 1
+        self._j += 1
+        if self._pending_sensor is not None and model.shaft.pick != pick:
+            self._sensor.configure(*self._pending_sensor)
+            self._pending_sensor = None
+
+    def _publish_state(self) -> None:
+        stamp = self._stamp_ns()
+        self.state_stamp_ns = stamp
+        model, sensor = self._model, self._sensor
+        if self.clock_publisher is not None:
+            ns_to_stamp(stamp, self._clock_msg.clock)
+            self.clock_publisher.publish(self._clock_msg)
+        fill_state(self._state_msg, stamp, sensor.position(model.theta),
+                   sensor.velocity(model.omega), model.applied_torque, model.shaft.angle,
+                   model.shaft.speed)
+        self.state_publisher.publish(self._state_msg)
+
+    def _publish_impact(self, record: ImpactRecord) -> None:
+        # Realtime: the start stamp, plus the periods skipped after overruns.
+        offset = self._stamp_base_ns + offset_ns(self._j - self._k, self._period)
+        encode_impact(record, self._impact_msg, time_offset=offset * 1e-9)
+        self.impact_publisher.publish(self._impact_msg)
+        self.impacts_published += 1
+
+    def _on_tick(self) -> None:
+        """Realtime: step every control period that is due on the steady clock."""
+        elapsed = time.monotonic_ns() - self._wall_base_ns
+        due = elapsed * self._period.denominator // self._period.numerator
+        lag = due - self._j
+        if lag <= 0:
+            return
+        if self._k == 0 and lag > 1:
+            # First tick: the executor started spinning after construction. Start the
+            # timeline now instead of catching up on periods no one was spinning for.
+            self._j += lag - 1
+            lag = 1
+        elif lag > self._max_catch_up:
+            self.overruns += 1
+            self.skipped_periods += lag - 1
+            self._j += lag - 1
+            lag = 1
+        for _ in range(lag):
+            now = self._stamp_base_ns + offset_ns(self._j + 1, self._period)
+            torque = self._safe_torque if self.watchdog.update(now) else self._held
+            self._advance(torque)
+            self._publish_state()
+            latest = self._latest
+            self._held = self._safe_torque if latest is None else latest.torque
+        self._last_step_wall_ns = time.monotonic_ns()
+
+    def _on_command(self, msg: JointState) -> None:
+        if self._lockstep:
+            result = decode_command(
+                msg, torque_limit=self._model.beater.torque_limit, max_effort=self._max_command,
+                awaited_ns=self.state_stamp_ns, previous_ns=self._previous_ns)
+        else:
+            result = decode_command(
+                msg, torque_limit=self._model.beater.torque_limit, max_effort=self._max_command,
+                now_ns=self.state_stamp_ns, max_age_ns=self.watchdog.timeout_ns,
+                max_ahead_ns=0, not_before_ns=self.watchdog.last_ns)
+        if isinstance(result, Rejection):
+            self.rejections.add(result)
+            self.get_logger().warning(f'command refused: {result}', throttle_duration_sec=1.0)
+            return
+        self.commands_accepted += 1
+        self.commands_clamped += result.clamped
+        self.watchdog.feed(result.stamp_ns)
+        self._last_command_wall_ns = time.monotonic_ns()
+        if not self._lockstep:
+            self._latest = result
+            return
+        # Lockstep: step k -> k+1 with the command answering k-1; keep this one for next.
+        torque, self._held = self._held, result.torque
+        self._previous_ns = result.stamp_ns
+        self.watchdog.update(result.stamp_ns)
+        self._advance(torque)
+        self._publish_state()
+        self._last_step_wall_ns = self._last_command_wall_ns
+
+    def _on_resend(self) -> None:
+        """Lockstep: publish the awaited state again when nothing stepped for a while."""
+        if self._k == self._resend_mark:
+            if self.clock_publisher is not None:
+                self.clock_publisher.publish(self._clock_msg)
+            self.state_publisher.publish(self._state_msg)  # same values: no new noise draw
+        self._resend_mark = self._k
+
+    # -- parameters -----------------------------------------------------------------------
+
+    def _on_parameters(self, old: dict[str, Any], new: dict[str, Any]) -> None:
+        """Apply an accepted change: physics and sensor at the next pick, watchdog at once."""
+        beater = new['beater'] if new['beater'] != old['beater'] else None
+        shaft = new['shaft'] if new['shaft'] != old['shaft'] else None
+        if beater is not None or shaft is not None:
+            self._model.schedule(beater=beater, shaft=shaft)
+        p: LoomNodeParams = new['node']
+        q: LoomNodeParams = old['node']
+        if (p.encoder_counts, p.velocity_noise) != (q.encoder_counts, q.velocity_noise):
+            self._pending_sensor = (p.encoder_counts, p.velocity_noise)
+        self.watchdog.timeout_ns = round(p.command_timeout * 1e9)
+        self._safe_torque = p.safe_torque
+        if not self.watchdog.fed and self._k == 0:
+            self._held = p.safe_torque
+        changed = [f.name for g in new for f in dataclasses.fields(new[g])
+                   if getattr(new[g], f.name) != getattr(old[g], f.name)]
+        self.get_logger().info(f'parameters changed: {", ".join(changed)}')
+
+    # -- diagnostics ----------------------------------------------------------------------
+
+    def diagnostics(self) -> DiagnosticStatus:
+        """Return the node's current DiagnosticStatus (what ``/diagnostics`` carries)."""
+        p: LoomNodeParams = self._params['node']
+        model = self._model
+        wall = time.monotonic_ns()
+        wd = self.watchdog
+        values: dict[str, Any] = {'mode': self.mode}
+        if self._lockstep:
+            age = None if self._last_command_wall_ns is None else (
+                (wall - self._last_command_wall_ns) * 1e-9)
+        else:
+            age_ns = wd.age_ns(self.state_stamp_ns)
+            age = None if age_ns is None else age_ns * 1e-9
+        waited = (wall - self._last_step_wall_ns) * 1e-9
+        waiting = self._lockstep and waited > p.command_timeout
+        new_rejections = self.rejections.total - self._reported_rejections
+        level, message = 'OK', f'{self.mode}: running, commands fresh'
+        if self._lockstep:
+            message = f'lockstep: stepping (state {self._k})'
+            if waiting:
+                first = '' if wd.fed else 'the first command, '
+                level, message = 'WARN', (
+                    f'lockstep: waiting for {first}the command stamped '
+                    f'{self.state_stamp_ns * 1e-9:.6f} s (state {self._k}) for {waited:.3f} s')
+        elif not wd.fed:
+            level, message = 'WARN', (
+                f'realtime: no command yet; applying safe torque {self._safe_torque:g} N*m')
+        elif wd.tripped:
+            level, message = 'ERROR', (
+                f'realtime: watchdog tripped, last good command {age:.3f} s old > '
+                f'command_timeout {p.command_timeout:g} s; applying safe torque '
+                f'{self._safe_torque:g} N*m')
+        elif self.real_time_factor < RTF_WARN:
+            level, message = 'WARN', (
+                f'realtime: running slower than real time (factor '
+                f'{self.real_time_factor:.3f})')
+        if level == 'OK' and new_rejections > 0:
+            level, message = 'WARN', (
+                f'{new_rejections} command(s) refused since the last report; last: '
+                f'{self.rejections.last}')
+        values.update({
+            'step': self._k, 'sim_time': model.time, 'pick': model.shaft.pick,
+            'picks_per_minute': model.shaft.params.picks_per_minute,
+            'fell_position': model.beater.fell_position,
+            'applied_torque': model.applied_torque,
+            'command_age': 'none' if age is None else age,
+            'command_timeout': p.command_timeout,
+            'watchdog_tripped': wd.tripped, 'watchdog_trips': wd.trips,
+            'safe_torque': self._safe_torque,
+            'waiting': waiting, 'wait_time': waited if self._lockstep else 0.0,
+            'commands_accepted': self.commands_accepted,
+            'commands_clamped': self.commands_clamped,
+        })
+        values.update(self.rejections.key_values())
+        values.update({
+            'last_rejection': str(self.rejections.last) if self.rejections.last else 'none',
+            'impacts': model.impact_count, 'impacts_published': self.impacts_published,
+            'real_time_factor': self.real_time_factor,
+            'overruns': self.overruns, 'skipped_periods': self.skipped_periods,
+        })
+        return diagnostic_status(self.get_fully_qualified_name(), level, message, values,
+                                 hardware_id=_HARDWARE_ID)
+
+    def _on_diagnostics(self) -> None:
+        wall = time.monotonic_ns()
+        wall0, k0 = self._rtf_mark
+        if wall > wall0:
+            sim = float((self._k - k0) * self._period)
+            self.real_time_factor = sim / (wall - wall0)
+        self._rtf_mark = (wall, self._k)
+        status = self.diagnostics()
+        self._reported_rejections = self.rejections.total
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self.diagnostics_publisher.publish(array)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the loom node until Ctrl-C or shutdown (``ros2 run beatup loom_sim``).
+
+    One persistent executor (:func:`beatup_sim.executors.make_executor`, the EventsExecutor
+    unless ``BEATUP_EXECUTOR=single``) spun by :func:`beatup_sim.executors.spin`. Returns
+    the exit status: 0, or 1 when the parameters are refused at start-up.
+    """
+    rclpy.init(args=args)
+    node = None
+    try:
+        executor = make_executor()  # EventsExecutor unless BEATUP_EXECUTOR=single
+        node = LoomSimNode()
+        executor.add_node(node)
+        spin(executor)
+    except ParameterError as err:
+        rclpy.logging.get_logger(NODE_NAME).error(f'bad parameter: {err}')
+        return 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:
+        if rclpy.ok():
+            raise
+        # Ctrl-C while starting: the signal handler shut the context down under us.
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
