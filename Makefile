@@ -22,7 +22,7 @@ $(STAMP): setup.py setup.cfg package.xml requirements/base.txt requirements/ros.
 	touch $@
 
 demo: $(STAMP)
-	mkdir -p runs && $(BIN)/beatup_paper --plot runs/fig3.png
+	$(BIN)/beatup_demo $(DEMO_ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests bench setup.py

@@ -23,7 +23,12 @@ def requirements(name: str) -> list[str]:
 
 EXECUTABLES = {
     'beatup_paper': 'beatup_sim.paper_cli:main',
+    'beatup_demo': 'beatup_control.demo:main',
+    'beatup_monitor': 'beatup_control.monitor:main',
     'loom_sim': 'beatup_sim.node:main',
+    'beatup_record': 'beatup_control.record:main',
+    'beatup_report': 'beatup_control.report:main',
+    'beatup_offline': 'beatup_control.offline:main',
 }
 
 setup(

@@ -1,14 +1,13 @@
 """The loom node spun in-process: rates, lockstep, watchdog, bad input, parameters, impacts.
 
 Each test owns an ``rclpy.context.Context`` and one ``SingleThreadedExecutor`` that spins the
-loom node and a probe node (the stand-in controller) in bounded ``spin_once`` loops; nothing
-asserts on wall-clock speed (the bounds only stop a test that would hang). DDS is isolated
-per run by tests/conftest.py.
+loom node and a probe node (the stand-in controller) in bounded ``spin_once`` loops
+(tests/rosutil.py); nothing asserts on wall-clock speed (the bounds only stop a test that
+would hang). DDS is isolated per run by tests/conftest.py.
 """
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 from pathlib import Path
@@ -23,9 +22,10 @@ import numpy as np
 import pytest
 import rclpy
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
+import rosutil
+from rosutil import levels_of, values_of
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
@@ -113,70 +113,23 @@ class Probe:
         self.publisher.publish(msg)
 
 
-class Ros:
-    """A private context, its executor and the nodes to tear down."""
-
-    def __init__(self, args=None) -> None:
-        self.context = Context()
-        rclpy.init(args=args, context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.nodes = []
-
-    def add(self, node):
-        self.nodes.append(node)
-        self.executor.add_node(node)
-        return node
-
-    def sim(self, **params) -> LoomSimNode:
-        overrides = [Parameter(k, value=v) for k, v in params.items()]
-        return self.add(LoomSimNode(context=self.context, parameter_overrides=overrides))
+class Ros(rosutil.Ros):
+    """A session (tests/rosutil.py) that also makes the loom's stand-in controller."""
 
     def probe(self, law=None, use_sim_time: bool = False, name: str = 'probe') -> Probe:
         probe = Probe(self.context, law, use_sim_time, name)
         self.add(probe.node)
         return probe
 
-    def spin_until(self, predicate, timeout: float = 10.0) -> bool:
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            if time.monotonic() > deadline:
-                return False
-            self.executor.spin_once(timeout_sec=0.01)
-        return True
 
-    def spin_for(self, seconds: float) -> None:
-        deadline = time.monotonic() + seconds
-        while time.monotonic() < deadline:
-            self.executor.spin_once(timeout_sec=0.005)
-
-    def close(self) -> None:
-        self.executor.shutdown()
-        for node in self.nodes:
-            node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-
-
-@contextlib.contextmanager
 def ros_session(args=None):
-    session = Ros(args)
-    try:
-        yield session
-    finally:
-        session.close()
+    return rosutil.ros_session(args, cls=Ros)
 
 
 @pytest.fixture
 def ros():
     with ros_session() as session:
         yield session
-
-
-def levels_of(status):
-    return status.level[0]
-
-
-def values_of(status) -> dict[str, str]:
-    return {kv.key: kv.value for kv in status.values}
 
 
 def beat(state: LoomState) -> float:

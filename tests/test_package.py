@@ -83,5 +83,6 @@ def test_colcon_build_puts_executables_where_ros2_run_looks(colcon_workspace):
 def test_config_files_are_ros_parameter_files():
     for cfg in (ROOT / 'config').glob('*.yaml'):
         data = yaml.safe_load(cfg.read_text())
-        (node_params,) = data.values()
-        assert 'ros__parameters' in node_params, cfg.name
+        assert data, cfg.name
+        for key, block in data.items():
+            assert set(block) == {'ros__parameters'}, (cfg.name, key)

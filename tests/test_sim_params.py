@@ -66,9 +66,15 @@ def test_stamp_offsets_are_exact_integers_without_drift(rate):
         assert abs(offset_ns(k, period) - k * Fraction(10**9) / Fraction(rate)) <= 0.5
 
 
-def test_yaml_holds_every_parameter_at_its_dataclass_default():
+def _loom_yaml():
     data = yaml.safe_load((ROOT / 'config' / 'loom.yaml').read_text())
-    params = data['loom_sim']['ros__parameters']
+    shared, own = data['/**']['ros__parameters'], data['loom_sim']['ros__parameters']
+    assert not set(shared) & set(own)
+    return shared | own
+
+
+def test_yaml_holds_every_parameter_at_its_dataclass_default():
+    params = _loom_yaml()
     expected = {s.name: s.default for g in GROUPS for s in specs(g)}
     assert params == expected
     for name, value in params.items():
@@ -76,8 +82,7 @@ def test_yaml_holds_every_parameter_at_its_dataclass_default():
 
 
 def test_yaml_values_validate_as_a_whole():
-    params = yaml.safe_load((ROOT / 'config' / 'loom.yaml').read_text())[
-        'loom_sim']['ros__parameters']
+    params = _loom_yaml()
     built = {}
     for key, cls in zip(('beater', 'shaft', 'node'), GROUPS):
         names = {f.name for f in dataclasses.fields(cls)}

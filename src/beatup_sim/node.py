@@ -120,6 +120,7 @@ class LoomSimNode(Node):
         # timeline (j = k + periods skipped after overruns; always j = k in lockstep).
         self._k = 0
         self._j = 0
+        self._held_for_good = False
         self._stamp_base_ns = 0 if self._lockstep else self.get_clock().now().nanoseconds
         self._wall_base_ns = time.monotonic_ns()
         self._held = p.safe_torque  # torque for the next period (command answering k-1)
@@ -187,6 +188,15 @@ class LoomSimNode(Node):
         """The parameter groups in force (``beater``, ``shaft``, ``node``)."""
         return dict(self._params.groups)
 
+    def hold(self) -> None:
+        """Stop stepping for good (the model keeps its state): a run ends at this period.
+
+        Commands are still received (and counted) but never applied; no state is published
+        any more. Used by ``beatup_demo`` to end a run on an exact pick and let the recorder
+        drain a quiet graph.
+        """
+        self._held_for_good = True
+
     # -- stepping -------------------------------------------------------------------------
 
     def _stamp_ns(self) -> int:
@@ -229,6 +239,8 @@ class LoomSimNode(Node):
 
     def _on_tick(self) -> None:
         """Realtime: step every control period that is due on the steady clock."""
+        if self._held_for_good:
+            return
         elapsed = time.monotonic_ns() - self._wall_base_ns
         due = elapsed * self._period.denominator // self._period.numerator
         lag = due - self._j
@@ -254,6 +266,8 @@ class LoomSimNode(Node):
         self._last_step_wall_ns = time.monotonic_ns()
 
     def _on_command(self, msg: JointState) -> None:
+        if self._held_for_good:
+            return
         if self._lockstep:
             result = decode_command(
                 msg, torque_limit=self._model.beater.torque_limit, max_effort=self._max_command,
@@ -284,6 +298,8 @@ class LoomSimNode(Node):
 
     def _on_resend(self) -> None:
         """Lockstep: publish the awaited state again when nothing stepped for a while."""
+        if self._held_for_good:
+            return
         if self._k == self._resend_mark:
             if self.clock_publisher is not None:
                 self.clock_publisher.publish(self._clock_msg)

@@ -1,0 +1,447 @@
+"""``BeatupController``: the beat-up control core the controller node (and the offline loop) calls.
+
+It ties together the phase-locked DRRD reference (:mod:`beatup_control.profile`), the feedback
+design (:mod:`beatup_control.design`) and the runtime law (:mod:`beatup_control.law`). It is
+pure Python: no ROS import, no clock; every time is the stamp passed in.
+
+API
+---
+``BeatupController(beater, profile, feedback, shaft_speed=None)``
+    Designs the feedback from ``beater`` (J, c, K, torque limit; the sim's own parameters);
+    raises :class:`~beatup_control.design.DesignRefused` when the margins are too small and,
+    when ``shaft_speed`` [rad/s] is given, :class:`~beatup_control.profile.InfeasibleProfile`
+    when the DRRD cannot be met at that loom speed (configure time).
+``start()``
+    Arm: from the next :meth:`update` the reference holds the beater where it is and the DRRD
+    begins with the next pick whose rise has not yet begun (synchronised to the shaft).
+``stop()``
+    From the next :meth:`update`, a jerk-limited Ruckig stop to rest at ``back_position``, then
+    zero torque (:attr:`stopped`).
+``update(stamp, theta, omega, shaft_angle, shaft_speed) -> Command``
+    Once per state message (state k, stamp in seconds); returns the command answering it, to
+    be applied over the period starting at state k+1 (docs/CONTRACT.md).
+``on_impact(record)``
+    An impact record (``beatup_sim.model.ImpactRecord`` or anything with ``time``,
+    ``velocity_after``): the next update re-plans from the measured post-impact state. The
+    state carrying the post-impact velocity may be seen *before* the record (the two arrive in
+    the same period, in either order): an update whose measured velocity falls
+    ``impact_detection`` below the model's prediction near the fell re-plans at once, and a
+    record arriving afterwards for that impact is not re-planned twice.
+``redesign(feedback) -> DesignReport``
+    New weights/thresholds/mode/observer: raises ``DesignRefused`` and keeps the old design,
+    or swaps the new gains in bumplessly at the next update.
+``set_profile(profile, shaft_speed)``
+    Raises ``InfeasibleProfile`` (the old profile stays) or uses the new profile from the next
+    pick's rise.
+``set_beater(beater, shaft_speed=None) -> DesignReport``
+    A new fell position (the only live beater parameter): re-design and re-check.
+``check(shaft_speed) -> NominalDrrd``
+    Feasibility of the profile in force at a loom speed (raises ``InfeasibleProfile``).
+``nominal(stamp)``
+    The nominal DRRD at any instant of the current schedule (no re-plan).
+``report``, ``counters``, ``beater``, ``profile``, ``feedback``, ``state``
+    The design report; counts of impacts, re-plans, detections, re-locks, late segments and
+    saturated periods; the parameters in force; ``idle | running | stopping | stopped``.
+
+Timing of one update
+--------------------
+With the one-period delay, the command computed now is applied over ``[t + T, t + 2T]``.
+The feedback compares the estimate with the tracked reference at ``t``; the feedforward is
+``J θ''ref + c θ'ref + K θref`` *averaged over the period it is held*:
+``J Δθ'ref / T + c Δθref / T + K mean(θref)`` between ``t + T`` and ``t + 2T`` (Simpson for
+the mean), so that the held torque gives the reference's velocity change over the period
+exactly, even when the jerk of the Ruckig segment switches inside the period (evaluating
+``J θ''ref`` at the mid-period instant leaves ~0.1 rad/s at the fell at 300 ppm).
+
+After an impact the re-plan starts at ``t + T`` from the state the model predicts there under
+the torque already on its way, so no period of the new reference is lost; for the update that
+re-plans, the error is zero by construction (the reference starts at the estimate) and the
+delay state is rebased. Re-locks of a window to the shaft phase start at ``t + T`` too.
+
+Hot path: plain floats and NamedTuples, no numpy.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from typing import NamedTuple, Protocol
+
+from beatup_control.design import Design, DesignReport, design
+from beatup_control.law import ControlLaw
+from beatup_control.params import FeedbackParams, ProfileParams
+from beatup_control.profile import DrrdGenerator, NominalDrrd, RefPoint, nominal_drrd
+from beatup_sim.model import BeaterParams
+from beatup_sim.schema import ParameterError
+
+__all__ = ['BeatupController', 'Command', 'ReferencePoint', 'Flags', 'ImpactLike']
+
+
+class Flags(enum.IntFlag):
+    """Bits of :attr:`Command.flags` (a plain int in the hot path; decode with ``Flags(x)``)."""
+
+    RUNNING = 1
+    """The DRRD is being generated (started, not stopping)."""
+    REPLANNED = 2
+    """The reference was re-planned from the measured state this period (impact or stop)."""
+    LATE = 4
+    """A segment planned this period could not meet its window."""
+    SATURATED = 8
+    """The command was clipped to the torque limit."""
+    INTEGRAL_CLAMPED = 16
+    """The anti-windup stopped the integral this period."""
+    IMPACT = 32
+    """An impact was taken into account this period."""
+    IMPACT_DETECTED = 64
+    """... inferred from the velocity jump in the state, before its record."""
+    STOPPING = 128
+    """A jerk-limited stop is in progress."""
+    STOPPED = 256
+    """Stopped: zero torque."""
+    REDESIGNED = 512
+    """A new feedback design took effect this period."""
+    IDLE = 1024
+    """Not started: zero torque."""
+
+
+_RUNNING, _REPLANNED, _LATE, _SATURATED, _CLAMPED, _IMPACT, _DETECTED = (1, 2, 4, 8, 16, 32,
+                                                                        64)
+_STOPPING, _STOPPED, _REDESIGNED, _IDLE = 128, 256, 512, 1024
+_STATE_FLAGS = {'idle': _IDLE, 'running': _RUNNING, 'stopping': _STOPPING,
+                'stopped': _STOPPED}
+
+
+class ReferencePoint(NamedTuple):
+    """A reference point at a state's stamp, with the feedforward torque."""
+
+    position: float
+    """[rad]"""
+    velocity: float
+    """[rad/s]"""
+    acceleration: float
+    """[rad/s²]"""
+    feedforward: float
+    """[N·m]: for the tracked reference, the torque fed forward in this command (averaged over
+    the period it is held, see the module docstring); for the nominal,
+    ``J θ'' + c θ' + K θ`` of the nominal at the stamp."""
+
+
+class Command(NamedTuple):
+    """The answer to one state message."""
+
+    torque: float
+    """Command [N·m], within ±torque_limit, to apply over the period starting at the next
+    state."""
+    reference: ReferencePoint
+    """The reference the feedback tracks (after re-plans), at the state's stamp."""
+    nominal: ReferencePoint
+    """The nominal DRRD (no re-plan) at the state's stamp."""
+    flags: int
+    """OR of :class:`Flags` bits."""
+
+
+class ImpactLike(Protocol):
+    """What :meth:`BeatupController.on_impact` needs from an impact record."""
+
+    time: float
+    velocity_after: float
+
+
+class BeatupController:
+    """The beat-up controller: DRRD reference, re-plans, feedback; see the module docstring.
+
+    Parameters
+    ----------
+    beater : BeaterParams
+        J, c, K, the fell position and the torque limit (the simulation's own parameters).
+    profile : ProfileParams
+        The DRRD and its limits.
+    feedback : FeedbackParams
+        Mode, rate, weights, observer, anti-windup, margin thresholds.
+    shaft_speed : float, optional
+        Loom speed [rad/s] to check the profile's feasibility at now.
+
+    """
+
+    def __init__(self, beater: BeaterParams, profile: ProfileParams, feedback: FeedbackParams,
+                 shaft_speed: float | None = None) -> None:
+        self._beater = beater
+        self._feedback = feedback
+        self._design: Design = design(beater, feedback)
+        if shaft_speed is not None:
+            nominal_drrd(profile, beater, shaft_speed)
+        self._profile = profile
+        self._period = feedback.period
+        self._generator = DrrdGenerator(profile, beater, self._period)
+        self._law = ControlLaw(self._design, beater.torque_limit, feedback.integral_limit,
+                               'off')
+        self._set_model(beater)
+        self._state = 'idle'
+        self._start_requested = False
+        self._stop_requested = False
+        self._impacts: list[ImpactLike] = []
+        self._last_replan = -math.inf
+        self._torque_ended = 0.0
+        self._redesigned = False
+        self._cache: tuple[int, float, RefPoint, float, RefPoint] = (
+            -1, math.nan, RefPoint(0.0, 0.0, 0.0), math.nan, RefPoint(0.0, 0.0, 0.0))
+        self.counters = {'impacts': 0, 'replans': 0, 'detected': 0, 'duplicates': 0,
+                         'late': 0, 'saturated': 0, 'updates': 0}
+        """Counts since construction: impact records, re-plans after impacts, impacts
+        inferred from the state, records already handled by detection, late segments,
+        saturated commands, updates."""
+
+    def _set_model(self, beater: BeaterParams) -> None:
+        self._J = beater.inertia
+        self._c = beater.damping
+        self._K = beater.shaft_stiffness
+        self._fell = beater.fell_position
+
+    # -- parameters -------------------------------------------------------------------
+
+    @property
+    def beater(self) -> BeaterParams:
+        """Beater parameters in force."""
+        return self._beater
+
+    @property
+    def profile(self) -> ProfileParams:
+        """Profile parameters accepted last (in force from the next pick)."""
+        return self._profile
+
+    @property
+    def feedback(self) -> FeedbackParams:
+        """Feedback parameters in force."""
+        return self._feedback
+
+    @property
+    def report(self) -> DesignReport:
+        """Report of the feedback design in force."""
+        return self._design.report
+
+    @property
+    def design(self) -> Design:
+        """The feedback design in force."""
+        return self._design
+
+    @property
+    def generator(self) -> DrrdGenerator:
+        """The DRRD generator (stage, pick, counters)."""
+        return self._generator
+
+    @property
+    def state(self) -> str:
+        """``idle`` (not started), ``running``, ``stopping`` or ``stopped``."""
+        return self._state
+
+    @property
+    def stopped(self) -> bool:
+        """True once a stop has brought the reference to rest; the torque is then zero."""
+        return self._state == 'stopped'
+
+    def check(self, shaft_speed: float) -> NominalDrrd:
+        """Check the profile in force at ``shaft_speed`` [rad/s]; raise InfeasibleProfile."""
+        return nominal_drrd(self._profile, self._beater, shaft_speed)
+
+    def redesign(self, feedback: FeedbackParams) -> DesignReport:
+        """Design for ``feedback``; raise DesignRefused (keeping the old) or swap bumplessly."""
+        if feedback.control_rate != self._feedback.control_rate:
+            raise ParameterError('control_rate', 'read-only while the controller exists')
+        new = design(self._beater, feedback)
+        self._install(new, feedback)
+        return new.report
+
+    def _install(self, new: Design, feedback: FeedbackParams) -> None:
+        self._design = new
+        self._feedback = feedback
+        self._law.swap(new)
+        self._law.integral_limit = feedback.integral_limit
+        if self._state == 'running':
+            self._law.mode = feedback.mode
+        self._redesigned = True
+
+    def set_profile(self, profile: ProfileParams, shaft_speed: float) -> None:
+        """Accept ``profile`` if feasible at ``shaft_speed`` [rad/s] (else InfeasibleProfile)."""
+        nominal_drrd(profile, self._beater, shaft_speed)
+        self._profile = profile
+        self._generator.set_profile(profile)
+
+    def set_beater(self, beater: BeaterParams, shaft_speed: float | None = None
+                   ) -> DesignReport:
+        """Accept new beater parameters (fell position): re-design and re-check the profile."""
+        if shaft_speed is not None:
+            nominal_drrd(self._profile, beater, shaft_speed)
+        new = design(beater, self._feedback)
+        self._beater = beater
+        self._set_model(beater)
+        self._generator.set_beater(beater)
+        self._install(new, self._feedback)
+        return new.report
+
+    # -- lifecycle --------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Start at the next update, synchronised to the next pick (see the module docstring)."""
+        self._start_requested = True
+        self._stop_requested = False
+
+    def stop(self) -> None:
+        """Stop at the next update: jerk-limited to rest at ``back_position``, then zero."""
+        if self._state in ('running',) or self._start_requested:
+            self._stop_requested = True
+            self._start_requested = False
+
+    def on_impact(self, record: ImpactLike) -> None:
+        """Take an impact record into account at the next update (see the module docstring)."""
+        self.counters['impacts'] += 1
+        if 0.0 <= self._last_replan - record.time <= self._period * (1.0 + 1e-9):
+            self.counters['duplicates'] += 1  # already re-planned from the state
+            return
+        self._impacts.append(record)
+
+    def nominal(self, stamp: float) -> RefPoint:
+        """Return the nominal DRRD reference at ``stamp`` [s] (no re-plan after impacts)."""
+        return self._generator.nominal(stamp)
+
+    # -- the hot path -----------------------------------------------------------------
+
+    def update(self, stamp: float, theta: float, omega: float, shaft_angle: float,
+               shaft_speed: float) -> Command:
+        """Return the command answering the state at ``stamp`` [s].
+
+        Parameters
+        ----------
+        stamp : float
+            Time of the state [s] (sim time in lockstep).
+        theta, omega : float
+            Measured beater angle [rad] and velocity [rad/s].
+        shaft_angle, shaft_speed : float
+            Unwrapped main-shaft angle [rad] and speed [rad/s].
+
+        """
+        law = self._law
+        gen = self._generator
+        T = self._period
+        self.counters['updates'] += 1
+        torque_ended = self._torque_ended
+        self._torque_ended = law.applied
+        th, om = law.observe(theta, omega)
+        flags = 0
+        if self._redesigned:
+            flags |= _REDESIGNED
+            self._redesigned = False
+        if self._start_requested:
+            self._start_requested = False
+            self._state = 'running'
+            gen.start(th)
+            law.mode = self._feedback.mode
+        replanned = False
+        state = self._state
+        if state == 'running':
+            late = gen.advance(stamp, shaft_angle, shaft_speed)
+            if self._stop_requested:
+                self._stop_requested = False
+                self._begin_stop(stamp, law)
+                replanned = True
+                flags |= _REPLANNED
+            elif self._feedback.mode == 'closed_loop':
+                impact = self._take_impact(stamp, th, om, omega, torque_ended)
+                if impact:
+                    flags |= impact
+                    late = self._replan(stamp, shaft_speed) or late
+                    replanned = True
+                    flags |= _REPLANNED
+            if late:
+                flags |= _LATE
+                self.counters['late'] += 1
+        elif state == 'stopping':
+            gen.advance(stamp, shaft_angle, shaft_speed)
+            if gen.stopped:
+                self._state = 'stopped'
+                law.mode = 'off'
+        flags |= _STATE_FLAGS[self._state]
+        # References: the tracked one at the stamp (feedback) and over [t + T, t + 2T], the
+        # period the command is held over (feedforward, averaged over that period).
+        J, c, K = self._J, self._c, self._K
+        if self._state in ('idle', 'stopped'):
+            ref = nom = RefPoint(th, om, 0.0)
+            ff = K * th
+        else:
+            # The last update evaluated t + T and t + 2T of its own stamp: reuse them when the
+            # schedule has not changed since and the stamps are one period apart.
+            tracked = gen.tracked
+            version = gen.version
+            t1, t2 = stamp + T, stamp + 2.0 * T
+            c_version, c_t1, c_r1, c_t2, c_r2 = self._cache
+            tol = 1e-6 * T
+            same = c_version == version
+            r1 = c_r2 if same and abs(c_t2 - t1) < tol else tracked(t1)
+            rm = tracked(stamp + 1.5 * T)
+            r2 = tracked(t2)
+            self._cache = (version, t1, r1, t2, r2)
+            ff = (J * (r2.velocity - r1.velocity) / T + c * (r2.position - r1.position) / T
+                  + K * (r1.position + 4.0 * rm.position + r2.position) / 6.0)
+            if replanned:
+                th, om = law.theta_hat, law.omega_hat
+                ref = RefPoint(th, om, (law.applied - c * om - K * th) / J)
+            else:
+                ref = c_r1 if same and abs(c_t1 - stamp) < tol else tracked(stamp)
+            nom = ref if gen.rejoined and not replanned else gen.nominal(stamp)
+        torque = law.command(ref.position, ref.velocity, ff)
+        if law.saturated:
+            flags |= _SATURATED
+            self.counters['saturated'] += 1
+        if law.clamped:
+            flags |= _CLAMPED
+        return Command(
+            torque, ReferencePoint(ref.position, ref.velocity, ref.acceleration, ff),
+            ReferencePoint(nom.position, nom.velocity, nom.acceleration,
+                           J * nom.acceleration + c * nom.velocity + K * nom.position),
+            flags)
+
+    def _take_impact(self, stamp: float, th: float, om: float, omega: float,
+                     torque_ended: float) -> int:
+        """Return the impact flags for this update (0: none) and reset the estimate."""
+        impacts = self._impacts
+        if impacts and impacts[0].time <= stamp + 1e-12:
+            record = impacts[0]
+            while impacts and impacts[0].time <= stamp + 1e-12:
+                record = impacts.pop(0)
+            h = stamp - record.time
+            if 0.0 < h <= 2.0 * self._period:
+                # The record's post-impact state carried to the stamp under the torque applied
+                # since: third-order Taylor (h <= 2 T; error below 1e-8 rad, 1e-5 rad/s).
+                J, c, K = self._J, self._c, self._K
+                p, v = self._fell, record.velocity_after
+                a = (torque_ended - c * v - K * p) / J
+                j = -(c * a + K * v) / J
+                self._law.set_estimate(p + h * (v + h * (0.5 * a + h * j / 6.0)),
+                                       v + h * (a + 0.5 * h * j))
+            self._last_replan = stamp
+            return _IMPACT
+        law = self._law
+        if law.innovation < -self._feedback.impact_detection:
+            near = self._fell - (abs(om) + abs(law.innovation)) * self._period - 2e-3
+            stage = self._generator.stage
+            if th > near and stage in ('rise', 'return'):
+                law.set_estimate(th, omega)  # the measured post-impact velocity
+                self._last_replan = stamp
+                self.counters['detected'] += 1
+                return _IMPACT | _DETECTED
+        return 0
+
+    def _replan(self, stamp: float, shaft_speed: float) -> bool:
+        law = self._law
+        self.counters['replans'] += 1
+        th, om = law.predict()
+        acc = (law.applied - self._c * om - self._K * th) / self._J
+        late = self._generator.replan(stamp + self._period, th, om, acc, shaft_speed)
+        law.rebase()
+        return late
+
+    def _begin_stop(self, stamp: float, law: ControlLaw) -> None:
+        th, om = law.predict()
+        acc = (law.applied - self._c * om - self._K * th) / self._J
+        self._generator.stop(stamp + self._period, th, om, acc)
+        law.rebase()
+        self._state = 'stopping'

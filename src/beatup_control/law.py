@@ -1,0 +1,240 @@
+"""The runtime control law: observer, LQR feedback with integral action, feedforward, limits.
+
+One :class:`ControlLaw` object holds the law's whole state as plain floats and is advanced
+once per control period in two calls, so that the caller can act on the estimate in between
+(detect an impact, re-plan the reference):
+
+1. :meth:`ControlLaw.observe` takes the measured angle and velocity of state k and returns the
+   current estimate ``x̂[k|k]`` (Kalman current-estimator form, see
+   :mod:`beatup_control.design`);
+2. :meth:`ControlLaw.command` takes the reference at state k and the feedforward torque for
+   the period the command will be applied over, and returns the saturated command ``u[k]``.
+
+The command is ``u = u_ff + v + I`` with the state feedback
+``v = -(k_θ e_θ + k_ω e_ω + k_u v[k-1])`` on the error ``e = x̂ - r`` and the delay state
+``v[k-1]`` (the feedback part of the command being applied during this period), and the
+integral term ``I = -k_q q`` kept in torque units. The command is saturated to
+``±torque_limit``; the integral is **anti-windup** protected by clamping: it does not integrate
+while the command is saturated in the direction the integration would push it, and its
+magnitude never grows beyond ``integral_limit``. ``v[k-1]`` is formed from the *saturated*
+command, so the design model stays true under saturation.
+
+**Bumpless re-design**: :meth:`ControlLaw.swap` installs new gains at the next period. At that
+period the command is computed with the old gains, and the integral term is set so that the
+new gains give exactly the same command (``I_new = u_old - u_ff - v_new``); from then on the
+new gains act and the integrator bleeds the difference off. The estimate carries over.
+
+Modes: ``closed_loop`` (all of the above), ``feedforward_only`` (``u = sat(u_ff)``, the
+integral held at zero), ``off`` (``u = 0``). The observer runs in every mode on the torque
+actually applied, so a switch to ``closed_loop`` starts from a valid estimate.
+
+No clock is read: the period is the design's. No numpy in the hot path.
+
+This module imports nothing from ROS.
+"""
+
+from __future__ import annotations
+
+from beatup_control.design import Design
+from beatup_control.params import MODES
+
+__all__ = ['ControlLaw']
+
+
+class ControlLaw:
+    """The per-period control law with explicit state.
+
+    Parameters
+    ----------
+    design : Design
+        Gains, observer gain and the ZOH model, from :func:`beatup_control.design.design`.
+    torque_limit : float
+        The drive's torque limit [N·m] (``BeaterParams.torque_limit``).
+    integral_limit : float
+        Largest magnitude of the integral torque [N·m].
+    mode : str
+        ``closed_loop``, ``feedforward_only`` or ``off``.
+
+    """
+
+    __slots__ = (
+        '_design', '_pending', '_limit', '_int_limit', '_mode', '_p11', '_p12', '_p21', '_p22',
+        '_g1', '_g2', '_kt', '_kw', '_ku', '_kq', '_m11', '_m12', '_m21', '_m22', '_period',
+        'theta_hat', 'omega_hat', 'prior_theta', 'prior_omega', 'integral', 'feedback_prev',
+        'applied', 'saturated', 'clamped', 'innovation', '_old', '_started')
+
+    def __init__(self, design: Design, torque_limit: float, integral_limit: float,
+                 mode: str = 'closed_loop') -> None:
+        self._limit = float(torque_limit)
+        self._int_limit = float(integral_limit)
+        self._pending: Design | None = None
+        self._old: tuple[float, float, float, float, float, float] | None = None
+        self.mode = mode
+        self._load(design)
+        self.theta_hat = 0.0
+        """Estimated angle x̂[k|k] [rad] after the last :meth:`observe`."""
+        self.omega_hat = 0.0
+        """Estimated velocity [rad/s] after the last :meth:`observe`."""
+        self.prior_theta = 0.0
+        self.prior_omega = 0.0
+        self.integral = 0.0
+        """Integral term I [N·m]."""
+        self.feedback_prev = 0.0
+        """Delay state v[k-1]: feedback part of the torque applied during this period [N·m]."""
+        self.applied = 0.0
+        """Torque applied during the current period (the previous command) [N·m]."""
+        self.saturated = False
+        """True when the last command was clipped to the torque limit."""
+        self.clamped = False
+        """True when the last integration was stopped by the anti-windup."""
+        self.innovation = 0.0
+        """Last velocity innovation, measured minus predicted [rad/s] (impact detection)."""
+        self._started = False
+
+    def _load(self, design: Design) -> None:
+        self._design = design
+        self._period = design.period
+        self._p11, self._p12, self._p21, self._p22 = design.phi
+        self._g1, self._g2 = design.gamma
+        self._kt, self._kw, self._ku, self._kq = design.gain
+        self._m11, self._m12, self._m21, self._m22 = design.observer_gain
+
+    @property
+    def design(self) -> Design:
+        """The design in force (a pending swap takes effect at the next period)."""
+        return self._design
+
+    @property
+    def mode(self) -> str:
+        """``closed_loop``, ``feedforward_only`` or ``off``."""
+        return self._mode
+
+    @mode.setter
+    def mode(self, mode: str) -> None:
+        if mode not in MODES:
+            raise ValueError(f'mode {mode!r} is not one of {", ".join(MODES)}')
+        if mode != 'closed_loop':
+            self.integral = 0.0
+        self._mode = mode
+
+    @property
+    def integral_limit(self) -> float:
+        """Largest magnitude of the integral term [N·m]."""
+        return self._int_limit
+
+    @integral_limit.setter
+    def integral_limit(self, value: float) -> None:
+        self._int_limit = float(value)
+
+    def reset(self, theta: float, omega: float, applied: float = 0.0) -> None:
+        """Start from a measured state: estimate = measurement, integral and delay state 0."""
+        self.theta_hat = self.prior_theta = float(theta)
+        self.omega_hat = self.prior_omega = float(omega)
+        self.integral = 0.0
+        self.feedback_prev = 0.0
+        self.applied = float(applied)
+        self.saturated = self.clamped = False
+        self.innovation = 0.0
+        self._started = True
+
+    def swap(self, design: Design) -> None:
+        """Install ``design`` bumplessly at the next period (see the module docstring)."""
+        self._pending = design
+
+    def set_estimate(self, theta: float, omega: float) -> None:
+        """Overwrite the current estimate (after an impact the velocity has jumped)."""
+        self.theta_hat = theta
+        self.omega_hat = omega
+
+    def rebase(self) -> None:
+        """Count the torque applied during this period as feedforward (after a re-plan).
+
+        A re-planned reference starts from the state predicted under the torque already
+        being applied, so the feedback part of that torque, the delay state, is zero.
+        """
+        self.feedback_prev = 0.0
+
+    def predict(self) -> tuple[float, float]:
+        """Return the state predicted at the next period from the estimate and applied torque."""
+        th, om, u = self.theta_hat, self.omega_hat, self.applied
+        return (self._p11 * th + self._p12 * om + self._g1 * u,
+                self._p21 * th + self._p22 * om + self._g2 * u)
+
+    def observe(self, theta: float, omega: float) -> tuple[float, float]:
+        """Fuse the measured angle [rad] and velocity [rad/s] of this period into the estimate.
+
+        Returns the estimate ``(θ̂, θ̂')`` of this period.
+        """
+        if not self._started:
+            self.reset(theta, omega)
+            return theta, omega
+        pt, pw = self.prior_theta, self.prior_omega
+        rt, rw = theta - pt, omega - pw
+        self.innovation = rw
+        pending = self._pending
+        if pending is not None:
+            # Keep what the old law would have estimated and commanded (bumpless swap).
+            old_t = pt + self._m11 * rt + self._m12 * rw
+            old_w = pw + self._m21 * rt + self._m22 * rw
+            self._old = (old_t, old_w, self._kt, self._kw, self._ku, self.integral)
+            self._load(pending)
+            self._pending = None
+        self.theta_hat = pt + self._m11 * rt + self._m12 * rw
+        self.omega_hat = pw + self._m21 * rt + self._m22 * rw
+        return self.theta_hat, self.omega_hat
+
+    def command(self, ref_position: float, ref_velocity: float, feedforward: float) -> float:
+        """Return the saturated command [N·m] for the period after this one.
+
+        Parameters
+        ----------
+        ref_position, ref_velocity : float
+            Reference at the time of this period's state [rad, rad/s].
+        feedforward : float
+            ``J θ'' + c θ' + K θ`` of the reference over the period the command is applied
+            [N·m].
+
+        """
+        limit = self._limit
+        mode = self._mode
+        et = self.theta_hat - ref_position
+        ew = self.omega_hat - ref_velocity
+        self.clamped = False
+        if mode == 'closed_loop':
+            old = self._old
+            states = -(self._kt * et + self._kw * ew + self._ku * self.feedback_prev)
+            if old is not None:
+                ot, ow, kt, kw, ku, integral = old
+                old_u = feedforward + integral - (kt * (ot - ref_position)
+                                                  + kw * (ow - ref_velocity)
+                                                  + ku * self.feedback_prev)
+                self.integral = old_u - feedforward - states
+                self._old = None
+            raw = feedforward + states + self.integral
+            u = limit if raw > limit else -limit if raw < -limit else raw
+            step = -self._kq * self._period * et
+            if (raw > limit and step > 0.0) or (raw < -limit and step < 0.0):
+                step = 0.0
+                self.clamped = True
+            new = self.integral + step
+            bound = self._int_limit
+            if (new > bound or new < -bound) and abs(new) > abs(self.integral):
+                new = self.integral if abs(self.integral) > bound else (
+                    bound if new > 0.0 else -bound)
+                self.clamped = True
+            self.integral = new
+        elif mode == 'feedforward_only':
+            self._old = None
+            raw = feedforward
+            u = limit if raw > limit else -limit if raw < -limit else raw
+        else:
+            self._old = None
+            raw = u = 0.0
+        self.saturated = raw != u
+        self.feedback_prev = u - feedforward
+        # Prior for the next period: the torque applied now is the previous command.
+        th, om, a = self.theta_hat, self.omega_hat, self.applied
+        self.prior_theta = self._p11 * th + self._p12 * om + self._g1 * a
+        self.prior_omega = self._p21 * th + self._p22 * om + self._g2 * a
+        self.applied = u
+        return u

@@ -1,0 +1,456 @@
+"""The beat-up controller node: ``ros2 run beatup beatup_controller``.
+
+A managed (lifecycle) node, as ros2_control controllers are. It translates between ROS and
+:class:`beatup_control.controller.BeatupController` and does nothing else:
+
+- **configure** declares nothing new (parameters are declared at construction), builds the
+  controller (designs the feedback with python-control and checks the DRRD's feasibility at
+  the loom speed; a refusal fails the transition with the reason), creates the publishers,
+  subscriptions and the diagnostics timer, and logs the design report;
+- **activate** arms the controller: the DRRD starts with the next pick;
+- **deactivate** starts a jerk-limited Ruckig stop to rest; the node keeps answering each state
+  (the stop, then zero torque), so that a lockstep loom keeps stepping;
+- **cleanup** / **shutdown** destroy what configure made.
+
+With ``autostart`` (default) the node configures and activates itself at start.
+
+Every ``joint_states`` message is answered on arrival with one ``joint_commands`` message
+stamped with the state's stamp (the topic_based_ros2_control convention), optionally mirrored
+to ``effort_controller/commands``; the tracked and nominal references go to
+``beater/reference``. A state sent again with the stamp of the state answered last (the
+lockstep loom resends the state it waits on) is answered again with the same command and is
+not handed to the controller a second time. Impacts from ``beater/impact`` trigger the
+re-plan. Malformed, non-finite or stale states are refused and counted; on a stale state the
+node answers with the safe torque and reports ERROR. Per-pick metrics and loop timing are
+published on ``/diagnostics``.
+
+Time: the controller's clock is ``(stamp - first stamp) / 1e9`` seconds, the correctly rounded
+value of the integer-nanosecond stamps, and impact times are put on the same base.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from typing import Any
+
+from diagnostic_msgs.msg import DiagnosticArray
+import rclpy
+from rclpy.clock import Clock as RclpyClock
+from rclpy.clock import ClockType
+from rclpy.executors import ExternalShutdownException
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from beatup_control.controller import BeatupController, Flags
+from beatup_control.design import DesignRefused, design
+from beatup_control.node_params import ControllerNodeParams
+from beatup_control.online import PickLog, RingStats
+from beatup_control.params import FeedbackParams, ProfileParams
+from beatup_control.profile import InfeasibleProfile, nominal_drrd
+from beatup_sim.executors import make_executor, spin
+from beatup_sim.interfaces import (
+    BEATER_JOINT,
+    DIAGNOSTICS,
+    EFFORT_COMMANDS,
+    IMPACT,
+    JOINT_COMMANDS,
+    JOINT_STATES,
+    QOS,
+    REFERENCE,
+    decode_impact,
+)
+from beatup_sim.model import BeaterParams, ShaftParams
+from beatup_sim.ros_io import (
+    STALE,
+    Rejection,
+    RejectionCounter,
+    decode_state,
+    diagnostic_status,
+    new_command_message,
+)
+from beatup_sim.ros_params import ParameterBinding
+from beatup_sim.schema import ParameterError
+
+__all__ = ['BeatupControllerNode', 'main', 'NODE_NAME']
+
+NODE_NAME = 'beatup_controller'
+_HARDWARE_ID = 'beatup beatup_controller'
+_SUCCESS = TransitionCallbackReturn.SUCCESS
+_FAILURE = TransitionCallbackReturn.FAILURE
+
+
+def _groups() -> dict[str, Any]:
+    return {'beater': BeaterParams(), 'shaft': ShaftParams(), 'profile': ProfileParams(),
+            'feedback': FeedbackParams(), 'node': ControllerNodeParams()}
+
+
+class BeatupControllerNode(LifecycleNode):
+    """The controller node; see the module docstring.
+
+    Parameters
+    ----------
+    node_name : str
+        ``beatup_controller`` by default.
+    **kwargs
+        Passed to :class:`rclpy.lifecycle.LifecycleNode` (``context``, ``namespace``,
+        ``parameter_overrides``...).
+
+    """
+
+    def __init__(self, node_name: str = NODE_NAME, **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        self.controller: BeatupController | None = None
+        self.rejections = RejectionCounter()
+        self.commands_published = 0
+        self.impacts_received = 0
+        self.stale_states = 0
+        self.resent_states = 0
+        self.missed_periods = 0
+        self.last_metrics = None
+        self.lifecycle_state = 'unconfigured'
+        """Label of the lifecycle state (unconfigured, inactive, active, finalized)."""
+        self._active = False
+        self._shaft_speed = math.nan
+        self._t0_ns: int | None = None
+        self._last_state_ns: int | None = None
+        self._last_torque = 0.0
+        self._last_state_wall = math.nan
+        self._stale = False
+        self._effort_pub = None
+        self._pubs: list[Any] = []
+        self._subs: list[Any] = []
+        self._timer = None
+        self._params = ParameterBinding(self, _groups(), validator=self._validate,
+                                        on_change=self._on_parameters)
+        p: ControllerNodeParams = self._params['node']
+        self._compute = RingStats(p.timing_window)
+        self._latency = RingStats(p.timing_window)
+        self._log = PickLog()
+        self._cmd = new_command_message()
+        self._effort = Float64MultiArray(data=[0.0])
+        self._ref = JointTrajectory(joint_names=[BEATER_JOINT], points=[
+            JointTrajectoryPoint(positions=[0.0], velocities=[0.0], accelerations=[0.0],
+                                 effort=[0.0]) for _ in range(2)])
+        if p.autostart:
+            if self.trigger_configure() == _SUCCESS:
+                self.trigger_activate()
+
+    # -- parameters ---------------------------------------------------------------------
+
+    def _check_speed(self, shaft: ShaftParams) -> float:
+        """Loom speed [rad/s] a profile must be feasible at: the set one or the measured."""
+        measured = self._shaft_speed
+        return shaft.speed if math.isnan(measured) else max(shaft.speed, measured)
+
+    def _validate(self, groups: dict[str, Any]) -> None:
+        """Refuse a parameter set whose design or profile would be refused (no side effects).
+
+        The feedback is designed only when the beater or feedback group differs from the one
+        in force (a design takes a noticeable fraction of a second).
+        """
+        beater, profile, feedback = groups['beater'], groups['profile'], groups['feedback']
+        current = getattr(self, '_params', None)
+        unchanged = current is not None and (beater, feedback) == (
+            current['beater'], current['feedback'])
+        try:
+            if not unchanged:
+                design(beater, feedback)
+        except DesignRefused as err:
+            raise ParameterError('feedback', str(err)) from None
+        try:
+            nominal_drrd(profile, beater, self._check_speed(groups['shaft']))
+        except InfeasibleProfile as err:
+            raise ParameterError('profile', str(err)) from None
+
+    def _on_parameters(self, old: dict[str, Any], new: dict[str, Any]) -> None:
+        ctl = self.controller
+        if ctl is None:
+            return
+        speed = self._check_speed(new['shaft'])
+        if new['beater'] != old['beater']:
+            ctl.set_beater(new['beater'], speed)
+        if new['profile'] != old['profile']:
+            ctl.set_profile(new['profile'], speed)
+        if new['feedback'] != old['feedback']:
+            report = ctl.redesign(new['feedback'])
+            self._log_report(report, 're-designed')
+
+    @property
+    def parameters(self) -> dict[str, Any]:
+        """The parameter groups in force."""
+        return dict(self._params.groups)
+
+    # -- lifecycle ----------------------------------------------------------------------
+
+    def _reset_run(self) -> None:
+        """Forget the time base and the loop bookkeeping of a previous configuration."""
+        p: ControllerNodeParams = self._params['node']
+        self._t0_ns = self._last_state_ns = None
+        self._last_torque = 0.0
+        self._shaft_speed = self._last_state_wall = math.nan
+        self._stale = False
+        self._compute = RingStats(p.timing_window)
+        self._latency = RingStats(p.timing_window)
+        self._log = PickLog()
+        self.last_metrics = None
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Design the feedback, check the profile, create the ROS interfaces."""
+        self._reset_run()
+        g = self._params.groups
+        try:
+            self.controller = BeatupController(g['beater'], g['profile'], g['feedback'],
+                                               shaft_speed=self._check_speed(g['shaft']))
+        except (DesignRefused, InfeasibleProfile) as err:
+            self.get_logger().error(f'configure refused: {err}')
+            return _FAILURE
+        self._log_report(self.controller.report, 'designed')
+        p: ControllerNodeParams = g['node']
+        self._cmd_pub = self.create_publisher(JointState, JOINT_COMMANDS, QOS[JOINT_COMMANDS])
+        self._effort_pub = (self.create_publisher(
+            Float64MultiArray, EFFORT_COMMANDS, QOS[EFFORT_COMMANDS])
+            if p.mirror_effort_commands else None)
+        self._ref_pub = self.create_publisher(JointTrajectory, REFERENCE, QOS[REFERENCE])
+        self._diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, QOS[DIAGNOSTICS])
+        self._pubs = [x for x in (self._cmd_pub, self._effort_pub, self._ref_pub,
+                                  self._diag_pub) if x is not None]
+        self._subs = [
+            self.create_subscription(JointState, JOINT_STATES, self._on_state,
+                                     QOS[JOINT_STATES]),
+            self.create_subscription(Float64MultiArray, IMPACT, self._on_impact,
+                                     QOS[IMPACT])]
+        steady = RclpyClock(clock_type=ClockType.STEADY_TIME)
+        self._timer = self.create_timer(1.0 / p.diagnostics_rate, self._on_diagnostics,
+                                        clock=steady)
+        self.lifecycle_state = 'inactive'
+        return _SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Arm the controller: the DRRD begins with the next pick."""
+        assert self.controller is not None
+        self.controller.start()
+        self._active = True
+        self.lifecycle_state = 'active'
+        self.get_logger().info('active: DRRD starts with the next pick')
+        return _SUCCESS
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Start a jerk-limited stop to rest; zero torque once at rest."""
+        if self.controller is not None:
+            self.controller.stop()
+        self._active = False
+        self.lifecycle_state = 'inactive'
+        self.get_logger().info('inactive: jerk-limited stop to rest, then zero torque')
+        return _SUCCESS
+
+    def _destroy_interfaces(self) -> None:
+        for sub in self._subs:
+            self.destroy_subscription(sub)
+        for pub in self._pubs:
+            self.destroy_publisher(pub)
+        if self._timer is not None:
+            self.destroy_timer(self._timer)
+        self._subs, self._pubs, self._timer = [], [], None
+        self._effort_pub = None
+        self.controller = None
+        self._active = False
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Destroy what configure made."""
+        self._destroy_interfaces()
+        self.lifecycle_state = 'unconfigured'
+        return _SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Destroy what configure made."""
+        self._destroy_interfaces()
+        self.lifecycle_state = 'finalized'
+        return _SUCCESS
+
+    # -- the control loop ---------------------------------------------------------------
+
+    def _on_state(self, msg: JointState) -> None:
+        t_in = time.perf_counter()
+        ctl = self.controller
+        if ctl is None:
+            return
+        p: ControllerNodeParams = self._params['node']
+        now_ns = self.get_clock().now().nanoseconds
+        timeout_ns = round(p.state_timeout * 1e9)
+        state = decode_state(msg, now_ns=now_ns, max_age_ns=timeout_ns,
+                             max_ahead_ns=timeout_ns, not_before_ns=self._last_state_ns)
+        if isinstance(state, Rejection):
+            self.rejections.add(state)
+            self.get_logger().warning(f'state refused: {state}', throttle_duration_sec=1.0)
+            if state.reason == STALE:
+                # Answer a stale state with the safe torque, so the drive is never left
+                # holding an old command.
+                self._stale = True
+                self.stale_states += 1
+                self._publish_command(msg.header.stamp, p.safe_torque)
+            return
+        self._stale = False
+        stamp_ns = state.stamp_ns
+        if stamp_ns == self._last_state_ns:
+            # The state answered last, sent again (lockstep resend): answer it again with the
+            # same command; the controller must see each state once.
+            self.resent_states += 1
+            self._publish_command(msg.header.stamp, self._last_torque)
+            return
+        if self._t0_ns is None:
+            self._t0_ns = stamp_ns
+        last = self._last_state_ns
+        period_ns = 1e9 / ctl.feedback.control_rate
+        if last is not None and stamp_ns - last > 1.5 * period_ns:
+            self.missed_periods += round((stamp_ns - last) / period_ns) - 1
+        self._last_state_ns = stamp_ns
+        self._last_state_wall = time.monotonic()
+        self._shaft_speed = state.shaft_velocity
+        t = (stamp_ns - self._t0_ns) / 1e9
+        cmd = ctl.update(t, state.beater_position, state.beater_velocity,
+                         state.shaft_position, state.shaft_velocity)
+        self._last_torque = cmd.torque
+        self._publish_command(msg.header.stamp, cmd.torque)
+        if p.publish_reference:
+            ref = self._ref
+            ref.header.stamp = msg.header.stamp
+            for point, value in zip(ref.points, (cmd.reference, cmd.nominal)):
+                point.positions[0] = value.position
+                point.velocities[0] = value.velocity
+                point.accelerations[0] = value.acceleration
+                point.effort[0] = value.feedforward
+            self._ref_pub.publish(ref)
+        if cmd.flags & Flags.RUNNING:
+            self._log.append(t, state.beater_position, state.beater_velocity,
+                             cmd.nominal.position, cmd.nominal.velocity, cmd.torque,
+                             state.shaft_position)
+        self._compute.add((time.perf_counter() - t_in) * 1e6)
+        if not self._use_sim_time():
+            self._latency.add((self.get_clock().now().nanoseconds - stamp_ns) * 1e-3)
+
+    def _use_sim_time(self) -> bool:
+        return bool(self.get_parameter('use_sim_time').value)
+
+    def _publish_command(self, stamp: Any, torque: float) -> None:
+        cmd = self._cmd
+        cmd.header.stamp = stamp
+        cmd.effort[0] = torque
+        self._cmd_pub.publish(cmd)
+        if self._effort_pub is not None:
+            self._effort.data[0] = torque
+            self._effort_pub.publish(self._effort)
+        self.commands_published += 1
+
+    def _on_impact(self, msg: Float64MultiArray) -> None:
+        ctl = self.controller
+        if ctl is None:
+            return
+        try:
+            record = decode_impact(msg)
+        except ValueError as err:
+            self.rejections.add(Rejection('malformed_impact', str(err)))
+            return
+        self.impacts_received += 1
+        if self._t0_ns is None:
+            return  # before the first state: no time base yet, nothing to re-plan
+        record = record._replace(time=record.time - self._t0_ns / 1e9)
+        ctl.on_impact(record)
+        self._log.add_impact(record)
+
+    # -- diagnostics --------------------------------------------------------------------
+
+    def _log_report(self, report: Any, what: str) -> None:
+        text = ', '.join(f'{k} {v}' for k, v in report.summary().items())
+        self.get_logger().info(f'feedback {what}: {text}')
+
+    def diagnostics(self) -> Any:
+        """Return the node's DiagnosticStatus: level, design report, metrics, timing."""
+        ctl = self.controller
+        p: ControllerNodeParams = self._params['node']
+        values: dict[str, Any] = {'lifecycle': self.lifecycle_state}
+        level, message = 'OK', 'controlling'
+        age = time.monotonic() - self._last_state_wall
+        if ctl is None:
+            level, message = 'WARN', 'not configured'
+        elif self._stale or (not math.isnan(age) and age > max(p.state_timeout, 1.0)):
+            level, message = 'ERROR', (
+                'state stale: holding safe torque' if self._stale else
+                f'no joint_states for {age:.2f} s')
+        elif math.isnan(age):
+            level, message = 'WARN', 'waiting for joint_states'
+        elif not self._active:
+            level, message = 'OK', f'inactive ({ctl.state})'
+        if ctl is not None:
+            values['state'] = ctl.state
+            values['mode'] = ctl.feedback.mode
+            values.update(ctl.report.summary())
+            values.update({f'count_{k}': v for k, v in ctl.counters.items()})
+        m = self._log.completed()
+        if m is not None and len(m):
+            self.last_metrics = m
+        last = self.last_metrics
+        if last is not None and len(last):
+            values.update({
+                'pick': int(last.pick[-1]),
+                'impact_velocity [rad/s]': float(last.impact_velocity[-1]),
+                'peak_post_impact_error [rad/s]': float(last.peak_error[-1]),
+                'settling_time [s]': float(last.settling_time[-1]),
+                'secondary_impacts': int(last.secondary_impacts[-1]),
+                'tracking_rms [rad]': float(last.tracking_rms[-1]),
+                'torque_peak [N*m]': float(last.torque_peak[-1]),
+            })
+        values.update({
+            'picks_measured': self._log.picks_done,
+            'commands_published': self.commands_published,
+            'impacts_received': self.impacts_received,
+            'stale_states': self.stale_states,
+            'resent_states': self.resent_states,
+            'missed_periods': self.missed_periods,
+            'compute_p50 [us]': self._compute.percentile(50),
+            'compute_p99 [us]': self._compute.percentile(99),
+            'latency_p50 [us]': self._latency.percentile(50),
+            'latency_p99 [us]': self._latency.percentile(99),
+        })
+        values.update(self.rejections.key_values())
+        if level == 'OK' and self.rejections.total:
+            values['last_rejection'] = str(self.rejections.last)
+        return diagnostic_status(self.get_fully_qualified_name(), level, message, values,
+                                 hardware_id=_HARDWARE_ID)
+
+    def _on_diagnostics(self) -> None:
+        array = DiagnosticArray(status=[self.diagnostics()])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self._diag_pub.publish(array)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the controller until Ctrl-C (``ros2 run beatup beatup_controller``)."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        executor = make_executor()
+        node = BeatupControllerNode()
+        executor.add_node(node)
+        spin(executor)
+    except ParameterError as err:
+        rclpy.logging.get_logger(NODE_NAME).error(f'bad parameter: {err}')
+        return 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:
+        if rclpy.ok():
+            raise
+        # Ctrl-C while starting: the signal handler shut the context down under us.
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,45 @@
+"""Parameters of the ``beatup_controller`` node itself: start-up, supervision, outputs.
+
+The control parameters are :class:`~beatup_control.params.ProfileParams` and
+:class:`~beatup_control.params.FeedbackParams`; the physics (J, c, K, fell, torque limit) and
+the loom speed are :class:`beatup_sim.model.BeaterParams` and
+:class:`beatup_sim.model.ShaftParams`, declared by this node too and loaded from the same
+``config/loom.yaml`` block (``/**``) as the simulated loom, so both read one set of values.
+
+This module imports nothing from ROS.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from beatup_sim.schema import param, validate
+
+__all__ = ['ControllerNodeParams']
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerNodeParams:
+    """Parameters of the controller node (lifecycle, supervision, optional outputs)."""
+
+    autostart: bool = param(
+        True, '', 'Configure and activate at start, so that ros2 run alone is enough')
+    state_timeout: float = param(
+        0.05, 's', 'A joint_states message older than this is refused as stale; with no '
+        'fresh state for this long the controller reports ERROR and holds a safe command',
+        low=0.001, high=10.0, live=True)
+    safe_torque: float = param(
+        0.0, 'N*m', 'Torque commanded when the state is stale', low=-1e4, high=1e4, live=True)
+    mirror_effort_commands: bool = param(
+        False, '', 'Also publish each command on effort_controller/commands '
+        '(std_msgs/Float64MultiArray) for a ros2_control forward command controller')
+    publish_reference: bool = param(
+        True, '', 'Publish the tracked and nominal reference on beater/reference', live=True)
+    diagnostics_rate: float = param(
+        1.0, 'Hz', 'Rate of /diagnostics', low=0.1, high=50.0)
+    timing_window: int = param(
+        2000, 'periods', 'Number of recent control periods the latency percentiles cover',
+        low=10, high=1_000_000)
+
+    def __post_init__(self) -> None:  # noqa: D105
+        validate(self)

@@ -1,0 +1,294 @@
+"""The closed loop without ROS: ``LoomModel`` and ``BeatupController`` in one Python loop.
+
+The loop is the lockstep contract of docs/CONTRACT.md, period by period:
+
+1. the loom is at state k (time ``k T``): the impact records of the last period are handed to
+   :meth:`BeatupController.on_impact`, then the state to :meth:`BeatupController.update`,
+   which returns command k;
+2. the model steps k -> k+1 (``sim_rate / control_rate`` sub-steps) with command k-1 held,
+   and command k is kept for the next period (the one-period transport delay).
+
+The controller object is the one the controller node calls, so this loop and a lockstep run
+over ROS give the same numbers. An optional sensor (``beatup_sim.sensor.Sensor``: encoder
+quantisation, velocity noise) sits between the model and the controller, as in the loom node.
+
+``beatup_offline`` (:func:`main`) runs the closed loop and the feedforward-only baseline on
+the same scenario and prints the comparison table.
+
+This module imports nothing from ROS.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable, Sequence
+import dataclasses
+import math
+import sys
+import time
+from typing import Any, Protocol
+
+import numpy as np
+
+from beatup_control.controller import BeatupController
+from beatup_control.metrics import GOALS, PickMetrics, Summary, goals, pick_metrics, summarize
+from beatup_control.params import FeedbackParams, ProfileParams
+from beatup_sim.model import BeaterParams, ImpactRecord, LoomModel, ShaftParams
+from beatup_sim.schema import replace
+
+__all__ = ['Run', 'run', 'compare', 'markdown_table', 'main', 'SensorLike']
+
+
+class SensorLike(Protocol):
+    """What the loop needs from a sensor model (``beatup_sim.sensor.Sensor``)."""
+
+    def position(self, angle: float) -> float: ...  # noqa: D102
+
+    def velocity(self, velocity: float) -> float: ...  # noqa: D102
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """The recorded arrays of one offline run, one entry per control period (state k)."""
+
+    t: np.ndarray
+    """State time k T [s]."""
+    theta: np.ndarray
+    """True beater angle [rad]."""
+    omega: np.ndarray
+    """True beater velocity [rad/s]."""
+    reference_position: np.ndarray
+    """Tracked reference at the state [rad]."""
+    reference_velocity: np.ndarray
+    """[rad/s]"""
+    nominal_position: np.ndarray
+    """Nominal DRRD at the state [rad]."""
+    nominal_velocity: np.ndarray
+    """[rad/s]"""
+    torque: np.ndarray
+    """Torque applied over the period starting at the state (command k-1) [N·m]."""
+    command: np.ndarray
+    """Command k computed from the state [N·m]."""
+    shaft_angle: np.ndarray
+    """Unwrapped main-shaft angle [rad]."""
+    shaft_speed: np.ndarray
+    """Main-shaft speed [rad/s]."""
+    flags: np.ndarray
+    """:class:`beatup_control.controller.Flags` of each command."""
+    impacts: list[ImpactRecord]
+    """Every impact of the run."""
+    update_time: np.ndarray | None
+    """Wall time of each controller update [s] (``time_updates=True``), else None."""
+    beater: BeaterParams
+    shaft: ShaftParams
+    profile: ProfileParams
+    feedback: FeedbackParams
+    counters: dict[str, int]
+    """The controller's counters at the end."""
+
+    def metrics(self, settle_fraction: float = 0.05) -> PickMetrics:
+        """Return the per-pick metrics (:func:`beatup_control.metrics.pick_metrics`)."""
+        return pick_metrics(self.t, self.theta, self.omega, self.nominal_position,
+                            self.nominal_velocity, self.torque, self.shaft_angle, self.impacts,
+                            settle_fraction)
+
+    def summary(self, skip: int = 10) -> Summary:
+        """Return the run's :class:`~beatup_control.metrics.Summary`."""
+        return summarize(self.metrics(), skip=skip)
+
+
+def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
+        profile: ProfileParams | None = None, feedback: FeedbackParams | None = None,
+        picks: int = 100, sim_rate: float = 2000.0, sensor: SensorLike | None = None,
+        impacts_first: bool = True, time_updates: bool = False,
+        progress: Callable[[int, int], None] | None = None) -> Run:
+    """Run the loop until the shaft has completed ``picks`` picks.
+
+    The last sample recorded is the first state of pick ``picks``, so the metrics see
+    ``picks`` complete picks.
+
+    Parameters
+    ----------
+    beater, shaft, profile, feedback
+        Parameter sets (defaults when None). ``shaft.run_up_time > 0`` runs the loom up from
+        rest.
+    picks : int
+        Complete picks to run.
+    sim_rate : float
+        Model step rate [Hz], an integer multiple of ``feedback.control_rate``.
+    sensor : SensorLike, optional
+        Applied to the angle and velocity the controller sees.
+    impacts_first : bool
+        Hand the impact records of a period to the controller before the state that follows
+        them (True), or after it (False: the controller sees the post-impact state first and
+        must infer the impact from it, as when the messages arrive in that order).
+    time_updates : bool
+        Record the wall time of each ``update`` call (``time.perf_counter``).
+    progress : callable, optional
+        Called as ``progress(pick, picks)`` at each new pick.
+
+    """
+    beater = beater or BeaterParams()
+    shaft = shaft or ShaftParams()
+    profile = profile or ProfileParams()
+    feedback = feedback or FeedbackParams()
+    T = feedback.period
+    substeps = round(sim_rate * T)
+    if substeps < 1 or abs(substeps - sim_rate * T) > 1e-9 * sim_rate * T:
+        raise ValueError(f'sim_rate {sim_rate!r} Hz is not an integer multiple of the control '
+                         f'rate {feedback.control_rate!r} Hz')
+    model = LoomModel(beater, shaft, T / substeps)
+    ctrl = BeatupController(beater, profile, feedback, shaft_speed=shaft.speed)
+    ctrl.start()
+    cols: dict[str, list[float]] = {k: [] for k in (
+        't', 'theta', 'omega', 'rp', 'rv', 'np', 'nv', 'torque', 'command', 'sa', 'ss',
+        'flags', 'ut')}
+    (t_, th_, om_, rp_, rv_, np_, nv_, tq_, cm_, sa_, ss_, fl_, ut_) = (
+        cols[k].append for k in cols)
+    impacts: list[ImpactRecord] = []
+    pending: list[ImpactRecord] = []
+    held = 0.0
+    k = 0
+    shown = -1
+    update = ctrl.update
+    clock = time.perf_counter
+    while True:
+        stamp = k * T
+        theta, omega = model.theta, model.omega
+        if sensor is not None:
+            theta, omega = sensor.position(theta), sensor.velocity(omega)
+        if impacts_first:
+            for record in pending:
+                ctrl.on_impact(record)
+        angle, speed = model.shaft.angle, model.shaft.speed
+        if time_updates:
+            t0 = clock()
+            cmd = update(stamp, theta, omega, angle, speed)
+            ut_(clock() - t0)
+        else:
+            cmd = update(stamp, theta, omega, angle, speed)
+        if not impacts_first:
+            for record in pending:
+                ctrl.on_impact(record)
+        t_(stamp)
+        th_(model.theta)
+        om_(model.omega)
+        ref, nom = cmd.reference, cmd.nominal
+        rp_(ref.position)
+        rv_(ref.velocity)
+        np_(nom.position)
+        nv_(nom.velocity)
+        tq_(held)
+        cm_(cmd.torque)
+        sa_(angle)
+        ss_(speed)
+        fl_(cmd.flags)
+        if model.shaft.pick >= picks:
+            break  # this first sample of pick `picks` completes the last pick
+        pending = []
+        for _ in range(substeps):
+            pending.extend(model.step(held))
+        impacts.extend(pending)
+        held = cmd.torque
+        k += 1
+        if progress is not None and model.shaft.pick != shown:
+            shown = model.shaft.pick
+            progress(shown, picks)
+    a = {key: np.asarray(val) for key, val in cols.items()}
+    return Run(a['t'], a['theta'], a['omega'], a['rp'], a['rv'], a['np'], a['nv'],
+               a['torque'], a['command'], a['sa'], a['ss'], a['flags'].astype(np.int64),
+               impacts, a['ut'] if time_updates else None, beater, shaft, profile, feedback,
+               dict(ctrl.counters))
+
+
+def compare(picks_per_minute: float, picks: int, run_up_time: float = 0.0,
+            modes: Sequence[str] = ('closed_loop', 'feedforward_only'),
+            beater: BeaterParams | None = None, profile: ProfileParams | None = None,
+            feedback: FeedbackParams | None = None,
+            progress: Callable[[str, int, int], None] | None = None) -> dict[str, Run]:
+    """Run the same scenario in each mode; return the runs by mode."""
+    shaft = ShaftParams(picks_per_minute=picks_per_minute, run_up_time=run_up_time)
+    feedback = feedback or FeedbackParams()
+    out = {}
+    for mode in modes:
+        cb = None if progress is None else (lambda p, n, m=mode: progress(m, p, n))
+        out[mode] = run(beater, shaft, profile, replace(feedback, mode=mode), picks=picks,
+                        progress=cb)
+    return out
+
+
+def _fmt(value: float, spec: str) -> str:
+    if isinstance(value, float) and math.isnan(value):
+        return 'n/a'
+    if isinstance(value, float) and math.isinf(value):
+        return 'never'
+    return format(value, spec)
+
+
+ROWS: tuple[tuple[str, str, Callable[[Summary], Any], str], ...] = (
+    ('picks', '', lambda s: s.picks, 'd'),
+    ('picks without impact', '', lambda s: s.picks_without_impact, 'd'),
+    ('impact velocity mean', 'rad/s', lambda s: s.impact_velocity_mean, '.4f'),
+    ('impact velocity CV', '%', lambda s: 100 * s.impact_velocity_cv, '.3f'),
+    ('starting mark: max dev. from steady state', '%', lambda s: 100 * s.starting_mark, '.3f'),
+    ('secondary impacts (all picks)', '', lambda s: s.secondary_impacts, 'd'),
+    ('secondary impacts after pick 10', '', lambda s: s.secondary_impacts_after_skip, 'd'),
+    ('peak post-impact velocity error, mean', 'rad/s', lambda s: s.peak_error_mean, '.3f'),
+    ('peak post-impact velocity error, max', 'rad/s', lambda s: s.peak_error_max, '.3f'),
+    ('growth ratio (last 100 / picks 11-110)', '', lambda s: s.growth_ratio, '.4f'),
+    ('settling to 5 % of the jump, max', 'pick', lambda s: s.settling_max, '.3f'),
+    ('settling, mean', 'ms', lambda s: 1e3 * s.settling_mean, '.2f'),
+    ('tracking RMS error vs nominal, mean', 'mrad', lambda s: 1e3 * s.tracking_rms_mean,
+     '.3f'),
+    ('torque peak', 'N*m', lambda s: s.torque_peak, '.2f'),
+)
+
+
+def markdown_table(results: dict[str, dict[str, Run]], torque_limit: float | None = None
+                   ) -> str:
+    """Return a markdown table, one column per ``results[scenario][mode]`` run."""
+    columns = [(name, mode, r.summary()) for name, runs in results.items()
+               for mode, r in runs.items()]
+    head = '| metric | unit | ' + ' | '.join(f'{n} {m}' for n, m, _ in columns) + ' |'
+    lines = [head, '|---|---|' + '---|' * len(columns)]
+    for label, unit, get, spec in ROWS:
+        cells = ' | '.join(_fmt(get(s), spec) for _, _, s in columns)
+        lines.append(f'| {label} | {unit} | {cells} |')
+    if torque_limit is not None:
+        checks = [goals(s, torque_limit) for _, _, s in columns]
+        for goal in GOALS:
+            cells = ' | '.join('yes' if c[goal] else '**no**' for c in checks)
+            lines.append(f'| goal: {goal} | | {cells} |')
+    return '\n'.join(lines) + '\n'
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``beatup_offline``: closed loop vs feedforward-only baseline, markdown to stdout."""
+    parser = argparse.ArgumentParser(
+        prog='beatup_offline', description='Offline closed loop (model + controller, the '
+        'lockstep contract) against the feedforward-only baseline; prints a markdown table.')
+    parser.add_argument('--ppm', type=float, nargs='+', default=[300.0, 600.0],
+                        help='loom speeds [picks/min] (default: 300 600)')
+    parser.add_argument('--picks', type=int, default=1000, help='picks per run (1000)')
+    parser.add_argument('--run-up', type=float, default=0.0,
+                        help='run-up time of the loom from rest [s] (default 0)')
+    parser.add_argument('--quiet', action='store_true', help='no progress on stderr')
+    args = parser.parse_args(argv)
+
+    def progress(mode: str, pick: int, picks: int) -> None:
+        if not args.quiet and (pick % 100 == 0 or pick == picks):
+            print(f'  {mode}: pick {pick}/{picks}', file=sys.stderr, flush=True)
+
+    results = {}
+    for ppm in args.ppm:
+        if not args.quiet:
+            print(f'{ppm:g} ppm, {args.picks} picks, run-up {args.run_up:g} s',
+                  file=sys.stderr, flush=True)
+        results[f'{ppm:g} ppm'] = compare(ppm, args.picks, args.run_up, progress=progress)
+    print(markdown_table(results, BeaterParams().torque_limit), end='')
+    return 0
+
+
+if __name__ == '__main__':  # pragma: no cover
+    sys.exit(main())
+

@@ -1,0 +1,186 @@
+"""Parameters of the beat-up controller: the DRRD profile and the feedback design.
+
+Two frozen, validated dataclasses built with :func:`beatup_sim.schema.param`, so the
+controller node declares its ROS parameters (unit, range, description, live or read-only)
+from them and the README table is rendered from them:
+
+- :class:`ProfileParams`: the Dwell-Rise-Return-Dwell reference of each pick, locked to the
+  main-shaft phase, and its kinematic limits (the Ruckig limits);
+- :class:`FeedbackParams`: the control mode, the control rate, the LQR and Kalman weights,
+  the anti-windup limit and the margin thresholds below which a design is refused.
+
+The physical parameters the controller needs (J, c, K, the fell position, the torque limit)
+are *not* repeated here: they are read from :class:`beatup_sim.model.BeaterParams`, the same
+object the simulation uses, so each parameter lives in one place.
+
+This module imports nothing from ROS.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from beatup_sim.schema import ParameterError, param, validate
+
+__all__ = ['ProfileParams', 'FeedbackParams', 'MODES', 'OBSERVERS']
+
+#: Control modes: full control, the open-loop baseline, zero torque.
+MODES = ('closed_loop', 'feedforward_only', 'off')
+#: State sources for the feedback: the steady-state Kalman filter, or the raw measurement.
+OBSERVERS = ('kalman', 'none')
+
+
+@dataclasses.dataclass(frozen=True)
+class ProfileParams:
+    """The DRRD reference of one pick and its kinematic limits.
+
+    A pick is one main-shaft revolution, starting at a whole revolution of the unwrapped
+    shaft angle. In phase order it is: a dwell at rest at ``back_position``
+    (``dwell_fraction``), the rise to the fell (``rise_fraction``), the return to rest at
+    ``back_position`` (``return_fraction``) and a second dwell (the remainder,
+    :attr:`dwell_after_fraction`). Window lengths in seconds follow from the shaft speed.
+    """
+
+    dwell_fraction: float = param(
+        0.15, '', 'Fraction of the pick at rest at back_position before the rise',
+        low=0.0, high=0.95, live=True)
+    rise_fraction: float = param(
+        0.35, '', 'Fraction of the pick for the rise from rest to the fell; the reference '
+        'reaches the fell with beat_up_velocity at its end', low=0.01, high=0.95, live=True)
+    return_fraction: float = param(
+        0.40, '', 'Fraction of the pick for the return from the fell to rest at back_position',
+        low=0.01, high=0.95, live=True)
+    beat_up_velocity: float = param(
+        3.0, 'rad/s', 'Reference velocity at the fell at the end of the rise (Ruckig target '
+        'velocity): the speed that packs the weft', low=0.01, high=100.0, live=True)
+    approach_time: float = param(
+        0.003, 's', 'The reference holds the beat-up velocity this long before and after the '
+        'nominal contact (constant-velocity approach), so the impact velocity does not hang '
+        'on the exact instant of contact', low=0.0, high=0.1, live=True)
+    back_position: float = param(
+        0.0, 'rad', 'Rest position of the dwells; must lie behind the fell', low=-1.5,
+        high=1.5, live=True)
+    max_velocity: float = param(
+        25.0, 'rad/s', 'Velocity limit of the reference (Ruckig max_velocity)', low=0.1,
+        high=1000.0, live=True)
+    max_acceleration: float = param(
+        1500.0, 'rad/s^2', 'Acceleration limit of the reference (Ruckig max_acceleration)',
+        low=1.0, high=1e6, live=True)
+    max_jerk: float = param(
+        1e6, 'rad/s^3', 'Jerk limit of the reference (Ruckig max_jerk)', low=10.0, high=1e9,
+        live=True)
+    rejoin_fraction: float = param(
+        0.15, '', 'After an impact the re-planned reference meets the nominal DRRD this '
+        'fraction of a pick later at the earliest (later if Ruckig cannot meet it; at the '
+        'latest: rest at back_position at the end of the return window)', low=0.01, high=1.0,
+        live=True)
+    torque_headroom: float = param(
+        0.8, '', 'Largest fraction of torque_limit the nominal feedforward may use; the rest '
+        'is left to the feedback (a profile needing more is infeasible)', low=0.1, high=1.0,
+        live=True)
+    relock_tolerance: float = param(
+        2e-4, 's', 'The window in progress is re-planned when the shaft phase predicts its '
+        'end this much earlier or later than planned (loom speed changes, run-up)',
+        low=1e-6, high=0.1, live=True)
+    min_shaft_speed: float = param(
+        0.5, 'rad/s', 'Below this main-shaft speed the loom counts as stopped: no new rise '
+        'starts', low=1e-3, high=100.0, live=True)
+
+    def __post_init__(self) -> None:  # noqa: D105
+        validate(self)
+
+    def _check(self) -> None:
+        used = self.dwell_fraction + self.rise_fraction + self.return_fraction
+        if used > 1.0 + 1e-12:
+            raise ParameterError(
+                'return_fraction', f'dwell_fraction + rise_fraction + return_fraction = '
+                f'{used:.6g} exceeds one pick; allowed sum <= 1')
+        if self.beat_up_velocity > self.max_velocity:
+            raise ParameterError(
+                'beat_up_velocity', f'{self.beat_up_velocity!r} rad/s exceeds max_velocity '
+                f'{self.max_velocity!r} rad/s; allowed (0, max_velocity] rad/s')
+
+    @property
+    def dwell_after_fraction(self) -> float:
+        """Fraction of the pick at rest after the return (the remainder of the pick)."""
+        return max(0.0, 1.0 - self.dwell_fraction - self.rise_fraction - self.return_fraction)
+
+    @property
+    def rise_start(self) -> float:
+        """Shaft phase (fraction of the pick) at which the rise begins."""
+        return self.dwell_fraction
+
+    @property
+    def rise_end(self) -> float:
+        """Shaft phase at which the rise ends: the nominal instant of the beat-up."""
+        return self.dwell_fraction + self.rise_fraction
+
+    @property
+    def return_end(self) -> float:
+        """Shaft phase at which the return ends at rest at ``back_position``."""
+        return self.dwell_fraction + self.rise_fraction + self.return_fraction
+
+
+@dataclasses.dataclass(frozen=True)
+class FeedbackParams:
+    """Control mode, control rate, LQR and Kalman weights, anti-windup and margin thresholds.
+
+    The LQR weights follow Bryson's rule: a weight is one over the square of the largest
+    acceptable value of its variable (``weight_position = 1/(1 mrad)^2 = 1e6``).
+    """
+
+    mode: str = param(
+        'closed_loop', '', 'closed_loop: feedforward + feedback + re-plan after impacts; '
+        'feedforward_only: the open-loop baseline (nominal feedforward torque only); off: '
+        'zero torque', choices=MODES, live=True)
+    control_rate: float = param(
+        1000.0, 'Hz', 'Control rate 1/T: one state in, one command out per period (must '
+        'equal the loom state_rate)', low=10.0, high=20000.0)
+    weight_position: float = param(
+        1e6, '1/rad^2', 'LQR weight on the position error (Bryson: 1/max error^2)',
+        low=1e-6, high=1e12, live=True)
+    weight_velocity: float = param(
+        25.0, '1/(rad/s)^2', 'LQR weight on the velocity error', low=0.0, high=1e10,
+        live=True)
+    weight_integral: float = param(
+        1e8, '1/(rad*s)^2', 'LQR weight on the integral of the position error (integral '
+        'action, removes steady offsets)', low=1e-6, high=1e14, live=True)
+    weight_torque: float = param(
+        1.0, '1/(N*m)^2', 'LQR weight on the feedback torque (larger: gentler feedback)',
+        low=1e-9, high=1e6, live=True)
+    observer: str = param(
+        'kalman', '', 'State for the feedback: kalman (steady-state Kalman filter fusing the '
+        'measured angle and velocity with the model) or none (measurements used directly)',
+        choices=OBSERVERS, live=True)
+    position_noise: float = param(
+        1e-4, 'rad', 'Standard deviation of the angle measurement (encoder quantisation) '
+        'assumed by the Kalman filter', low=1e-9, high=1.0, live=True)
+    velocity_noise: float = param(
+        0.05, 'rad/s', 'Standard deviation of the velocity measurement assumed by the Kalman '
+        'filter (large: the filter estimates velocity from the angle alone)', low=1e-9,
+        high=1e6, live=True)
+    process_noise: float = param(
+        1.0, 'N*m', 'Standard deviation of the unmodelled torque per period assumed by the '
+        'Kalman filter (larger: faster, noisier estimate)', low=1e-9, high=1e4, live=True)
+    integral_limit: float = param(
+        10.0, 'N*m', 'Anti-windup: the integral term is clamped to this torque, and stops '
+        'integrating while the command saturates in its direction', low=0.0, high=1e4,
+        live=True)
+    min_gain_margin: float = param(
+        6.0, 'dB', 'A design whose gain margin at the plant input is below this is refused',
+        low=0.0, high=40.0, live=True)
+    min_phase_margin: float = param(
+        35.0, 'deg', 'A design whose phase margin at the plant input is below this is '
+        'refused', low=0.0, high=89.0, live=True)
+    impact_detection: float = param(
+        1.0, 'rad/s', 'An impact is inferred (and the re-plan done at once) when the measured '
+        'velocity falls this far below the model prediction near the fell, before the impact '
+        'message arrives', low=0.01, high=1000.0, live=True)
+
+    def __post_init__(self) -> None:  # noqa: D105
+        validate(self)
+
+    @property
+    def period(self) -> float:
+        """Control period T = 1/control_rate [s]."""
+        return 1.0 / self.control_rate

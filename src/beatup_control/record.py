@@ -1,0 +1,460 @@
+"""``beatup_record``: record topics into a rosbag2 bag (MCAP storage), written by rosbags.
+
+Usage::
+
+    ros2 run beatup beatup_record -o DIR [TOPIC ...] [--ros-args -r __ns:=/loom2]
+
+The bag is a folder holding ``metadata.yaml`` and ``DIR.mcap``, written with
+:class:`rosbags.rosbag2.Writer` (rosbag2 format version 9, the one ROS 2 Jazzy writes), so
+it opens with ``ros2 bag info`` / ``ros2 bag play``, in Foxglove and with the rosbags reader.
+
+What is stored is exactly what arrived: the subscriptions are ``raw=True``, so each callback
+gets the serialized CDR bytes and hands them to the writer; nothing is decoded or encoded.
+Each message is stamped with the system time at which the callback takes it (nanoseconds
+since the epoch), as ``ros2 bag record`` does without ``--use-sim-time``; the message-info
+callback form, which would give the DDS reception time, is not used because rclpy's
+``EventsExecutor`` (which the CLI spins, :func:`beatup_sim.executors.make_executor`) fails on
+it in these wheels. The analysis uses the header stamps anyway. The QoS each publisher offers is
+read from the ROS graph (:meth:`rclpy.node.Node.get_publishers_info_by_topic`) when the
+topic's connection is added to the bag: at start if the publishers are already up, else at
+the first message. DDS discovery does not carry history and depth, so those are recorded as
+``UNKNOWN``/0, like ``ros2 bag record`` records them.
+
+Relative topic names resolve in the recorder node's namespace, so
+``--ros-args -r __ns:=/loom2`` records the loom in ``/loom2``; the bag holds the fully
+qualified names. Message types are known up-front for the topics of ``docs/CONTRACT.md``;
+any other topic is subscribed once a publisher shows its type on the graph.
+
+The subscriptions are reliable with a deep history (:data:`SUBSCRIPTION_DEPTH` messages,
+ten seconds at 1 kHz), so nothing is lost while the executor is busy; a topic whose
+publishers are all best-effort (a reliable reader would not match them) is read best-effort,
+one whose publishers are all transient-local is read transient-local.
+
+On SIGINT or SIGTERM the CLI stops spinning, takes every message still queued in the
+subscriptions (:meth:`BagRecorder.drain`), closes the bag (MCAP summary and
+``metadata.yaml``) and prints the message count of each topic.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Iterable, Sequence
+import dataclasses
+import datetime
+import importlib
+from pathlib import Path
+import signal
+import sys
+import threading
+import time
+
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import Executor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from rclpy.subscription import Subscription
+from rclpy.timer import Timer
+from rclpy.utilities import remove_ros_args
+from rosbags.interfaces import (
+    Connection,
+    Qos,
+    QosDurability,
+    QosHistory,
+    QosLiveliness,
+    QosReliability,
+    QosTime,
+)
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+from beatup_sim import interfaces as contract
+from beatup_sim.executors import make_executor
+
+__all__ = [
+    'BagRecorder', 'CONTRACT_TYPES', 'DEFAULT_TOPICS', 'SUBSCRIPTION_DEPTH', 'bag_qos',
+    'format_counts', 'main',
+]
+
+#: Topics recorded when none are given (relative names resolve in the node's namespace).
+DEFAULT_TOPICS = (contract.JOINT_STATES, contract.IMPACT, contract.REFERENCE,
+                  contract.JOINT_COMMANDS, contract.DIAGNOSTICS)
+
+#: Message types of the topics of docs/CONTRACT.md (names of beatup_sim.interfaces).
+CONTRACT_TYPES = {
+    contract.JOINT_STATES: 'sensor_msgs/msg/JointState',
+    contract.JOINT_COMMANDS: 'sensor_msgs/msg/JointState',
+    contract.EFFORT_COMMANDS: 'std_msgs/msg/Float64MultiArray',
+    contract.IMPACT: 'std_msgs/msg/Float64MultiArray',
+    contract.REFERENCE: 'trajectory_msgs/msg/JointTrajectory',
+    contract.CLOCK: 'rosgraph_msgs/msg/Clock',
+    contract.DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray',
+}
+
+#: History depth of the recording subscriptions: 10 s of a 1 kHz topic.
+SUBSCRIPTION_DEPTH = 10_000
+#: rosbag2 metadata version written; 9 is what ROS 2 Jazzy's rosbag2 writes and reads.
+BAG_VERSION = 9
+#: How often topics of still unknown type are looked up on the graph [s].
+DISCOVERY_PERIOD = 0.5
+
+_TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+
+
+def bag_qos(profile: QoSProfile) -> Qos:
+    """Convert an rclpy QoS profile (as discovered on the graph) to the rosbags record.
+
+    Policies map by name (rclpy and rosbags use the rmw enumerations); durations become
+    ``(sec, nsec)``, the rmw "infinite" duration giving ``(9223372036, 854775807)`` as in the
+    metadata ``ros2 bag record`` writes.
+    """
+    def policy(enum, value):
+        return enum.__members__.get(value.name, enum.UNKNOWN)
+
+    def duration(value) -> QosTime:
+        return QosTime(*divmod(int(value.nanoseconds), 1_000_000_000))
+
+    return Qos(
+        history=policy(QosHistory, profile.history),
+        depth=int(profile.depth),
+        reliability=policy(QosReliability, profile.reliability),
+        durability=policy(QosDurability, profile.durability),
+        deadline=duration(profile.deadline),
+        lifespan=duration(profile.lifespan),
+        liveliness=policy(QosLiveliness, profile.liveliness),
+        liveliness_lease_duration=duration(profile.liveliness_lease_duration),
+        avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions),
+    )
+
+
+def _message_class(msgtype: str) -> type:
+    """Import the Python class of ``pkg/msg/Name`` (what rosidl_runtime_py.get_message does)."""
+    package, kind, name = msgtype.split('/')
+    return getattr(importlib.import_module(f'{package}.{kind}'), name)
+
+
+@dataclasses.dataclass
+class _Topic:
+    """One recorded topic: its subscription, its bag connection and its count."""
+
+    name: str
+    """Fully qualified (resolved and remapped) topic name, as stored in the bag."""
+    msgtype: str | None = None
+    subscription: Subscription | None = None
+    connection: Connection | None = None
+    count: int = 0
+
+
+class BagRecorder:
+    """Record topics from a node's graph into a rosbag2 bag with the rosbags writer.
+
+    Parameters
+    ----------
+    node_or_context : Node or Context
+        A node to create the subscriptions on, or an initialised context in which the
+        recorder creates its own node ``node_name`` (add :attr:`node` to your executor).
+    path : Path or str
+        Bag folder to create; it must not exist.
+    topics : iterable of str
+        Topic names; relative ones resolve in the node's namespace.
+    types : mapping, optional
+        Extra ``topic -> 'pkg/msg/Type'`` entries, on top of :data:`CONTRACT_TYPES`.
+    depth : int
+        History depth of the (reliable) subscriptions.
+    storage : StoragePlugin
+        Bag storage, MCAP by default.
+    node_name, namespace : str
+        Name and namespace of the node created from a context.
+
+    Notes
+    -----
+    Callbacks may run on any executor thread; the writer is guarded by one lock. Call
+    :meth:`start` once, spin the node, then :meth:`drain` (optional) and :meth:`close`.
+    In-process, beside other nodes in one executor::
+
+        recorder = BagRecorder(context, 'runs/x/closed_loop', namespace='/loom2')
+        recorder.start()
+        executor.add_node(recorder.node)
+        ...                         # spin the loom, the controller and the recorder
+        recorder.drain(executor)    # after the publishers stopped
+        counts = recorder.close()   # {'/loom2/joint_states': 40000, ...}
+
+    """
+
+    def __init__(self, node_or_context: Node | Context, path: Path | str,
+                 topics: Iterable[str] = DEFAULT_TOPICS, *,
+                 types: dict[str, str] | None = None, depth: int = SUBSCRIPTION_DEPTH,
+                 storage: StoragePlugin = StoragePlugin.MCAP,
+                 node_name: str = 'beatup_record', namespace: str | None = None) -> None:
+        if isinstance(node_or_context, Node):
+            self.node = node_or_context
+            self._own_node = False
+        else:
+            self.node = rclpy.create_node(node_name, namespace=namespace,
+                                          context=node_or_context)
+            self._own_node = True
+        self.path = Path(path)
+        self.depth = int(depth)
+        self._types = {**CONTRACT_TYPES, **(types or {})}
+        self._topics: dict[str, _Topic] = {}
+        for topic in topics:
+            name = self.node.resolve_topic_name(topic)
+            if name not in self._topics:
+                self._topics[name] = _Topic(name, self._known_type(topic, name))
+        self._writer = Writer(self.path, version=BAG_VERSION, storage_plugin=storage)
+        self._lock = threading.Lock()
+        self._timer: Timer | None = None
+        self._started = False
+        self._closed = False
+
+    # -- public API ------------------------------------------------------------------
+
+    @property
+    def topics(self) -> list[str]:
+        """The fully qualified names of the recorded topics."""
+        return list(self._topics)
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages written so far, per fully qualified topic name."""
+        return {name: rec.count for name, rec in self._topics.items()}
+
+    @property
+    def types(self) -> dict[str, str | None]:
+        """Message type of each topic (``None`` while still unknown)."""
+        return {name: rec.msgtype for name, rec in self._topics.items()}
+
+    def start(self) -> None:
+        """Create the bag and subscribe to every topic of known type."""
+        if self._started:
+            raise RuntimeError('BagRecorder.start() called twice')
+        self._started = True
+        self._writer.open()
+        for rec in list(self._topics.values()):
+            self._subscribe(rec)
+        if any(rec.subscription is None for rec in self._topics.values()):
+            self._timer = self.node.create_timer(DISCOVERY_PERIOD, self._discover)
+
+    def drain(self, executor: Executor, *, quiet: float = 0.2, timeout: float = 3.0) -> int:
+        """Spin ``executor`` until no message has arrived for ``quiet`` seconds.
+
+        Call it after the publishers stopped (or after a signal) and before :meth:`close`, so
+        that the messages already queued in the subscriptions reach the bag. Returns the
+        number of messages taken while draining. If the publishers keep publishing, it stops
+        after ``timeout`` seconds (3 s: below the 5 s after which ``ros2 launch`` escalates
+        SIGINT to SIGTERM); the EventsExecutor takes some 40 000 queued messages a second
+        (measured), so a full 10 000-message queue drains in a quarter of a second.
+        """
+        total = sum(self.counts.values())
+        taken = 0
+        deadline = time.monotonic() + timeout
+        idle_since = time.monotonic()
+        while time.monotonic() < deadline and time.monotonic() - idle_since < quiet:
+            executor.spin_once(timeout_sec=min(0.02, quiet))
+            now_total = sum(self.counts.values())
+            if now_total != total:
+                taken += now_total - total
+                total = now_total
+                idle_since = time.monotonic()
+        return taken
+
+    def close(self) -> dict[str, int]:
+        """Stop the subscriptions and close the bag; return the count per topic.
+
+        Topics that never received a message are still listed in the bag (count 0), with
+        the QoS their publishers offer now, if any. Safe to call more than once.
+        """
+        with self._lock:
+            if self._closed:
+                return self.counts
+            self._closed = True
+        if self._timer is not None:
+            self.node.destroy_timer(self._timer)
+            self._timer = None
+        for rec in self._topics.values():
+            if rec.subscription is not None:
+                self.node.destroy_subscription(rec.subscription)
+                rec.subscription = None
+        if self._started:
+            with self._lock:
+                for rec in self._topics.values():
+                    if rec.connection is None and rec.msgtype is not None:
+                        rec.connection = self._add_connection(rec)
+                self._writer.close()
+        if self._own_node:
+            self.node.destroy_node()
+        return self.counts
+
+    def __enter__(self) -> BagRecorder:
+        """Start recording (``with BagRecorder(...) as recorder:``)."""
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        """Close the bag, also when the block raised: what was received is kept."""
+        self.close()
+
+    # -- internals -------------------------------------------------------------------
+
+    def _known_type(self, given: str, resolved: str) -> str | None:
+        """Type of ``given`` from the contract table, matching relative names by suffix."""
+        if given in self._types:
+            return self._types[given]
+        if resolved in self._types:
+            return self._types[resolved]
+        namespace = self.node.get_namespace().rstrip('/')
+        if resolved.startswith(namespace + '/'):
+            return self._types.get(resolved[len(namespace) + 1:])
+        return None
+
+    def _publishers(self, rec: _Topic):
+        return self.node.get_publishers_info_by_topic(rec.name)
+
+    def _subscription_qos(self, rec: _Topic) -> QoSProfile:
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.depth,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+        offered = [info.qos_profile for info in self._publishers(rec)]
+        if offered and all(q.reliability == ReliabilityPolicy.BEST_EFFORT for q in offered):
+            qos.reliability = ReliabilityPolicy.BEST_EFFORT
+        if offered and all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in offered):
+            qos.durability = DurabilityPolicy.TRANSIENT_LOCAL
+        return qos
+
+    def _subscribe(self, rec: _Topic) -> bool:
+        if rec.msgtype is None:
+            types = {info.topic_type for info in self._publishers(rec)}
+            if not types:
+                return False
+            rec.msgtype = sorted(types)[0]
+            if len(types) > 1:
+                self.node.get_logger().warning(
+                    f'{rec.name} is published with several types {sorted(types)}; '
+                    f'recording {rec.msgtype}')
+        if rec.msgtype not in _TYPESTORE.types:
+            self.node.get_logger().error(
+                f'{rec.name}: type {rec.msgtype} is not in the rosbags Jazzy typestore; '
+                'not recorded')
+            rec.msgtype = None
+            rec.subscription = None
+            self._topics.pop(rec.name)
+            return False
+        qos = self._subscription_qos(rec)
+        with self._lock:
+            if self._publishers(rec):
+                rec.connection = self._add_connection(rec)
+        rec.subscription = self.node.create_subscription(
+            _message_class(rec.msgtype), rec.name, self._callback(rec), qos, raw=True)
+        self.node.get_logger().info(f"Subscribed to topic '{rec.name}' ({rec.msgtype})")
+        return True
+
+    def _discover(self) -> None:
+        pending = [rec for rec in self._topics.values() if rec.subscription is None]
+        for rec in pending:
+            self._subscribe(rec)
+        if self._timer is not None and all(
+                rec.subscription is not None for rec in self._topics.values()):
+            self.node.destroy_timer(self._timer)
+            self._timer = None
+
+    def _add_connection(self, rec: _Topic) -> Connection:
+        """Add the topic to the bag with the QoS its publishers offer (lock held)."""
+        offered = [bag_qos(info.qos_profile) for info in self._publishers(rec)]
+        return self._writer.add_connection(
+            rec.name, rec.msgtype, typestore=_TYPESTORE, serialization_format='cdr',
+            offered_qos_profiles=offered)
+
+    def _callback(self, rec: _Topic):
+        lock = self._lock
+        writer = self._writer
+
+        def on_message(data: bytes) -> None:
+            stamp = time.time_ns()
+            with lock:
+                if self._closed:
+                    return
+                if rec.connection is None:
+                    rec.connection = self._add_connection(rec)
+                writer.write(rec.connection, stamp, data)
+                rec.count += 1
+
+        return on_message
+
+
+def format_counts(recorder: BagRecorder) -> str:
+    """Summary of a closed recording, one line per topic, like ``ros2 bag info`` lists it."""
+    counts = recorder.counts
+    lines = [f'Bag {recorder.path}: {sum(counts.values())} messages, {len(counts)} topics']
+    width = max((len(name) for name in counts), default=0)
+    for name, msgtype in recorder.types.items():
+        lines.append(f'  Topic: {name:<{width}} | Type: {msgtype or "(never seen)"} | '
+                     f'Count: {counts[name]} | Serialization Format: cdr')
+    return '\n'.join(lines)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog='beatup_record',
+        description='Record topics into a rosbag2 bag (MCAP storage) from the serialized '
+                    'messages, with the QoS each publisher offers. Stop with Ctrl-C (SIGINT) '
+                    'or SIGTERM: the bag is closed and the count per topic printed.',
+        epilog='Relative topic names resolve in the node namespace: '
+               '--ros-args -r __ns:=/loom2 records the loom in /loom2.')
+    parser.add_argument('-o', '--output', type=Path, default=None,
+                        help='bag folder to create (must not exist); default '
+                             'rosbag2_YYYY_MM_DD-HH_MM_SS as ros2 bag record names it')
+    parser.add_argument('topics', nargs='*', default=list(DEFAULT_TOPICS),
+                        help=f'topics to record (default: {" ".join(DEFAULT_TOPICS)})')
+    parser.add_argument('-s', '--storage', choices=('mcap', 'sqlite3'), default='mcap',
+                        help='storage plugin (default: mcap)')
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``beatup_record``."""
+    argv = list(sys.argv if argv is None else argv)
+    args = _parser().parse_args(remove_ros_args(argv)[1:])
+    output = args.output or Path(
+        datetime.datetime.now().strftime('rosbag2_%Y_%m_%d-%H_%M_%S'))
+    if output.exists():
+        print(f'beatup_record: {output} exists already, not overwriting', file=sys.stderr)
+        return 2
+
+    stop = threading.Event()
+
+    def on_signal(_signum, _frame) -> None:
+        stop.set()  # further signals change nothing: the bag is being closed
+
+    # rclpy's own handlers would shut the context down at once, before the queued messages
+    # are taken: install ours instead and keep the context alive until the bag is closed.
+    context = Context()
+    rclpy.init(args=argv, context=context, signal_handler_options=SignalHandlerOptions.NO)
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    node = rclpy.create_node('beatup_record', context=context)
+    executor = make_executor(context)
+    executor.add_node(node)
+    recorder = BagRecorder(node, output, args.topics,
+                           storage=StoragePlugin[args.storage.upper()])
+    try:
+        recorder.start()
+        print(f'Recording to {output}: {" ".join(recorder.topics)}', flush=True)
+        while not stop.is_set() and context.ok():
+            executor.spin_once(timeout_sec=0.1)
+        t0 = time.monotonic()
+        drained = recorder.drain(executor)
+        print(f'Stopping: {drained} queued messages taken after the signal in '
+              f'{time.monotonic() - t0:.2f} s', flush=True)
+    finally:
+        recorder.close()
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    print(format_counts(recorder), flush=True)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
