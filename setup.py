@@ -26,6 +26,7 @@ EXECUTABLES = {
     'beatup_demo': 'beatup_control.demo:main',
     'beatup_monitor': 'beatup_control.monitor:main',
     'loom_sim': 'beatup_sim.node:main',
+    'beatup_controller': 'beatup_control.node:main',
     'beatup_record': 'beatup_control.record:main',
     'beatup_report': 'beatup_control.report:main',
     'beatup_offline': 'beatup_control.offline:main',

@@ -3,8 +3,9 @@
 Runs :func:`beatup_control.offline.run` (``LoomModel`` + ``BeatupController`` in lockstep,
 the one-period delay of docs/CONTRACT.md, default parameters) for each loom speed in each
 mode, with the loom running up from rest, prints progress on stderr and the comparison table
-(markdown) on stdout, followed by the controller's update timing (wall time of each
-``BeatupController.update`` call, all updates and the re-plan updates apart).
+(markdown) on stdout, followed by the controller's update timing (each
+``BeatupController.update`` call, in wall time over the 1000-pick runs and in CPU time over a
+shorter run; all updates, and the updates that re-plan after an impact apart).
 
     .venv/bin/python bench/closed_loop.py                  # 300 and 600 ppm, 1000 picks
     .venv/bin/python bench/closed_loop.py --picks 200 --ppm 450
@@ -57,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
                 runs[mode] = r
                 if r.update_time is not None:
                     replan = (r.flags & Flags.REPLANNED) != 0
-                    timing.append((ppm, r.update_time, replan))
+                    timing.append((f'{ppm:g} (wall time)', r.update_time, replan))
             if k == 0:
                 results[f'{ppm:g} ppm'] = runs
             else:
@@ -72,7 +73,14 @@ def main(argv: list[str] | None = None) -> int:
         for ppm, run_up, s in marks:
             print(f'| {ppm:g} | {run_up:g} | {100 * s.impact_velocity_cv:.3f} | '
                   f'{100 * s.starting_mark:.3f} |')
-    print('\nController update wall time (closed loop, this machine), microseconds:\n')
+    for ppm in args.ppm:
+        # the same closed loop again, timing each update in CPU time (thread_time), which
+        # other processes on a shared machine do not inflate
+        r = run(beater, ShaftParams(picks_per_minute=ppm, run_up_time=args.run_up[0]),
+                picks=min(args.picks, 300), time_updates=True, update_clock=time.thread_time)
+        timing.append((f'{ppm:g} (CPU time, {min(args.picks, 300)} picks)', r.update_time,
+                       (r.flags & Flags.REPLANNED) != 0))
+    print('\nController update time (closed loop, this machine), microseconds:\n')
     print('| ppm | updates | p50 | p99 | p99.9 | max | re-plan updates | their p50 | p99 | '
           'max |')
     print('|---|---|---|---|---|---|---|---|---|---|')
@@ -81,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         q = np.percentile(us, [50, 99, 99.9, 100])
         r = us[replan]
         rq = np.percentile(r, [50, 99, 100]) if r.size else [np.nan] * 3
-        print(f'| {ppm:g} | {us.size} | {q[0]:.1f} | {q[1]:.1f} | {q[2]:.1f} | {q[3]:.0f} | '
+        print(f'| {ppm} | {us.size} | {q[0]:.1f} | {q[1]:.1f} | {q[2]:.1f} | {q[3]:.0f} | '
               f'{r.size} | {rq[0]:.1f} | {rq[1]:.1f} | {rq[2]:.0f} |')
     return 0
 

@@ -201,6 +201,11 @@ def main() -> None:
         echo_main(args.echo[0], args.echo[1], bool(int(args.echo[2])))
         return
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    if 'ROS_DOMAIN_ID' not in os.environ:  # one fresh domain per run, as tests/conftest.py
+        import random
+        os.environ['ROS_DOMAIN_ID'] = str(random.SystemRandom().randrange(1, 200))
+    print(f"ROS_DOMAIN_ID {os.environ['ROS_DOMAIN_ID']}, {os.cpu_count()} cores, load "
+          f"{os.getloadavg()}", file=sys.stderr, flush=True)
     rows = []
     for i, (executor, construct, freeze) in enumerate(VARIANTS, 1):
         print(f'[{i}/{len(VARIANTS)}] {executor} executor, {construct} messages, '
@@ -208,19 +213,20 @@ def main() -> None:
         row = {'executor': executor, 'messages': construct, 'gc_freeze': freeze}
         row.update(lockstep(executor, construct, freeze, args.periods))
         row.update(realtime(executor, construct, freeze, args.seconds))
+        row['load1'] = os.getloadavg()[0]
         rows.append(row)
     if args.json:
         print(json.dumps(rows, indent=2))
         return
     base = rows[0]
     print('| executor | messages | gc.freeze | lockstep periods/s | x single | '
-          'round trip p50 us | p99 us | p99.9 us | max us | answered |')
-    print('|---|---|---|---|---|---|---|---|---|---|')
+          'round trip p50 us | p99 us | p99.9 us | max us | answered | load1 |')
+    print('|---|---|---|---|---|---|---|---|---|---|---|')
     for r in rows:
         print(f"| {r['executor']} | {r['messages']} | {'on' if r['gc_freeze'] else 'off'} | "
               f"{r['periods_per_s']:.0f} | {r['periods_per_s'] / base['periods_per_s']:.2f} | "
               f"{r['p50_us']:.0f} | {r['p99_us']:.0f} | {r['p999_us']:.0f} | "
-              f"{r['max_us']:.0f} | {r['answered']}/{r['sent']} |")
+              f"{r['max_us']:.0f} | {r['answered']}/{r['sent']} | {r['load1']:.2f} |")
 
 
 if __name__ == '__main__':

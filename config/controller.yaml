@@ -1,7 +1,9 @@
 # The beat-up controller (`ros2 run beatup beatup_controller --ros-args --params-file
-# config/loom.yaml --params-file config/controller.yaml`): the physics it designs from
+# config/controller.yaml --params-file config/loom.yaml`): the physics it designs from
 # come from loom.yaml (`/**`), the same values the simulated loom uses. Every value is
-# its dataclass default (tests/test_config.py checks that).
+# its dataclass default (tests/test_controller_node.py checks that). Give this file
+# before loom.yaml, so that `-p name:=value` on the command line wins over both (rcl applies
+# the blocks in the order their keys first appear, and `-p` joins the `/**` block).
 beatup_controller:
   ros__parameters:
     # DRRD profile (beatup_control.params.ProfileParams)

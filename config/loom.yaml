@@ -1,7 +1,7 @@
 # The loom: `/**` holds the physics and the loom speed, read by every node that models or
 # controls this loom (loom_sim and beatup_controller), so each value lives in one place;
 # `loom_sim` holds what only the simulated loom needs. Every value is its dataclass
-# default (tests/test_config.py checks that); units, ranges and which parameters are
+# default (tests/test_sim_params.py checks that); units, ranges and which parameters are
 # live: README.md. Use: --ros-args --params-file config/loom.yaml
 # (node blocks come before `/**` so that `-p name:=value` on the command line wins over
 #  both: rcl applies the blocks in file order, and `-p` joins the `/**` block)

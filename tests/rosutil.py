@@ -62,9 +62,9 @@ class Ros:
 
 
 @contextlib.contextmanager
-def ros_session(args=None, *, executor: str = 'single', cls: type[Ros] = Ros):
-    """Yield a :class:`Ros` session (of ``cls``) and tear it down afterwards."""
-    session = cls(args, executor)
+def ros_session(args=None, *, executor: str | None = None, cls: type[Ros] = Ros):
+    """Yield a :class:`Ros` session (of ``cls``, with its default executor unless given)."""
+    session = cls(args) if executor is None else cls(args, executor)
     try:
         yield session
     finally:

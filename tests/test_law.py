@@ -189,3 +189,56 @@ def test_controller_stop_comes_to_rest_then_zero_torque():
     assert abs(model.theta - ProfileParams().back_position) < 1e-3
     assert abs(model.omega) < 0.05
     assert max(abs(c.torque) for c in out) <= BEATER.torque_limit
+
+
+def test_controller_start_stop_sequences():
+    shaft = ShaftParams(picks_per_minute=600)
+    ctrl = BeatupController(BEATER, ProfileParams(), FEEDBACK)
+    model = LoomModel(BEATER, shaft, 5e-4)
+    ctrl.start()
+    ctrl.stop()  # cancels the start not yet taken up
+    assert all(c.flags & Flags.IDLE for c in run_loop(ctrl, model, 3))
+    ctrl.start()
+    run_loop(ctrl, model, 150)  # 3..153 ms: contacts at 50 and 150 ms (picks 0 and 1)
+    assert ctrl.state == 'running' and model.impact_count == 2
+    ctrl.stop()
+    ctrl.start()  # cancels the stop not yet taken up
+    run_loop(ctrl, model, 100)  # contact at 250 ms
+    assert ctrl.state == 'running' and model.impact_count == 3
+    ctrl.stop()  # at 253 ms, in the return
+    run_loop(ctrl, model, 200)
+    assert ctrl.stopped and model.impact_count == 3
+    ctrl.start()  # at 453 ms: waits for pick 5, whose rise has not begun
+    out = run_loop(ctrl, model, 300)  # contacts at 550, 650 and 750 ms
+    assert ctrl.state == 'running'
+    assert model.impact_count == 6
+    assert max(abs(c.torque) for c in out) < BEATER.torque_limit
+
+
+def test_profile_change_takes_effect_at_the_next_pick_and_infeasible_is_refused():
+    from beatup_control.profile import InfeasibleProfile
+    shaft = ShaftParams(picks_per_minute=600)
+    profile = ProfileParams()
+    ctrl = BeatupController(BEATER, profile, FEEDBACK, shaft_speed=shaft.speed)
+    model = LoomModel(BEATER, shaft, 5e-4)
+    records = []
+    model_step = model.step
+
+    def step(torque):
+        out = model_step(torque)
+        records.extend(out)
+        return out
+
+    model.step = step
+    ctrl.start()
+    run_loop(ctrl, model, 160)  # contacts at 50, 150 ms; now in pick 1's return
+    with pytest.raises(InfeasibleProfile, match='rise window'):
+        ctrl.set_profile(dataclasses.replace(profile, rise_fraction=0.2), shaft.speed)
+    assert ctrl.profile is profile
+    faster = dataclasses.replace(profile, beat_up_velocity=4.0)
+    ctrl.set_profile(faster, shaft.speed)
+    run_loop(ctrl, model, 200)  # contacts at 250, 350 ms
+    v = [r.velocity_before for r in records]
+    assert v[1] == pytest.approx(3.0, rel=0.01)  # pick 1 unchanged
+    assert v[2] == pytest.approx(4.0, rel=0.01) and v[3] == pytest.approx(4.0, rel=0.01)
+    assert ctrl.generator.profile is faster

@@ -52,11 +52,15 @@ def test_lockstep_delay_of_one_period(closed):
 def test_impact_seen_in_the_state_before_its_record():
     """Record after the post-impact state (other message order): inferred, same bounds."""
     shaft = ShaftParams(picks_per_minute=600.0)
-    r = run(BEATER, shaft, picks=60, impacts_first=False)
+    r = run(BEATER, shaft, picks=40, impacts_first=False)
     s = r.summary()
     assert r.counters['detected'] == len(r.impacts)
     assert r.counters['duplicates'] == len(r.impacts)  # the records came after: not re-used
     assert all(goals(s, BEATER.torque_limit).values())
+    # either order gives the same commands, bit for bit
+    usual = run(BEATER, shaft, picks=40)
+    assert usual.counters['detected'] == 0
+    np.testing.assert_array_equal(r.command, usual.command)
 
 
 def test_baseline_runs_open_loop_on_the_same_scenario():

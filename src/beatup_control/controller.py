@@ -21,12 +21,13 @@ API
     Once per state message (state k, stamp in seconds); returns the command answering it, to
     be applied over the period starting at state k+1 (docs/CONTRACT.md).
 ``on_impact(record)``
-    An impact record (``beatup_sim.model.ImpactRecord`` or anything with ``time``,
-    ``velocity_after``): the next update re-plans from the measured post-impact state. The
-    state carrying the post-impact velocity may be seen *before* the record (the two arrive in
-    the same period, in either order): an update whose measured velocity falls
-    ``impact_detection`` below the model's prediction near the fell re-plans at once, and a
-    record arriving afterwards for that impact is not re-planned twice.
+    An impact record (``beatup_sim.model.ImpactRecord`` or anything with ``time`` in the
+    stamps' time base): the first update whose stamp is at or after ``record.time`` restarts
+    the estimate from its measured state and re-plans from it. The state carrying the
+    post-impact velocity may be seen *before* the record (the two arrive in the same period,
+    in either order): an update whose measured velocity falls ``impact_detection`` below the
+    model's prediction near the fell does the same at once, and a record arriving afterwards
+    for that impact is not re-planned twice. Both orders give the same commands.
 ``redesign(feedback) -> DesignReport``
     New weights/thresholds/mode/observer: raises ``DesignRefused`` and keeps the old design,
     or swaps the new gains in bumplessly at the next update.
@@ -141,10 +142,9 @@ class Command(NamedTuple):
 
 
 class ImpactLike(Protocol):
-    """What :meth:`BeatupController.on_impact` needs from an impact record."""
+    """What :meth:`BeatupController.on_impact` needs from an impact record: its time [s]."""
 
     time: float
-    velocity_after: float
 
 
 class BeatupController:
@@ -181,7 +181,6 @@ class BeatupController:
         self._stop_requested = False
         self._impacts: list[ImpactLike] = []
         self._last_replan = -math.inf
-        self._torque_ended = 0.0
         self._redesigned = False
         self._cache: tuple[int, float, RefPoint, float, RefPoint] = (
             -1, math.nan, RefPoint(0.0, 0.0, 0.0), math.nan, RefPoint(0.0, 0.0, 0.0))
@@ -281,15 +280,24 @@ class BeatupController:
     # -- lifecycle --------------------------------------------------------------------
 
     def start(self) -> None:
-        """Start at the next update, synchronised to the next pick (see the module docstring)."""
+        """Start at the next update, synchronised to the next pick (see the module docstring).
+
+        While running it only cancels a stop not yet taken up; from ``stopping`` or
+        ``stopped`` it starts again.
+        """
+        if self._state == 'running':
+            self._stop_requested = False
+            return
         self._start_requested = True
-        self._stop_requested = False
 
     def stop(self) -> None:
-        """Stop at the next update: jerk-limited to rest at ``back_position``, then zero."""
-        if self._state in ('running',) or self._start_requested:
+        """Stop at the next update: jerk-limited to rest at ``back_position``, then zero.
+
+        A start not yet taken up is cancelled; does nothing when not running.
+        """
+        self._start_requested = False
+        if self._state == 'running':
             self._stop_requested = True
-            self._start_requested = False
 
     def on_impact(self, record: ImpactLike) -> None:
         """Take an impact record into account at the next update (see the module docstring)."""
@@ -323,9 +331,12 @@ class BeatupController:
         gen = self._generator
         T = self._period
         self.counters['updates'] += 1
-        torque_ended = self._torque_ended
-        self._torque_ended = law.applied
         th, om = law.observe(theta, omega)
+        # Impact records due at this state (taken in every state and mode: none piles up).
+        impacts = self._impacts
+        recorded = bool(impacts) and impacts[0].time <= stamp + 1e-12
+        while impacts and impacts[0].time <= stamp + 1e-12:
+            impacts.pop(0)
         flags = 0
         if self._redesigned:
             flags |= _REDESIGNED
@@ -345,7 +356,7 @@ class BeatupController:
                 replanned = True
                 flags |= _REPLANNED
             elif self._feedback.mode == 'closed_loop':
-                impact = self._take_impact(stamp, th, om, omega, torque_ended)
+                impact = self._take_impact(recorded, stamp, th, om, theta, omega)
                 if impact:
                     flags |= impact
                     late = self._replan(stamp, shaft_speed) or late
@@ -365,7 +376,7 @@ class BeatupController:
         J, c, K = self._J, self._c, self._K
         if self._state in ('idle', 'stopped'):
             ref = nom = RefPoint(th, om, 0.0)
-            ff = K * th
+            ff = 0.0
         else:
             # The last update evaluated t + T and t + 2T of its own stamp: reuse them when the
             # schedule has not changed since and the stamps are one period apart.
@@ -399,24 +410,14 @@ class BeatupController:
                            J * nom.acceleration + c * nom.velocity + K * nom.position),
             flags)
 
-    def _take_impact(self, stamp: float, th: float, om: float, omega: float,
-                     torque_ended: float) -> int:
+    def _take_impact(self, recorded: bool, stamp: float, th: float, om: float, theta: float,
+                     omega: float) -> int:
         """Return the impact flags for this update (0: none) and reset the estimate."""
-        impacts = self._impacts
-        if impacts and impacts[0].time <= stamp + 1e-12:
-            record = impacts[0]
-            while impacts and impacts[0].time <= stamp + 1e-12:
-                record = impacts.pop(0)
-            h = stamp - record.time
-            if 0.0 < h <= 2.0 * self._period:
-                # The record's post-impact state carried to the stamp under the torque applied
-                # since: third-order Taylor (h <= 2 T; error below 1e-8 rad, 1e-5 rad/s).
-                J, c, K = self._J, self._c, self._K
-                p, v = self._fell, record.velocity_after
-                a = (torque_ended - c * v - K * p) / J
-                j = -(c * a + K * v) / J
-                self._law.set_estimate(p + h * (v + h * (0.5 * a + h * j / 6.0)),
-                                       v + h * (a + 0.5 * h * j))
+        if recorded:
+            # This state is after the impact: restart the estimate from it (the velocity has
+            # jumped; the filter's prediction has not). The same as when the impact is
+            # inferred below, so either message order gives the same command.
+            self._law.set_estimate(theta, omega)
             self._last_replan = stamp
             return _IMPACT
         law = self._law
@@ -424,7 +425,7 @@ class BeatupController:
             near = self._fell - (abs(om) + abs(law.innovation)) * self._period - 2e-3
             stage = self._generator.stage
             if th > near and stage in ('rise', 'return'):
-                law.set_estimate(th, omega)  # the measured post-impact velocity
+                law.set_estimate(theta, omega)  # the measured post-impact state
                 self._last_replan = stamp
                 self.counters['detected'] += 1
                 return _IMPACT | _DETECTED

@@ -74,6 +74,7 @@ from beatup_sim.ros_io import (
 )
 from beatup_sim.ros_params import ParameterBinding
 from beatup_sim.schema import ParameterError
+from beatup_sim.trace import LoopTrace
 
 __all__ = ['BeatupControllerNode', 'main', 'NODE_NAME']
 
@@ -124,6 +125,8 @@ class BeatupControllerNode(LifecycleNode):
         self._pubs: list[Any] = []
         self._subs: list[Any] = []
         self._timer = None
+        # Opt-in timing (BEATUP_TRACE, bench/loop_latency.py); nothing is wrapped when off.
+        self._trace = LoopTrace.from_env(self.get_fully_qualified_name())
         self._params = ParameterBinding(self, _groups(), validator=self._validate,
                                         on_change=self._on_parameters)
         p: ControllerNodeParams = self._params['node']
@@ -153,6 +156,11 @@ class BeatupControllerNode(LifecycleNode):
         in force (a design takes a noticeable fraction of a second).
         """
         beater, profile, feedback = groups['beater'], groups['profile'], groups['feedback']
+        safe = groups['node'].safe_torque
+        if abs(safe) > beater.torque_limit:
+            raise ParameterError('safe_torque', f'|{safe!r}| N*m exceeds torque_limit '
+                                 f'{beater.torque_limit!r} N*m; allowed [-torque_limit, '
+                                 f'torque_limit]')
         current = getattr(self, '_params', None)
         unchanged = current is not None and (beater, feedback) == (
             current['beater'], current['feedback'])
@@ -211,6 +219,11 @@ class BeatupControllerNode(LifecycleNode):
         self._log_report(self.controller.report, 'designed')
         p: ControllerNodeParams = g['node']
         self._cmd_pub = self.create_publisher(JointState, JOINT_COMMANDS, QOS[JOINT_COMMANDS])
+        self._send_command = self._cmd_pub.publish
+        on_state = self._on_state
+        if self._trace is not None:
+            self._send_command = self._trace.wrap('command', self._send_command)
+            on_state = self._trace.wrap('state', on_state)
         self._effort_pub = (self.create_publisher(
             Float64MultiArray, EFFORT_COMMANDS, QOS[EFFORT_COMMANDS])
             if p.mirror_effort_commands else None)
@@ -219,8 +232,7 @@ class BeatupControllerNode(LifecycleNode):
         self._pubs = [x for x in (self._cmd_pub, self._effort_pub, self._ref_pub,
                                   self._diag_pub) if x is not None]
         self._subs = [
-            self.create_subscription(JointState, JOINT_STATES, self._on_state,
-                                     QOS[JOINT_STATES]),
+            self.create_subscription(JointState, JOINT_STATES, on_state, QOS[JOINT_STATES]),
             self.create_subscription(Float64MultiArray, IMPACT, self._on_impact,
                                      QOS[IMPACT])]
         steady = RclpyClock(clock_type=ClockType.STEADY_TIME)
@@ -339,7 +351,7 @@ class BeatupControllerNode(LifecycleNode):
         cmd = self._cmd
         cmd.header.stamp = stamp
         cmd.effort[0] = torque
-        self._cmd_pub.publish(cmd)
+        self._send_command(cmd)
         if self._effort_pub is not None:
             self._effort.data[0] = torque
             self._effort_pub.publish(self._effort)

@@ -52,7 +52,7 @@ class Run:
     """The recorded arrays of one offline run, one entry per control period (state k)."""
 
     t: np.ndarray
-    """State time k T [s]."""
+    """State time ``k / control_rate`` [s] (the stamp the controller node passes)."""
     theta: np.ndarray
     """True beater angle [rad]."""
     omega: np.ndarray
@@ -78,7 +78,7 @@ class Run:
     impacts: list[ImpactRecord]
     """Every impact of the run."""
     update_time: np.ndarray | None
-    """Wall time of each controller update [s] (``time_updates=True``), else None."""
+    """Time each controller update took [s] (``time_updates=True``), else None."""
     beater: BeaterParams
     shaft: ShaftParams
     profile: ProfileParams
@@ -101,6 +101,7 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
         profile: ProfileParams | None = None, feedback: FeedbackParams | None = None,
         picks: int = 100, sim_rate: float = 2000.0, sensor: SensorLike | None = None,
         impacts_first: bool = True, time_updates: bool = False,
+        update_clock: Callable[[], float] = time.perf_counter,
         progress: Callable[[int, int], None] | None = None) -> Run:
     """Run the loop until the shaft has completed ``picks`` picks.
 
@@ -123,7 +124,10 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
         them (True), or after it (False: the controller sees the post-impact state first and
         must infer the impact from it, as when the messages arrive in that order).
     time_updates : bool
-        Record the wall time of each ``update`` call (``time.perf_counter``).
+        Record the time each ``update`` call takes [s].
+    update_clock : callable
+        The clock it is read from: ``time.perf_counter`` (wall time, the default) or
+        ``time.thread_time`` (CPU time, which other processes on the machine inflate less).
     progress : callable, optional
         Called as ``progress(pick, picks)`` at each new pick.
 
@@ -151,9 +155,9 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
     k = 0
     shown = -1
     update = ctrl.update
-    clock = time.perf_counter
+    clock = update_clock
     while True:
-        stamp = k * T
+        stamp = k / feedback.control_rate  # as the ROS stamp k * period_ns / 1e9
         theta, omega = model.theta, model.omega
         if sensor is not None:
             theta, omega = sensor.position(theta), sensor.velocity(omega)

@@ -318,7 +318,7 @@ class DrrdGenerator:
     -----
     Call :meth:`advance` with the state's time and shaft angle/speed before reading
     :meth:`tracked` or :meth:`nominal` for that period. A new profile (:meth:`set_profile`)
-    takes effect at the next rise, so a change never makes the reference jump.
+    takes effect at the next pick, so a change never makes the reference jump.
 
     """
 
@@ -370,12 +370,13 @@ class DrrdGenerator:
         return self._override is None
 
     def set_profile(self, profile: ProfileParams) -> None:
-        """Use ``profile`` from the next rise on (check it first with :func:`nominal_drrd`)."""
+        """Use ``profile`` from the next pick on (check it first with :func:`nominal_drrd`)."""
         self._next_profile = profile
 
     def set_beater(self, beater: BeaterParams) -> None:
-        """Use a new fell position from the next rise on."""
+        """Use a new fell position from the next segment planned on."""
         self._beater = beater
+        self._join_hint = (0.0, 0.0)
 
     def start(self, position: float | None = None) -> None:
         """Start generating, synchronised to the next pick whose rise has not begun.
@@ -403,6 +404,7 @@ class DrrdGenerator:
             self._profile = self._next_profile
             self._planner.set_limits(self._profile)
             self._next_profile = None
+            self._join_hint = (0.0, 0.0)
 
     # -- evaluation -------------------------------------------------------------------
 

@@ -48,3 +48,8 @@ def spin(executor: Executor, context: Context | None = None, *,
             executor.spin_once(timeout_sec=poll_sec)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        # A signal can shut the context down while spin_once is inside rcl, which then
+        # raises RCLError('context is not valid'): a shutdown, not a failure.
+        if context.ok():
+            raise

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 import dataclasses
+import sys
 import time
 from typing import Any
 
@@ -72,6 +73,7 @@ from beatup_sim.ros_params import ParameterBinding
 from beatup_sim.schema import ParameterError
 from beatup_sim.sensor import Sensor
 from beatup_sim.sim_params import LoomNodeParams, check_groups, offset_ns, period_ns
+from beatup_sim.trace import LoopTrace
 
 __all__ = ['LoomSimNode', 'main', 'NODE_NAME']
 
@@ -154,8 +156,18 @@ class LoomSimNode(Node):
             DiagnosticArray, DIAGNOSTICS, profiles[DIAGNOSTICS])
         self.clock_publisher = (
             self.create_publisher(Clock, CLOCK, profiles[CLOCK]) if self._lockstep else None)
+        # Opt-in timing (BEATUP_TRACE, bench/loop_latency.py): state sends and command
+        # arrivals kept in preallocated arrays; nothing is wrapped when it is off.
+        self._trace = LoopTrace.from_env(self.get_fully_qualified_name())
+        self._send_state = self.state_publisher.publish
+        on_command = self._on_command
+        if self._trace is not None:
+            self._trace.meta.update(stamp_base_ns=self._stamp_base_ns,
+                                    wall_base_ns=self._wall_base_ns)
+            self._send_state = self._trace.wrap('state', self._send_state)
+            on_command = self._trace.wrap('command', on_command)
         self.command_subscription = self.create_subscription(
-            JointState, JOINT_COMMANDS, self._on_command, profiles[JOINT_COMMANDS])
+            JointState, JOINT_COMMANDS, on_command, profiles[JOINT_COMMANDS])
         steady = RclpyClock(clock_type=ClockType.STEADY_TIME)
         self._diagnostics_timer = self.create_timer(
             1.0 / p.diagnostics_rate, self._on_diagnostics, clock=steady)
@@ -228,7 +240,7 @@ class LoomSimNode(Node):
         fill_state(self._state_msg, stamp, sensor.position(model.theta),
                    sensor.velocity(model.omega), model.applied_torque, model.shaft.angle,
                    model.shaft.speed)
-        self.state_publisher.publish(self._state_msg)
+        self._send_state(self._state_msg)
 
     def _publish_impact(self, record: ImpactRecord) -> None:
         # Realtime: the start stamp, plus the periods skipped after overruns.
@@ -433,3 +445,7 @@ def main(args: list[str] | None = None) -> int:
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

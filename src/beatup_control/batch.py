@@ -1,0 +1,536 @@
+"""Many looms at once: the offline closed loop stepped for N parameter sets as numpy arrays.
+
+:func:`run_batch` runs the loop of :func:`beatup_control.offline.run` (lockstep, one-period
+transport delay, impacts handed over before the state that follows them) for N looms side
+by side, for parameter sweeps. Per control period, the arrays carry what every loom does in
+every period:
+
+- the beater model: the exact zero-order-hold transition of ``J θ'' + c θ' + K θ = u``
+  (:func:`beatup_sim.model.transition`) for all looms at once, sub-step by sub-step; a loom
+  whose step would cross the fell is handed to its own :class:`~beatup_sim.model.LoomModel`
+  for that sub-step (the crossing, the impact law and the record are the model's code);
+- the control law: the Kalman current estimator, the LQR feedback with the delay state, the
+  integral with its anti-windup clamps and the saturation of :class:`beatup_control.law.
+  ControlLaw`, written out on arrays in the same order of operations;
+- the reference: each loom's tracked DRRD as a table of cubic pieces (the Ruckig profiles'
+  phases, the constant-velocity head and tail, the held end points), evaluated for all looms
+  at the stamp, ``t + T``, ``t + 1.5 T`` and ``t + 2 T`` with the feedforward of
+  :meth:`beatup_control.controller.BeatupController.update` (Simpson mean over the period the
+  command is held) and its evaluation cache.
+
+What happens only at events stays per loom and is the project's own code: each loom has a
+:class:`~beatup_control.profile.DrrdGenerator` that plans with Ruckig when a rise is due, at
+the end of a window, when an override ends, and after an impact (:meth:`DrrdGenerator.
+replan` from the state the law predicts); its piece table is rebuilt then.
+
+Scope: the controller in ``closed_loop`` mode, started at the first period, a loom at
+constant speed (``run_up_time = 0``), no sensor model, no live parameter changes. One loom of
+a batch reproduces :func:`beatup_control.offline.run` to rounding (tests/test_batch.py; the
+Ruckig phases are evaluated here with numpy in Ruckig's own order of operations, so the two
+agree to the last bits, and the closed loop keeps it that way).
+
+This module imports nothing from ROS.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator, Sequence
+import contextlib
+import dataclasses
+import math
+import time
+
+import numpy as np
+
+from beatup_control import controller as _controller
+from beatup_control.controller import BeatupController
+from beatup_control.params import FeedbackParams, ProfileParams
+from beatup_control.profile import DrrdGenerator, RefPoint, Segment
+from beatup_sim.model import BeaterParams, ImpactRecord, LoomModel, ShaftParams
+
+__all__ = ['BatchRun', 'run_batch', 'segment_pieces', 'PieceTable']
+
+#: Columns of a piece: start time (inclusive), origin, two offsets, p0, v0, a0, jerk, scale.
+_T, _ORIGIN, _OFFSET, _OFFSET2, _P, _V, _A, _J, _SCALE = range(9)
+_NCOL = 9
+_INF = math.inf
+
+
+def _piece(t_lo: float, origin: float, offset: float, p: float, v: float, a: float,
+           j: float, scale: float = 1.0, offset2: float = 0.0) -> tuple[float, ...]:
+    return (t_lo, origin, offset, offset2, p, v, a, j, scale)
+
+
+def _hold(t_lo: float, point: RefPoint) -> tuple[float, ...]:
+    return _piece(t_lo, 0.0, 0.0, point.position, point.velocity, point.acceleration, 0.0,
+                  0.0)
+
+
+def _ruckig_pieces(segment: Segment) -> list[tuple[float, ...]]:
+    """Return the Ruckig part of ``segment`` from its start ``_rk_t0``, phase by phase."""
+    origin = segment._rk_t0
+    profile = segment.trajectory.profiles[0][0]
+    out = []
+    t_pre = 0.0
+    brake = profile.brake
+    if brake.duration > 0.0:
+        bt = list(brake.t)
+        out.append(_piece(origin, origin, 0.0, brake.p[0], brake.v[0], brake.a[0],
+                          brake.j[0]))
+        if bt[0] < brake.duration:
+            out.append(_piece(origin + bt[0], origin, bt[0], brake.p[1], brake.v[1],
+                              brake.a[1], brake.j[1]))
+        t_pre = brake.duration
+    t_sum = np.cumsum(np.asarray(profile.t, dtype=float))
+    ps, vs, as_, js = list(profile.p), list(profile.v), list(profile.a), list(profile.j)
+    # Ruckig: dt' = dt - t_pre, then the phase of dt' by t_sum, dt'' = dt' - t_sum[i-1].
+    for i in range(len(t_sum)):
+        offset = 0.0 if i == 0 else float(t_sum[i - 1])
+        start = t_pre + offset
+        if i > 0 and t_sum[i] <= t_sum[i - 1]:
+            continue  # a phase of zero length
+        out.append(_piece(origin + start, origin, t_pre, ps[i], vs[i], as_[i], js[i],
+                          offset2=offset))
+    end_offset = float(t_sum[-1])
+    out.append(_piece(origin + t_pre + end_offset, origin, t_pre, ps[-1], vs[-1], as_[-1],
+                      0.0, offset2=end_offset))
+    return out
+
+
+def segment_pieces(segment: Segment) -> list[tuple[float, ...]]:
+    """Return the pieces of :meth:`Segment.at` over all time, sorted by start time.
+
+    Each piece ``(t_lo, origin, offset, offset2, p0, v0, a0, j, scale)`` holds from
+    ``t_lo`` (inclusive) to the next piece's ``t_lo``; its value at ``t`` is Ruckig's
+    ``integrate`` of ``dt = (((t - origin) - offset) - offset2) * scale`` (Ruckig's own
+    subtractions: the brake's duration, then the phase's start). Before the segment's start
+    it answers as :meth:`Segment.at` does: from the segment it replaced, or holding the start
+    point.
+    """
+    before = segment.before
+    t0 = segment.t0
+    if before is None:
+        head = [_hold(-_INF, segment.start)]
+    else:
+        head = [p for p in segment_pieces(before) if p[_T] < t0]
+        head.append(_hold(t0, segment.start))  # t == t0 exactly: the start point
+    if head[-1][_T] < t0:
+        head.append(_hold(t0, segment.start))
+    out = head
+    rk_t0, rk_t1, t1 = segment._rk_t0, segment._rk_t1, segment.t1
+    start, end = segment.start, segment.end
+    if rk_t0 > t0:
+        # t0 < t < rk_t0: the constant-velocity head from the start point.
+        out.append(_piece(math.nextafter(t0, _INF), t0, 0.0, start.position, start.velocity,
+                          0.0, 0.0))
+    out.extend(p for p in _ruckig_pieces(segment) if p[_T] < rk_t1)
+    if t1 > rk_t1:
+        out.append(_piece(rk_t1, rk_t1, 0.0, segment._tail_p0, end.velocity, 0.0, 0.0))
+    out.append(_hold(t1, end))
+    return _normalise(out)
+
+
+def _normalise(pieces: list[tuple[float, ...]]) -> list[tuple[float, ...]]:
+    """Keep, for each start time, the last piece given; sorted by start time."""
+    out: list[tuple[float, ...]] = []
+    for p in pieces:
+        while out and out[-1][_T] >= p[_T]:
+            out.pop()
+        out.append(p)
+    return out
+
+
+def _clip(pieces: list[tuple[float, ...]], t_hi: float) -> list[tuple[float, ...]]:
+    return [p for p in pieces if p[_T] < t_hi]
+
+
+def _from(pieces: list[tuple[float, ...]], t_lo: float) -> list[tuple[float, ...]]:
+    """Return the pieces in force from ``t_lo`` on, the first one starting at ``t_lo``."""
+    keep = [p for p in pieces if p[_T] <= t_lo]
+    first = keep[-1] if keep else pieces[0]
+    return [(t_lo, *first[1:])] + [p for p in pieces if p[_T] > t_lo]
+
+
+def tracked_pieces(gen: DrrdGenerator) -> list[tuple[float, ...]]:
+    """Return the pieces of ``gen.tracked`` (its state now) over all time."""
+    rise, ret = gen._rise, gen._ret
+    if rise is None:
+        nominal = [_hold(-_INF, gen._rest)]
+    else:
+        nominal = _clip(segment_pieces(rise), rise.t1)
+        nominal += _from(segment_pieces(ret), rise.t1)  # type: ignore[arg-type]
+    override = gen._override
+    if override is None:
+        return _normalise(nominal)
+    pieces = segment_pieces(override)
+    if gen.stage == 'stop':
+        return pieces
+    return _normalise(_clip(pieces, override.t1) + _from(nominal, override.t1))
+
+
+class PieceTable:
+    """The tracked references of N looms as one padded array, evaluated together."""
+
+    def __init__(self, n: int, width: int = 32) -> None:
+        self.data = np.full((n, width, _NCOL), np.nan)
+        self.data[:, :, _T] = _INF
+
+    def set(self, i: int, pieces: Sequence[tuple[float, ...]]) -> None:
+        """Install loom ``i``'s pieces (the table widens when needed)."""
+        width = self.data.shape[1]
+        if len(pieces) > width:
+            grown = np.full((self.data.shape[0], 2 * len(pieces), _NCOL), np.nan)
+            grown[:, :, _T] = _INF
+            grown[:, :width] = self.data
+            self.data = grown
+        row = self.data[i]
+        row[:] = np.nan
+        row[:, _T] = _INF
+        row[:len(pieces)] = pieces
+
+    def at(self, t: np.ndarray | float, looms: np.ndarray | None = None
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return position, velocity, acceleration of every loom (or of ``looms``) at ``t``."""
+        data = self.data if looms is None else self.data[looms]
+        t = np.broadcast_to(np.asarray(t, dtype=float), (data.shape[0],))
+        idx = (data[:, :, _T] <= t[:, None]).sum(axis=1) - 1
+        piece = data[np.arange(data.shape[0]), idx]
+        dt = (((t - piece[:, _ORIGIN]) - piece[:, _OFFSET]) - piece[:, _OFFSET2]
+              ) * piece[:, _SCALE]
+        p0, v0, a0, j = piece[:, _P], piece[:, _V], piece[:, _A], piece[:, _J]
+        # Ruckig's integrate(): the same operations in the same order.
+        pos = p0 + dt * (v0 + dt * (a0 / 2 + dt * j / 6))
+        vel = v0 + dt * (a0 + dt * j / 2)
+        acc = a0 + dt * j
+        return pos, vel, acc
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchRun:
+    """What :func:`run_batch` returns: per-loom impacts and, when asked, per-period arrays."""
+
+    impacts: list[list[ImpactRecord]]
+    """Every impact of each loom."""
+    periods: np.ndarray
+    """Control periods each loom ran (its state ``k`` samples: 0 .. periods-1)."""
+    simulated: float
+    """Loom-seconds simulated (sum over looms of periods × T)."""
+    construct_seconds: float
+    """Wall time spent building the per-loom models and controllers (the designs) [s]."""
+    loop_seconds: float
+    """Wall time of the stepping loop [s]."""
+    theta: np.ndarray | None = None
+    """(looms, periods) true beater angle at each state [rad] (``record=True``); NaN after a
+    loom's last sample."""
+    omega: np.ndarray | None = None
+    """Same, beater velocity [rad/s]."""
+    command: np.ndarray | None = None
+    """Same, command k computed from state k [N·m]."""
+    torque: np.ndarray | None = None
+    """Same, torque applied over the period from state k (command k-1) [N·m]."""
+    reference_position: np.ndarray | None = None
+    """Same, the tracked reference at the state [rad]."""
+
+    def impact_velocity(self) -> list[np.ndarray]:
+        """Per loom, the velocity just before each impact [rad/s]."""
+        return [np.array([r.velocity_before for r in rec]) for rec in self.impacts]
+
+
+def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
+              profiles: Sequence[ProfileParams] | None = None,
+              feedbacks: Sequence[FeedbackParams] | None = None, picks: int = 100,
+              sim_rate: float = 2000.0, record: bool = False,
+              progress: Callable[[int, int], None] | None = None) -> BatchRun:
+    """Run N looms (one per entry of ``beaters`` and ``shafts``) until each did ``picks``.
+
+    Parameters are as for :func:`beatup_control.offline.run`, one per loom (``profiles``
+    and ``feedbacks`` default to the defaults); every loom must share the control rate.
+    ``record`` keeps the per-period arrays (memory: 5 × looms × periods floats).
+    ``progress(done, total)`` is called about every 1000 periods with the looms done.
+    """
+    n = len(beaters)
+    if len(shafts) != n:
+        raise ValueError('one ShaftParams per loom')
+    profiles = list(profiles) if profiles is not None else [ProfileParams()] * n
+    feedbacks = list(feedbacks) if feedbacks is not None else [FeedbackParams()] * n
+    rates = {f.control_rate for f in feedbacks}
+    if len(rates) != 1:
+        raise ValueError(f'the looms must share one control rate, not {sorted(rates)}')
+    if any(f.mode != 'closed_loop' for f in feedbacks):
+        raise ValueError('run_batch runs the closed loop only')
+    if any(s.run_up_time != 0.0 for s in shafts):
+        raise ValueError('run_batch runs looms at constant speed (run_up_time = 0)')
+    T = feedbacks[0].period
+    rate = feedbacks[0].control_rate
+    substeps = round(sim_rate * T)
+    if substeps < 1 or abs(substeps - sim_rate * T) > 1e-9 * sim_rate * T:
+        raise ValueError(f'sim_rate {sim_rate!r} Hz is not an integer multiple of the control '
+                         f'rate {feedbacks[0].control_rate!r} Hz')
+    dt = T / substeps
+
+    # Per-loom objects, used at events only; looms with the same beater and feedback share
+    # one design (the design is the slow part of building a controller).
+    t_build = time.perf_counter()
+    models = [LoomModel(b, s, dt) for b, s in zip(beaters, shafts)]
+    with _shared_designs():
+        ctrls = [BeatupController(b, p, f, shaft_speed=s.speed)
+                 for b, p, f, s in zip(beaters, profiles, feedbacks, shafts)]
+    gens = [c.generator for c in ctrls]
+    laws = [c._law for c in ctrls]
+
+    def col(values: Sequence[float]) -> np.ndarray:
+        return np.array(values, dtype=float)
+
+    # Model constants and state.
+    tr = [m._step for m in models]
+    mp11, mp12, mp21, mp22, mg1, mg2 = (col([getattr(x, k) for x in tr])
+                                        for k in ('p11', 'p12', 'p21', 'p22', 'g1', 'g2'))
+    fell = col([b.fell_position for b in beaters])
+    limit = col([b.torque_limit for b in beaters])
+    speed = col([s.speed for s in shafts])
+    theta = np.zeros(n)
+    omega = np.zeros(n)
+    angle = np.zeros(n)
+    mtime = np.zeros(n)
+    # Law constants (from each loom's own ControlLaw, as loaded from its design).
+    lp11, lp12, lp21, lp22 = (col([getattr(x, k) for x in laws])
+                              for k in ('_p11', '_p12', '_p21', '_p22'))
+    lg1, lg2 = col([x._g1 for x in laws]), col([x._g2 for x in laws])
+    kt, kw, ku, kq = (col([getattr(x, k) for x in laws]) for k in ('_kt', '_kw', '_ku', '_kq'))
+    m11, m12, m21, m22 = (col([getattr(x, k) for x in laws])
+                          for k in ('_m11', '_m12', '_m21', '_m22'))
+    int_limit = col([x._int_limit for x in laws])
+    law_period = col([x._period for x in laws])
+    J = col([c._J for c in ctrls])
+    c_ = col([c._c for c in ctrls])
+    K = col([c._K for c in ctrls])
+    detect = col([f.impact_detection for f in feedbacks])
+    relock = col([p.relock_tolerance for p in profiles])
+    th_hat = np.zeros(n)
+    om_hat = np.zeros(n)
+    prior_t = np.zeros(n)
+    prior_w = np.zeros(n)
+    integral = np.zeros(n)
+    fb_prev = np.zeros(n)
+    applied = np.zeros(n)
+    innovation = np.zeros(n)
+    held = np.zeros(n)
+    # Controller bookkeeping.
+    last_replan = np.full(n, -_INF)
+    pending_impacts: list[list[ImpactRecord]] = [[] for _ in range(n)]
+    queued: list[list[ImpactRecord]] = [[] for _ in range(n)]
+    has_queued = np.zeros(n, bool)
+    has_pending = np.zeros(n, bool)
+    impacts: list[list[ImpactRecord]] = [[] for _ in range(n)]
+    version = np.full(n, -1, dtype=np.int64)
+    c_version = np.full(n, -2, dtype=np.int64)
+    c_r2 = np.zeros((3, n))
+    c_r1 = np.zeros((3, n))
+    table = PieceTable(n)
+    # Schedule state mirrored from the generators for the vectorised event tests.
+    angles = np.zeros((3, n))
+    stage = np.zeros(n, dtype=np.int64)
+    rise_t1 = np.full(n, _INF)
+    ret_t1 = np.full(n, _INF)
+    over_t1 = np.full(n, _INF)
+    has_over = np.zeros(n, bool)
+
+    def sync(i: int) -> None:
+        g = gens[i]
+        stage[i] = g._stage  # rise -> return changes no version
+        angles[:, i] = g._angles
+        if g.version == version[i]:
+            return
+        version[i] = g.version
+        table.set(i, tracked_pieces(g))
+        rise_t1[i] = g._rise.t1 if g._rise is not None else _INF
+        ret_t1[i] = g._ret.t1 if g._ret is not None else _INF
+        has_over[i] = g._override is not None
+        over_t1[i] = g._override.t1 if g._override is not None else _INF
+
+    t_loop = time.perf_counter()
+    construct = t_loop - t_build
+    done = np.zeros(n, bool)
+    periods = np.zeros(n, dtype=np.int64)
+    rows: list[np.ndarray] = []
+    k = 0
+    started = False
+    while not done.all():
+        stamp = k / rate  # as offline.run: the ROS stamp k * period_ns / 1e9
+        active = ~done
+        # 1. The impact records of the last period, before the state (impacts_first).
+        for i in np.nonzero(has_queued)[0]:
+            has_queued[i] = False
+            for record in queued[i]:
+                ctrls[i].counters['impacts'] += 1
+                if 0.0 <= last_replan[i] - record.time <= T * (1.0 + 1e-9):
+                    continue  # already re-planned from the state
+                pending_impacts[i].append(record)
+                has_pending[i] = True
+            queued[i] = []
+        # 2. The controller update: observe.
+        if not started:
+            th_hat[:] = prior_t[:] = theta
+            om_hat[:] = prior_w[:] = omega
+            th, om = theta.copy(), omega.copy()
+            for i in range(n):
+                gens[i].start(float(th[i]))
+                ctrls[i]._state = 'running'
+                ctrls[i]._start_requested = False
+            started = True
+        else:
+            rt, rw = theta - prior_t, omega - prior_w
+            innovation = rw
+            th_hat = prior_t + m11 * rt + m12 * rw
+            om_hat = prior_w + m21 * rt + m22 * rw
+            th, om = th_hat, om_hat
+        # advance(): only looms with something to do call their generator.
+        t_r0 = stamp + (angles[0] - angle) / speed
+        need = (stage == 1) & (t_r0 <= stamp + 2.0 * T) | (k == 0)  # k = 0: choose the pick
+        need |= (stage == 2) & (stamp >= rise_t1)
+        need |= (stage == 3) & (stamp >= ret_t1)
+        need |= has_over & (stamp >= over_t1)
+        # A window end drifting from the shaft (a re-lock): let the generator check.
+        need |= (stage == 2) & (np.abs(stamp + (angles[1] - angle) / speed - rise_t1)
+                                > 0.5 * relock)
+        need |= (stage == 3) & (np.abs(stamp + (angles[2] - angle) / speed - ret_t1)
+                                > 0.5 * relock)
+        need &= active
+        for i in np.nonzero(need)[0]:
+            gens[i].advance(stamp, float(angle[i]), float(speed[i]))
+            sync(i)
+        # Impacts: a record due, or one inferred from the velocity innovation.
+        replan = np.zeros(n, bool)
+        for i in np.nonzero(has_pending)[0]:
+            q = pending_impacts[i]
+            if q[0].time <= stamp + 1e-12:
+                while q and q[0].time <= stamp + 1e-12:
+                    q.pop(0)
+                replan[i] = True
+                has_pending[i] = bool(q)
+        near = fell - (np.abs(om) + np.abs(innovation)) * T - 2e-3
+        inferred = (~replan & (innovation < -detect) & (th > near)
+                    & ((stage == 2) | (stage == 3)) & active)
+        if inferred.any():
+            for i in np.nonzero(inferred)[0]:
+                ctrls[i].counters['detected'] += 1
+        replan |= inferred
+        if replan.any():
+            th_hat = np.where(replan, theta, th_hat)
+            om_hat = np.where(replan, omega, om_hat)
+            th, om = th_hat, om_hat
+            last_replan = np.where(replan, stamp, last_replan)
+            # law.predict() from the estimate and the torque being applied.
+            pth = lp11 * th_hat + lp12 * om_hat + lg1 * applied
+            pom = lp21 * th_hat + lp22 * om_hat + lg2 * applied
+            acc = (applied - c_ * pom - K * pth) / J
+            for i in np.nonzero(replan)[0]:
+                ctrls[i].counters['replans'] += 1
+                gens[i].replan(stamp + T, float(pth[i]), float(pom[i]), float(acc[i]),
+                               float(speed[i]))
+                sync(i)
+            fb_prev = np.where(replan, 0.0, fb_prev)
+        # References at t, t + T, t + 1.5 T, t + 2 T, with the controller's cache.
+        t1, t2 = stamp + T, stamp + 2.0 * T
+        same = c_version == version
+        reuse = same if k > 0 else np.zeros(n, bool)  # the cached t + 2T of the last update
+        r1 = np.array(table.at(t1))
+        if reuse.any():
+            r1[:, reuse] = c_r2[:, reuse]
+        rm = table.at(stamp + 1.5 * T)
+        r2 = np.array(table.at(t2))
+        ff = (J * (r2[1] - r1[1]) / T + c_ * (r2[0] - r1[0]) / T
+              + K * (r1[0] + 4.0 * rm[0] + r2[0]) / 6.0)
+        reuse1 = reuse  # ... and its t + T
+        ref = np.array(table.at(stamp))
+        if reuse1.any():
+            ref[:, reuse1] = c_r1[:, reuse1]
+        if replan.any():
+            ref[0] = np.where(replan, th_hat, ref[0])
+            ref[1] = np.where(replan, om_hat, ref[1])
+        c_version = version.copy()
+        c_r1, c_r2 = r1, r2
+        # law.command(), closed loop, on arrays.
+        et = th_hat - ref[0]
+        ew = om_hat - ref[1]
+        states = -(kt * et + kw * ew + ku * fb_prev)
+        raw = ff + states + integral
+        u = np.where(raw > limit, limit, np.where(raw < -limit, -limit, raw))
+        step = -kq * law_period * et
+        clamp = ((raw > limit) & (step > 0.0)) | ((raw < -limit) & (step < 0.0))
+        step = np.where(clamp, 0.0, step)
+        new = integral + step
+        grow = ((new > int_limit) | (new < -int_limit)) & (np.abs(new) > np.abs(integral))
+        new = np.where(grow, np.where(np.abs(integral) > int_limit, integral,
+                                      np.where(new > 0.0, int_limit, -int_limit)), new)
+        integral = new
+        fb_prev = u - ff
+        prior_t = lp11 * th_hat + lp12 * om_hat + lg1 * applied
+        prior_w = lp21 * th_hat + lp22 * om_hat + lg2 * applied
+        applied = u
+        # Record state k; a loom whose shaft completed its picks stops after this sample.
+        if record:
+            rows.append(np.stack([np.where(active, theta, np.nan),
+                                  np.where(active, omega, np.nan),
+                                  np.where(active, u, np.nan),
+                                  np.where(active, held, np.nan),
+                                  np.where(active, ref[0], np.nan)]))
+        periods += active
+        finished = active & (np.floor_divide(angle, 2.0 * math.pi) >= picks)
+        done |= finished
+        if done.all():
+            break
+        # 3. The model steps k -> k+1 with command k-1 held; command k is kept.
+        torque = np.where(held > limit, limit, np.where(held < -limit, -limit, held))
+        for _ in range(substeps):
+            th1 = mp11 * theta + mp12 * omega + mg1 * torque
+            om1 = mp21 * theta + mp22 * omega + mg2 * torque
+            cross = (th1 > fell) & ~done  # at or past the fell: the model's own code
+            if cross.any():
+                for i in np.nonzero(cross)[0]:
+                    m = models[i]
+                    m.theta, m.omega, m.time = float(theta[i]), float(omega[i]), float(mtime[i])
+                    m.shaft.angle = float(angle[i])
+                    m.applied_torque = float(torque[i])
+                    records = m._advance_beater(float(torque[i]), dt)
+                    th1[i], om1[i] = m.theta, m.omega
+                    if records:
+                        queued[i].extend(records)
+                        impacts[i].extend(records)
+                        has_queued[i] = True
+            theta = np.where(done, theta, th1)
+            omega = np.where(done, omega, om1)
+            angle = np.where(done, angle, angle + speed * dt)
+            mtime = np.where(done, mtime, mtime + dt)
+        held = u
+        k += 1
+        if progress is not None and k % 1000 == 0:
+            progress(int(done.sum()), n)
+    loop = time.perf_counter() - t_loop
+    if progress is not None:
+        progress(n, n)
+    arrays = {}
+    if record:
+        data = np.stack(rows, axis=2)  # (5, looms, periods)
+        arrays = dict(theta=data[0], omega=data[1], command=data[2], torque=data[3],
+                      reference_position=data[4])
+    return BatchRun(impacts, periods, float(periods.sum() * T), construct, loop, **arrays)
+
+
+@contextlib.contextmanager
+def _shared_designs() -> Iterator[None]:
+    """Let controllers built inside share the design of equal (beater, feedback) pairs."""
+    original = _controller.design
+    cache: dict = {}
+
+    def shared(beater: BeaterParams, feedback: FeedbackParams):  # noqa: ANN202
+        key = (beater, feedback)
+        if key not in cache:
+            cache[key] = original(beater, feedback)
+        return cache[key]
+
+    _controller.design = shared
+    try:
+        yield
+    finally:
+        _controller.design = original
