@@ -774,3 +774,32 @@ def test_executable_configures_activates_and_exits_cleanly_on_sigint():
         proc.kill()
     assert proc.returncode == 0, seen + out
     assert 'Traceback' not in seen + out
+
+
+def test_a_live_feedback_retune_designs_once(monkeypatch):
+    """The change is designed when it is validated, and that design is the one installed."""
+    import beatup_control.controller as controller_module
+    from beatup_control.design import design as real_design
+    import beatup_control.node as node_module
+
+    calls = []
+
+    def counting(beater, feedback):
+        calls.append(feedback.weight_position)
+        return real_design(beater, feedback)
+
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx)
+    try:
+        node = BeatupControllerNode(context=ctx)
+        monkeypatch.setattr(node_module, 'design', counting)
+        monkeypatch.setattr(controller_module, 'design', counting)
+        old = node.controller.report.gain
+        result = node.set_parameters([Parameter('weight_position', value=4.0e6)])[0]
+        assert result.successful, result.reason
+        assert calls == [4.0e6]
+        assert node.controller.feedback.weight_position == 4.0e6
+        assert node.controller.report.gain != old
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)

@@ -242,11 +242,16 @@ class BeatupController:
         """Check the profile in force at ``shaft_speed`` [rad/s]; raise InfeasibleProfile."""
         return nominal_drrd(self._profile, self._beater, shaft_speed)
 
-    def redesign(self, feedback: FeedbackParams) -> DesignReport:
-        """Design for ``feedback``; raise DesignRefused (keeping the old) or swap bumplessly."""
+    def redesign(self, feedback: FeedbackParams, designed: Design | None = None
+                 ) -> DesignReport:
+        """Design for ``feedback``; raise DesignRefused (keeping the old) or swap bumplessly.
+
+        ``designed``: the result of ``design(beater, feedback)`` already computed (the node
+        designs once, when it validates the parameter change).
+        """
         if feedback.control_rate != self._feedback.control_rate:
             raise ParameterError('control_rate', 'read-only while the controller exists')
-        new = design(self._beater, feedback)
+        new = designed if designed is not None else design(self._beater, feedback)
         self._install(new, feedback)
         return new.report
 
@@ -265,12 +270,15 @@ class BeatupController:
         self._profile = profile
         self._generator.set_profile(profile)
 
-    def set_beater(self, beater: BeaterParams, shaft_speed: float | None = None
-                   ) -> DesignReport:
-        """Accept new beater parameters (fell position): re-design and re-check the profile."""
+    def set_beater(self, beater: BeaterParams, shaft_speed: float | None = None,
+                   designed: Design | None = None) -> DesignReport:
+        """Accept new beater parameters (fell position): re-design and re-check the profile.
+
+        ``designed``: ``design(beater, feedback in force)`` already computed, if any.
+        """
         if shaft_speed is not None:
             nominal_drrd(self._profile, beater, shaft_speed)
-        new = design(beater, self._feedback)
+        new = designed if designed is not None else design(beater, self._feedback)
         self._beater = beater
         self._set_model(beater)
         self._generator.set_beater(beater)

@@ -23,13 +23,12 @@ from diagnostic_msgs.msg import DiagnosticArray
 import rclpy
 from rclpy.clock import Clock as RclpyClock
 from rclpy.clock import ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from beatup_sim.executors import make_executor, spin
+from beatup_sim.executors import run_node
 from beatup_sim.interfaces import DIAGNOSTICS, IMPACT, JOINT_STATES, QOS, decode_impact
 from beatup_sim.model import TWO_PI
 
@@ -145,27 +144,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--duration', type=float, default=0.0,
                         help='exit after this many seconds (0: until Ctrl-C)')
     args = parser.parse_args(remove_ros_args(argv)[1:])
-    rclpy.init(args=argv)
-    node = None
-    try:
+
+    def make_node() -> LoomMonitor:
         node = LoomMonitor()
         panel = Panel()
-        node.create_timer(1.0 / args.rate, lambda: panel.draw(node.lines()),
-                          clock=RclpyClock(clock_type=ClockType.STEADY_TIME))
+        steady = RclpyClock(clock_type=ClockType.STEADY_TIME)
+        node.create_timer(1.0 / args.rate, lambda: panel.draw(node.lines()), clock=steady)
         if args.duration > 0:
             end = time.monotonic() + args.duration
             node.create_timer(0.05, lambda: time.monotonic() > end and rclpy.try_shutdown(),
-                              clock=RclpyClock(clock_type=ClockType.STEADY_TIME))
-        executor = make_executor()
-        executor.add_node(node)
-        spin(executor)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+                              clock=steady)
+        return node
+
+    return run_node(make_node, argv, name='beatup_monitor')
 
 
 if __name__ == '__main__':

@@ -36,10 +36,8 @@ import time
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
-import rclpy
 from rclpy.clock import Clock as RclpyClock
 from rclpy.clock import ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -51,7 +49,7 @@ from beatup_control.node_params import ControllerNodeParams
 from beatup_control.online import PickLog, RingStats
 from beatup_control.params import FeedbackParams, ProfileParams
 from beatup_control.profile import InfeasibleProfile, nominal_drrd
-from beatup_sim.executors import make_executor, spin
+from beatup_sim.executors import run_node
 from beatup_sim.interfaces import (
     BEATER_JOINT,
     DIAGNOSTICS,
@@ -127,6 +125,7 @@ class BeatupControllerNode(LifecycleNode):
         self._timer = None
         # Opt-in timing (BEATUP_TRACE, bench/loop_latency.py); nothing is wrapped when off.
         self._trace = LoopTrace.from_env(self.get_fully_qualified_name())
+        self._designed: tuple[Any, Any, Any] | None = None
         self._params = ParameterBinding(self, _groups(), validator=self._validate,
                                         on_change=self._on_parameters)
         p: ControllerNodeParams = self._params['node']
@@ -166,7 +165,8 @@ class BeatupControllerNode(LifecycleNode):
             current['beater'], current['feedback'])
         try:
             if not unchanged:
-                design(beater, feedback)
+                # Kept for _on_parameters, so an accepted change is designed only once.
+                self._designed = (beater, feedback, design(beater, feedback))
         except DesignRefused as err:
             raise ParameterError('feedback', str(err)) from None
         try:
@@ -179,12 +179,19 @@ class BeatupControllerNode(LifecycleNode):
         if ctl is None:
             return
         speed = self._check_speed(new['shaft'])
-        if new['beater'] != old['beater']:
-            ctl.set_beater(new['beater'], speed)
+        beater, feedback = new['beater'], new['feedback']
+        cached = self._designed
+        designed = cached[2] if cached is not None and cached[:2] == (beater, feedback) else None
+        self._designed = None
+        beater_changed = beater != old['beater']
+        feedback_changed = feedback != old['feedback']
+        if beater_changed:
+            # With the feedback unchanged the validated design is the one to install.
+            ctl.set_beater(beater, speed, designed if not feedback_changed else None)
         if new['profile'] != old['profile']:
             ctl.set_profile(new['profile'], speed)
-        if new['feedback'] != old['feedback']:
-            report = ctl.redesign(new['feedback'])
+        if feedback_changed:
+            report = ctl.redesign(feedback, designed)
             self._log_report(report, 're-designed')
 
     @property
@@ -441,27 +448,7 @@ class BeatupControllerNode(LifecycleNode):
 
 def main(args: list[str] | None = None) -> int:
     """Run the controller until Ctrl-C (``ros2 run beatup beatup_controller``)."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        executor = make_executor()
-        node = BeatupControllerNode()
-        executor.add_node(node)
-        spin(executor)
-    except ParameterError as err:
-        rclpy.logging.get_logger(NODE_NAME).error(f'bad parameter: {err}')
-        return 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:
-        if rclpy.ok():
-            raise
-        # Ctrl-C while starting: the signal handler shut the context down under us.
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(BeatupControllerNode, args, name=NODE_NAME)
 
 
 if __name__ == '__main__':

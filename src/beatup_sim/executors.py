@@ -12,12 +12,16 @@ from __future__ import annotations
 
 import gc
 import os
+from typing import Callable
 
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
 
-__all__ = ['EXECUTORS', 'make_executor', 'spin']
+from beatup_sim.schema import ParameterError
+
+__all__ = ['EXECUTORS', 'make_executor', 'spin', 'run_node']
 
 #: Executor kinds a user can choose with ``BEATUP_EXECUTOR`` (default: events).
 EXECUTORS = ('events', 'single')
@@ -53,3 +57,35 @@ def spin(executor: Executor, context: Context | None = None, *,
         # raises RCLError('context is not valid'): a shutdown, not a failure.
         if context.ok():
             raise
+
+
+def run_node(make_node: Callable[[], Node], args: list[str] | None = None, *,
+             name: str) -> int:
+    """Run a node as an executable's ``main()``: init, build the node, spin, clean up.
+
+    ``make_node`` is called after ``rclpy.init(args=args)``. Returns the exit status: 0, or 1
+    when the node refuses its parameters at start-up (the reason is logged as ``name``).
+    Jazzy idiom: ``rclpy.init`` with try/finally and ``rclpy.try_shutdown`` (``with
+    rclpy.init()`` is Rolling-only).
+    """
+    rclpy.init(args=args)
+    node = None
+    try:
+        executor = make_executor()  # EventsExecutor unless BEATUP_EXECUTOR=single
+        node = make_node()
+        executor.add_node(node)
+        spin(executor)
+    except ParameterError as err:
+        rclpy.logging.get_logger(name).error(f'bad parameter: {err}')
+        return 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:
+        if rclpy.ok():
+            raise
+        # Ctrl-C while starting: the signal handler shut the context down under us.
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0

@@ -38,16 +38,14 @@ import time
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-import rclpy
 from rclpy.clock import Clock as RclpyClock
 from rclpy.clock import ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
-from beatup_sim.executors import make_executor, spin
+from beatup_sim.executors import run_node
 from beatup_sim.interfaces import (
     CLOCK,
     DIAGNOSTICS,
@@ -70,7 +68,6 @@ from beatup_sim.ros_io import (
     ns_to_stamp,
 )
 from beatup_sim.ros_params import ParameterBinding
-from beatup_sim.schema import ParameterError
 from beatup_sim.sensor import Sensor
 from beatup_sim.sim_params import LoomNodeParams, check_groups, offset_ns, period_ns
 from beatup_sim.trace import LoopTrace
@@ -424,27 +421,7 @@ def main(args: list[str] | None = None) -> int:
     unless ``BEATUP_EXECUTOR=single``) spun by :func:`beatup_sim.executors.spin`. Returns
     the exit status: 0, or 1 when the parameters are refused at start-up.
     """
-    rclpy.init(args=args)
-    node = None
-    try:
-        executor = make_executor()  # EventsExecutor unless BEATUP_EXECUTOR=single
-        node = LoomSimNode()
-        executor.add_node(node)
-        spin(executor)
-    except ParameterError as err:
-        rclpy.logging.get_logger(NODE_NAME).error(f'bad parameter: {err}')
-        return 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:
-        if rclpy.ok():
-            raise
-        # Ctrl-C while starting: the signal handler shut the context down under us.
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(LoomSimNode, args, name=NODE_NAME)
 
 
 if __name__ == '__main__':
