@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import gc
 import multiprocessing
 import os
 from pathlib import Path
@@ -36,7 +37,7 @@ from beatup_control.record import DEFAULT_TOPICS, BagRecorder
 from beatup_control.report import write_report
 from beatup_sim.config import config_file
 from beatup_sim.executors import make_executor
-from beatup_sim.interfaces import JOINT_STATES, QOS
+from beatup_sim.interfaces import JOINT_COMMANDS, JOINT_STATES, QOS, REFERENCE
 from beatup_sim.model import TWO_PI
 from beatup_sim.node import LoomSimNode
 from beatup_sim.paper_cli import table1
@@ -84,6 +85,7 @@ class _ShaftWatch:
 
     def __init__(self, node: Any) -> None:
         self.pick = -1
+        self.node = node
         node.create_subscription(JointState, JOINT_STATES, self._on_state, QOS[JOINT_STATES])
 
     def _on_state(self, msg: JointState) -> None:
@@ -96,7 +98,9 @@ class _ShaftWatch:
 
 def _params_files() -> list[str]:
     args = ['--ros-args']
-    for name in ('loom.yaml', 'controller.yaml'):
+    # controller.yaml first: rcl applies the blocks in the order their keys first appear and
+    # `-p` joins the `/**` block of loom.yaml, so the -p overrides below win over both files.
+    for name in ('controller.yaml', 'loom.yaml'):
         args += ['--params-file', str(config_file(name))]
     return args
 
@@ -128,20 +132,28 @@ def run_scenario(args: argparse.Namespace, control_mode: str, bag: Path,
         recorder = BagRecorder(ctx, bag, DEFAULT_TOPICS, node_name='beatup_demo_record')
         executor.add_node(recorder.node)
         recorder.start()
-        watch = _ShaftWatch(recorder.node)
+        watch = _ShaftWatch(rclpy.create_node('beatup_demo_watch', context=ctx))
+        executor.add_node(watch.node)
+        heard = recorder.matched
         if args.processes:
+            # The controller first, and the loom only once the recorder is matched with the
+            # controller: a lockstep loom steps as soon as it is answered. The loom then
+            # meets the controller and the recorder at about the same time; DDS discovery
+            # across processes gives no order, so the recorder may miss the first few states
+            # (the in-process default has no such race).
+            procs.append(_spawn('beatup_controller', ctl_p))
+            _spin_until(executor, lambda: heard(JOINT_COMMANDS) > 0 and heard(REFERENCE) > 0,
+                        30.0, 'the controller')
             procs.append(_spawn('loom_sim', loom_p))
+            _spin_until(executor, lambda: heard(JOINT_STATES) > 0, 30.0, 'the loom')
         else:
             sim = LoomSimNode(context=ctx, cli_args=_params_files(),
                               parameter_overrides=_parameters(loom_p))
             nodes.append(sim)
             executor.add_node(sim)
-        # Everything recorded from the first state: wait until the recorder hears the loom.
-        _spin_until(executor, lambda: recorder.node.count_publishers(JOINT_STATES) > 0, 20.0)
-        executor.spin_once(timeout_sec=0.05)
-        if args.processes:
-            procs.append(_spawn('beatup_controller', ctl_p))
-        else:
+            # Everything recorded from the first state: wait until the recorder hears the loom.
+            _spin_until(executor, lambda: heard(JOINT_STATES) > 0, 20.0, 'the loom')
+            executor.spin_once(timeout_sec=0.05)
             ctl = BeatupControllerNode(context=ctx, cli_args=_params_files(),
                                        parameter_overrides=_parameters(ctl_p))
             nodes.append(ctl)
@@ -157,8 +169,8 @@ def run_scenario(args: argparse.Namespace, control_mode: str, bag: Path,
             raise TimeoutError(f'{control_mode}: {args.picks} picks not reached within '
                                f'{args.timeout:g} s')
         progress(args.picks)
-        for proc in procs:
-            proc.send_signal(signal.SIGINT)
+        for proc in reversed(procs):  # the loom first: the controller then falls quiet
+            _stop(proc)
         if nodes:
             nodes[0].hold()  # the loom stops stepping: the graph falls quiet
         recorder.drain(executor)
@@ -195,11 +207,11 @@ def _stop(proc: subprocess.Popen) -> None:
             proc.kill()
 
 
-def _spin_until(executor: Any, condition: Any, timeout: float) -> None:
+def _spin_until(executor: Any, condition: Any, timeout: float, what: str) -> None:
     deadline = time.monotonic() + timeout
     while not condition():
         if time.monotonic() > deadline:
-            raise TimeoutError('the loom did not appear on joint_states')
+            raise TimeoutError(f'{what} did not appear on the graph within {timeout:g} s')
         executor.spin_once(timeout_sec=0.05)
 
 
@@ -264,6 +276,7 @@ def _worker(args: argparse.Namespace, mode: str, bag: Path, domain: int, done: A
     try:
         run = run_scenario(args, mode, bag, lambda n: setattr(done, 'value', n))
         results.put((mode, run, None))
+        gc.collect()  # free the nodes' Ruckig objects before exit (no nanobind leak report)
     except BaseException as err:  # reported by the parent
         results.put((mode, None, f'{type(err).__name__}: {err}'))
 
@@ -306,10 +319,21 @@ def run_all(args: argparse.Namespace, bags: list[Path]) -> list[dict[str, Any]]:
 
 
 def format_counts_line(mode: str, run: dict[str, Any]) -> str:
-    """One line per run: the loom's impact count and the bag's message count per topic."""
+    """One line per run: the loom's impact count and the bag's message count per topic.
+
+    A bag holding clearly fewer states than commands (each command answers one state) gets a
+    warning line: the recorder missed messages.
+    """
     impacts = '' if run['impacts'] is None else f'loom counted {run["impacts"]} impacts; '
-    counts = ', '.join(f'{t} {n}' for t, n in run['counts'].items())
-    return f'  {mode}: {impacts}bag: {counts}'
+    counts = run['counts']
+    line = f'  {mode}: {impacts}bag: ' + ', '.join(f'{t} {n}' for t, n in counts.items())
+    states = next((n for t, n in counts.items() if t.endswith('/joint_states')), 0)
+    commands = next((n for t, n in counts.items() if t.endswith('/joint_commands')), 0)
+    if states < 0.99 * commands:
+        line += (f'\n  WARNING: {mode}: the bag holds {states} states for {commands} commands: '
+                 'the recorder missed messages (seen with --processes, see README); '
+                 'its numbers below are incomplete')
+    return line
 
 
 if __name__ == '__main__':

@@ -225,6 +225,16 @@ class BagRecorder:
         """Message type of each topic (``None`` while still unknown)."""
         return {name: rec.msgtype for name, rec in self._topics.items()}
 
+    def matched(self, topic: str) -> int:
+        """Return how many publishers the subscription of ``topic`` is matched with.
+
+        Matched, not merely seen on the graph: from then on it receives what they publish.
+        """
+        rec = self._topics.get(self.node.resolve_topic_name(topic))
+        if rec is None or rec.subscription is None:
+            return 0
+        return rec.subscription.get_publisher_count()
+
     def start(self) -> None:
         """Create the bag and subscribe to every topic of known type."""
         if self._started:

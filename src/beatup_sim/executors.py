@@ -12,12 +12,16 @@ from __future__ import annotations
 
 import gc
 import os
+import signal
+import threading
+import time
 from typing import Callable
 
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 
 from beatup_sim.schema import ParameterError
 
@@ -39,8 +43,11 @@ def make_executor(context: Context | None = None, kind: str | None = None) -> Ex
 
 
 def spin(executor: Executor, context: Context | None = None, *,
-         poll_sec: float = 0.1) -> None:
+         poll_sec: float = 0.1, stop: threading.Event | None = None) -> None:
     """Spin ``executor`` until its context shuts down (SIGINT, SIGTERM or shutdown()).
+
+    With ``stop`` (an Event set by a signal handler, see :func:`run_node`) the loop also ends
+    when it is set, within ``poll_sec``, with the context still valid.
 
     The objects made during set-up are moved out of the garbage collector's generations
     (``gc.freeze()``) so that collections in the control loop scan only what the loop makes.
@@ -48,13 +55,18 @@ def spin(executor: Executor, context: Context | None = None, *,
     context = context or rclpy.get_default_context()
     gc.freeze()
     try:
-        while context.ok():
+        while context.ok() and not (stop is not None and stop.is_set()):
             executor.spin_once(timeout_sec=poll_sec)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:
-        # A signal can shut the context down while spin_once is inside rcl, which then
-        # raises RCLError('context is not valid'): a shutdown, not a failure.
+        # A signal can shut the context down while spin_once is inside rcl or a callback,
+        # which then raises (RCLError 'context is not valid', a pybind conversion error):
+        # a shutdown, not a failure. The signal handler may finish the shutdown a moment
+        # after the error, so give it that moment before calling the error real.
+        deadline = time.monotonic() + 0.5
+        while context.ok() and time.monotonic() < deadline:
+            time.sleep(0.01)
         if context.ok():
             raise
 
@@ -68,24 +80,33 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, *,
     Jazzy idiom: ``rclpy.init`` with try/finally and ``rclpy.try_shutdown`` (``with
     rclpy.init()`` is Rolling-only).
     """
-    rclpy.init(args=args)
+    # Our own SIGINT/SIGTERM handler ends the loop between callbacks, so that no callback
+    # ever runs against a context that rclpy's handler already shut down (which makes the
+    # EventsExecutor log errors from publishers of a dead context at every Ctrl-C).
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set())
+                for sig in (signal.SIGINT, signal.SIGTERM)}
     node = None
     try:
         executor = make_executor()  # EventsExecutor unless BEATUP_EXECUTOR=single
         node = make_node()
         executor.add_node(node)
-        spin(executor)
+        spin(executor, stop=stop)
     except ParameterError as err:
         rclpy.logging.get_logger(name).error(f'bad parameter: {err}')
         return 1
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except Exception:
-        if rclpy.ok():
-            raise
-        # Ctrl-C while starting: the signal handler shut the context down under us.
     finally:
         if node is not None:
             node.destroy_node()
+        node = None
         rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        # Let the collector free what spin() froze (Ruckig's nanobind objects among it), so
+        # that nothing is reported leaked at interpreter exit.
+        gc.unfreeze()
+        gc.collect()
     return 0
