@@ -29,7 +29,8 @@ def test_monitor_follows_its_namespace_only():
             ex.add_node(n)
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline and not (
-                mon.impacts >= 3 and len(mon.status) == 2 and sim.model.shaft.pick >= 3):
+                mon.impacts >= 3 and len(mon.status) == 2 and mon.pick is not None
+                and mon.pick >= 3 and mon.impacts == sim.impacts_published):
             ex.spin_once(timeout_sec=0.05)
         lines = mon.lines()
         text = '\n'.join(lines)

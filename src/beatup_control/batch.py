@@ -11,7 +11,10 @@ every period:
   for that sub-step (the crossing, the impact law and the record are the model's code);
 - the control law: the Kalman current estimator, the LQR feedback with the delay state, the
   integral with its anti-windup clamps and the saturation of :class:`beatup_control.law.
-  ControlLaw`, written out on arrays in the same order of operations;
+  ControlLaw`, written out on arrays in the same order of operations (the ZOH prediction
+  and the held-period feedforward are the law's own functions, :func:`~beatup_control.law.
+  zoh_predict` and :func:`~beatup_control.law.held_feedforward`, which take floats or
+  arrays; the branching parts, saturation and anti-windup, are masks here);
 - the reference: each loom's tracked DRRD as a table of cubic pieces (the Ruckig profiles'
   phases, the constant-velocity head and tail, the held end points), evaluated for all looms
   at the stamp, ``t + T``, ``t + 1.5 T`` and ``t + 2 T`` with the feedforward of
@@ -44,6 +47,7 @@ import numpy as np
 
 from beatup_control import controller as _controller
 from beatup_control.controller import BeatupController
+from beatup_control.law import held_feedforward, zoh_predict
 from beatup_control.params import FeedbackParams, ProfileParams
 from beatup_control.profile import DrrdGenerator, RefPoint, Segment
 from beatup_sim.model import BeaterParams, ImpactRecord, LoomModel, ShaftParams
@@ -421,8 +425,7 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
             th, om = th_hat, om_hat
             last_replan = np.where(replan, stamp, last_replan)
             # law.predict() from the estimate and the torque being applied.
-            pth = lp11 * th_hat + lp12 * om_hat + lg1 * applied
-            pom = lp21 * th_hat + lp22 * om_hat + lg2 * applied
+            pth, pom = zoh_predict(lp11, lp12, lp21, lp22, lg1, lg2, th_hat, om_hat, applied)
             acc = (applied - c_ * pom - K * pth) / J
             for i in np.nonzero(replan)[0]:
                 ctrls[i].counters['replans'] += 1
@@ -439,8 +442,7 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
             r1[:, reuse] = c_r2[:, reuse]
         rm = table.at(stamp + 1.5 * T)
         r2 = np.array(table.at(t2))
-        ff = (J * (r2[1] - r1[1]) / T + c_ * (r2[0] - r1[0]) / T
-              + K * (r1[0] + 4.0 * rm[0] + r2[0]) / 6.0)
+        ff = held_feedforward(J, c_, K, T, r1[0], r1[1], rm[0], r2[0], r2[1])
         reuse1 = reuse  # ... and its t + T
         ref = np.array(table.at(stamp))
         if reuse1.any():
@@ -465,8 +467,8 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
                                       np.where(new > 0.0, int_limit, -int_limit)), new)
         integral = new
         fb_prev = u - ff
-        prior_t = lp11 * th_hat + lp12 * om_hat + lg1 * applied
-        prior_w = lp21 * th_hat + lp22 * om_hat + lg2 * applied
+        prior_t, prior_w = zoh_predict(lp11, lp12, lp21, lp22, lg1, lg2, th_hat, om_hat,
+                                       applied)
         applied = u
         # Record state k; a loom whose shaft completed its picks stops after this sample.
         if record:

@@ -69,7 +69,7 @@ import math
 from typing import NamedTuple, Protocol
 
 from beatup_control.design import Design, DesignReport, design
-from beatup_control.law import ControlLaw
+from beatup_control.law import ControlLaw, held_feedforward
 from beatup_control.params import FeedbackParams, ProfileParams
 from beatup_control.profile import DrrdGenerator, NominalDrrd, RefPoint, nominal_drrd
 from beatup_sim.model import BeaterParams
@@ -110,6 +110,7 @@ _RUNNING, _REPLANNED, _LATE, _SATURATED, _CLAMPED, _IMPACT, _DETECTED = (1, 2, 4
 _STOPPING, _STOPPED, _REDESIGNED, _IDLE = 128, 256, 512, 1024
 _STATE_FLAGS = {'idle': _IDLE, 'running': _RUNNING, 'stopping': _STOPPING,
                 'stopped': _STOPPED}
+_tuple_new = tuple.__new__
 
 
 class ReferencePoint(NamedTuple):
@@ -338,13 +339,16 @@ class BeatupController:
         law = self._law
         gen = self._generator
         T = self._period
-        self.counters['updates'] += 1
+        counters = self.counters
+        counters['updates'] += 1
         th, om = law.observe(theta, omega)
         # Impact records due at this state (taken in every state and mode: none piles up).
         impacts = self._impacts
-        recorded = bool(impacts) and impacts[0].time <= stamp + 1e-12
-        while impacts and impacts[0].time <= stamp + 1e-12:
-            impacts.pop(0)
+        recorded = False
+        if impacts:
+            recorded = impacts[0].time <= stamp + 1e-12
+            while impacts and impacts[0].time <= stamp + 1e-12:
+                impacts.pop(0)
         flags = 0
         if self._redesigned:
             flags |= _REDESIGNED
@@ -363,7 +367,9 @@ class BeatupController:
                 self._begin_stop(stamp, law)
                 replanned = True
                 flags |= _REPLANNED
-            elif self._feedback.mode == 'closed_loop':
+            elif self._feedback.mode == 'closed_loop' and (
+                    recorded or law.innovation < -self._feedback.impact_detection):
+                # (the test _take_impact starts with, done here: most periods have no impact)
                 impact = self._take_impact(recorded, stamp, th, om, theta, omega)
                 if impact:
                     flags |= impact
@@ -372,17 +378,18 @@ class BeatupController:
                     flags |= _REPLANNED
             if late:
                 flags |= _LATE
-                self.counters['late'] += 1
+                counters['late'] += 1
         elif state == 'stopping':
             gen.advance(stamp, shaft_angle, shaft_speed)
             if gen.stopped:
                 self._state = 'stopped'
                 law.mode = 'off'
-        flags |= _STATE_FLAGS[self._state]
+        state = self._state
+        flags |= _STATE_FLAGS[state]
         # References: the tracked one at the stamp (feedback) and over [t + T, t + 2T], the
         # period the command is held over (feedforward, averaged over that period).
         J, c, K = self._J, self._c, self._K
-        if self._state in ('idle', 'stopped'):
+        if state == 'idle' or state == 'stopped':
             ref = nom = RefPoint(th, om, 0.0)
             ff = 0.0
         else:
@@ -398,25 +405,25 @@ class BeatupController:
             rm = tracked(stamp + 1.5 * T)
             r2 = tracked(t2)
             self._cache = (version, t1, r1, t2, r2)
-            ff = (J * (r2.velocity - r1.velocity) / T + c * (r2.position - r1.position) / T
-                  + K * (r1.position + 4.0 * rm.position + r2.position) / 6.0)
+            ff = held_feedforward(J, c, K, T, r1[0], r1[1], rm[0], r2[0], r2[1])
             if replanned:
                 th, om = law.theta_hat, law.omega_hat
                 ref = RefPoint(th, om, (law.applied - c * om - K * th) / J)
             else:
                 ref = c_r1 if same and abs(c_t1 - stamp) < tol else tracked(stamp)
-            nom = ref if gen.rejoined and not replanned else gen.nominal(stamp)
-        torque = law.command(ref.position, ref.velocity, ff)
+            nom = ref if gen._override is None and not replanned else gen.nominal(stamp)
+        rp, rv, ra = ref
+        torque = law.command(rp, rv, ff)
         if law.saturated:
             flags |= _SATURATED
-            self.counters['saturated'] += 1
+            counters['saturated'] += 1
         if law.clamped:
             flags |= _CLAMPED
-        return Command(
-            torque, ReferencePoint(ref.position, ref.velocity, ref.acceleration, ff),
-            ReferencePoint(nom.position, nom.velocity, nom.acceleration,
-                           J * nom.acceleration + c * nom.velocity + K * nom.position),
-            flags)
+        np_, nv, na = nom
+        # tuple.__new__: the NamedTuples without their Python-level __new__ (same objects).
+        return _tuple_new(Command, (
+            torque, _tuple_new(ReferencePoint, (rp, rv, ra, ff)),
+            _tuple_new(ReferencePoint, (np_, nv, na, J * na + c * nv + K * np_)), flags))
 
     def _take_impact(self, recorded: bool, stamp: float, th: float, om: float, theta: float,
                      omega: float) -> int:

@@ -38,7 +38,25 @@ from __future__ import annotations
 from beatup_control.design import Design
 from beatup_control.params import MODES
 
-__all__ = ['ControlLaw']
+__all__ = ['ControlLaw', 'held_feedforward', 'zoh_predict']
+
+
+def held_feedforward(J, c, K, T, p1, v1, pm, p2, v2):  # noqa: ANN001, ANN201
+    """Return the feedforward torque averaged over a held period ``[t1, t2]``, ``T`` long.
+
+    ``J Δθ'ref / T + c Δθref / T + K mean(θref)`` with the mean by Simpson's rule from the
+    reference at ``t1`` (``p1``, ``v1``), at the mid-period (``pm``) and at ``t2`` (``p2``,
+    ``v2``): the torque that, held over the period, changes the reference's velocity by
+    exactly its change (see :mod:`beatup_control.controller`). Floats or numpy arrays alike,
+    in one order of operations, so that :meth:`~beatup_control.controller.BeatupController.
+    update` and the batch mode (:mod:`beatup_control.batch`) give the same bits.
+    """
+    return J * (v2 - v1) / T + c * (p2 - p1) / T + K * (p1 + 4.0 * pm + p2) / 6.0
+
+
+def zoh_predict(p11, p12, p21, p22, g1, g2, theta, omega, u):  # noqa: ANN001, ANN201
+    """Return the state one period on, ``Φ x + Γ u``: floats or numpy arrays alike."""
+    return (p11 * theta + p12 * omega + g1 * u, p21 * theta + p22 * omega + g2 * u)
 
 
 class ControlLaw:
@@ -156,9 +174,8 @@ class ControlLaw:
 
     def predict(self) -> tuple[float, float]:
         """Return the state predicted at the next period from the estimate and applied torque."""
-        th, om, u = self.theta_hat, self.omega_hat, self.applied
-        return (self._p11 * th + self._p12 * om + self._g1 * u,
-                self._p21 * th + self._p22 * om + self._g2 * u)
+        return zoh_predict(self._p11, self._p12, self._p21, self._p22, self._g1, self._g2,
+                           self.theta_hat, self.omega_hat, self.applied)
 
     def observe(self, theta: float, omega: float) -> tuple[float, float]:
         """Fuse the measured angle [rad] and velocity [rad/s] of this period into the estimate.
@@ -202,25 +219,26 @@ class ControlLaw:
         self.clamped = False
         if mode == 'closed_loop':
             old = self._old
-            states = -(self._kt * et + self._kw * ew + self._ku * self.feedback_prev)
+            fb_prev = self.feedback_prev
+            states = -(self._kt * et + self._kw * ew + self._ku * fb_prev)
             if old is not None:
                 ot, ow, kt, kw, ku, integral = old
                 old_u = feedforward + integral - (kt * (ot - ref_position)
                                                   + kw * (ow - ref_velocity)
-                                                  + ku * self.feedback_prev)
+                                                  + ku * fb_prev)
                 self.integral = old_u - feedforward - states
                 self._old = None
-            raw = feedforward + states + self.integral
+            integral = self.integral
+            raw = feedforward + states + integral
             u = limit if raw > limit else -limit if raw < -limit else raw
             step = -self._kq * self._period * et
             if (raw > limit and step > 0.0) or (raw < -limit and step < 0.0):
                 step = 0.0
                 self.clamped = True
-            new = self.integral + step
+            new = integral + step
             bound = self._int_limit
-            if (new > bound or new < -bound) and abs(new) > abs(self.integral):
-                new = self.integral if abs(self.integral) > bound else (
-                    bound if new > 0.0 else -bound)
+            if (new > bound or new < -bound) and abs(new) > abs(integral):
+                new = integral if abs(integral) > bound else (bound if new > 0.0 else -bound)
                 self.clamped = True
             self.integral = new
         elif mode == 'feedforward_only':

@@ -33,7 +33,7 @@ import numpy as np
 from beatup_control.controller import BeatupController
 from beatup_control.metrics import GOALS, PickMetrics, Summary, goals, pick_metrics, summarize
 from beatup_control.params import FeedbackParams, ProfileParams
-from beatup_sim.model import BeaterParams, ImpactRecord, LoomModel, ShaftParams
+from beatup_sim.model import TWO_PI, BeaterParams, ImpactRecord, LoomModel, ShaftParams
 from beatup_sim.schema import replace
 
 __all__ = ['Run', 'run', 'compare', 'markdown_table', 'main', 'SensorLike']
@@ -144,65 +144,64 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
     model = LoomModel(beater, shaft, T / substeps)
     ctrl = BeatupController(beater, profile, feedback, shaft_speed=shaft.speed)
     ctrl.start()
-    cols: dict[str, list[float]] = {k: [] for k in (
-        't', 'theta', 'omega', 'rp', 'rv', 'np', 'nv', 'torque', 'command', 'sa', 'ss',
-        'flags', 'ut')}
-    (t_, th_, om_, rp_, rv_, np_, nv_, tq_, cm_, sa_, ss_, fl_, ut_) = (
-        cols[k].append for k in cols)
+    # One row a period (t, θ, θ', reference p/v, nominal p/v, torque, command, shaft angle
+    # and speed, flags): one append instead of one per column; columns split at the end.
+    rows: list[tuple[float, ...]] = []
+    row_ = rows.append
+    ut: list[float] = []
+    ut_ = ut.append
     impacts: list[ImpactRecord] = []
     pending: list[ImpactRecord] = []
     held = 0.0
     k = 0
     shown = -1
     update = ctrl.update
+    on_impact = ctrl.on_impact
+    step = model.step
+    shaft_ = model.shaft
+    steps = range(substeps)
+    rate = feedback.control_rate
     clock = update_clock
     while True:
-        stamp = k / feedback.control_rate  # as the ROS stamp k * period_ns / 1e9
-        theta, omega = model.theta, model.omega
+        stamp = k / rate  # as the ROS stamp k * period_ns / 1e9
+        theta = true_theta = model.theta
+        omega = true_omega = model.omega
         if sensor is not None:
             theta, omega = sensor.position(theta), sensor.velocity(omega)
-        if impacts_first:
+        if pending and impacts_first:
             for record in pending:
-                ctrl.on_impact(record)
-        angle, speed = model.shaft.angle, model.shaft.speed
+                on_impact(record)
+        angle, speed = shaft_.angle, shaft_.speed
         if time_updates:
             t0 = clock()
             cmd = update(stamp, theta, omega, angle, speed)
             ut_(clock() - t0)
         else:
             cmd = update(stamp, theta, omega, angle, speed)
-        if not impacts_first:
+        if pending and not impacts_first:
             for record in pending:
-                ctrl.on_impact(record)
-        t_(stamp)
-        th_(model.theta)
-        om_(model.omega)
-        ref, nom = cmd.reference, cmd.nominal
-        rp_(ref.position)
-        rv_(ref.velocity)
-        np_(nom.position)
-        nv_(nom.velocity)
-        tq_(held)
-        cm_(cmd.torque)
-        sa_(angle)
-        ss_(speed)
-        fl_(cmd.flags)
-        if model.shaft.pick >= picks:
+                on_impact(record)
+        torque, ref, nom, flags = cmd
+        row_((stamp, true_theta, true_omega, ref[0], ref[1], nom[0], nom[1], held, torque,
+              angle, speed, flags))
+        if shaft_.angle // TWO_PI >= picks:  # shaft_.pick, inlined
             break  # this first sample of pick `picks` completes the last pick
         pending = []
-        for _ in range(substeps):
-            pending.extend(model.step(held))
-        impacts.extend(pending)
-        held = cmd.torque
+        for _ in steps:
+            records = step(held)
+            if records:
+                pending.extend(records)
+        if pending:
+            impacts.extend(pending)
+        held = torque
         k += 1
-        if progress is not None and model.shaft.pick != shown:
-            shown = model.shaft.pick
+        if progress is not None and shaft_.pick != shown:
+            shown = shaft_.pick
             progress(shown, picks)
-    a = {key: np.asarray(val) for key, val in cols.items()}
-    return Run(a['t'], a['theta'], a['omega'], a['rp'], a['rv'], a['np'], a['nv'],
-               a['torque'], a['command'], a['sa'], a['ss'], a['flags'].astype(np.int64),
-               impacts, a['ut'] if time_updates else None, beater, shaft, profile, feedback,
-               dict(ctrl.counters))
+    a = np.array(rows, dtype=float).T.copy()
+    return Run(a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10],
+               a[11].astype(np.int64), impacts, np.asarray(ut) if time_updates else None,
+               beater, shaft, profile, feedback, dict(ctrl.counters))
 
 
 def compare(picks_per_minute: float, picks: int, run_up_time: float = 0.0,

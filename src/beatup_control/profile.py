@@ -61,6 +61,9 @@ STAGES = ('idle', 'wait', 'rise', 'return', 'stop')
 _IDLE, _WAIT, _RISE, _RETURN, _STOP = range(5)
 
 
+_tuple_new = tuple.__new__
+
+
 class RefPoint(NamedTuple):
     """One point of a reference: position [rad], velocity [rad/s], acceleration [rad/s²]."""
 
@@ -140,7 +143,7 @@ class Segment:
             before = self.before
             return start if before is None or t == self.t0 else before.at(t)
         p, v, a = self.trajectory.at_time(dt)
-        return RefPoint(p[0], v[0], a[0])
+        return _tuple_new(RefPoint, (p[0], v[0], a[0]))  # RefPoint(...) without its __new__
 
 
 class _Planner:
@@ -422,7 +425,12 @@ class DrrdGenerator:
         override = self._override
         if override is not None and (t < override.t1 or self._stage == _STOP):
             return override.at(t)
-        return self.nominal(t)
+        rise = self._rise  # nominal(t), inlined
+        if rise is None:
+            return self._rest
+        if t < rise.t1:
+            return rise.at(t)
+        return self._ret.at(t)  # type: ignore[union-attr]
 
     @property
     def stopped(self) -> bool:

@@ -201,6 +201,16 @@ class MainShaft:
         self.speed = 0.0 if params.run_up_time > 0.0 else params.speed
 
     @property
+    def params(self) -> ShaftParams:
+        """The shaft parameters in force."""
+        return self._params
+
+    @params.setter
+    def params(self, params: ShaftParams) -> None:
+        self._params = params
+        self._target = params.speed  # the set speed, read every step
+
+    @property
     def pick(self) -> int:
         """Completed revolutions, the number of the pick in progress (from 0)."""
         return int(self.angle // TWO_PI)
@@ -212,7 +222,7 @@ class MainShaft:
 
     def advance(self, h: float) -> None:
         """Turn the shaft through ``h`` seconds, ramping the speed toward the set speed."""
-        target = self.params.speed
+        target = self._target
         if self.speed == target:
             self.angle += target * h
             return
@@ -268,6 +278,10 @@ class LoomModel:
     def _set_beater(self, beater: BeaterParams) -> None:
         self._beater = beater
         self._step = transition(beater.inertia, beater.damping, beater.shaft_stiffness, self.dt)
+        # Read every step: the torque limit and the fell (plus the tolerance left on it).
+        self._limit = beater.torque_limit
+        self._fell = beater.fell_position
+        self._fell_limit = beater.fell_position + beater.fell_tolerance
 
     def schedule(self, beater: BeaterParams | None = None,
                  shaft: ShaftParams | None = None) -> None:
@@ -301,19 +315,46 @@ class LoomModel:
 
     def step(self, torque: float) -> list[ImpactRecord]:
         """Advance one step ``dt`` with ``torque`` [N·m] held; return the impacts in it."""
-        u = self.saturate(float(torque))
+        # saturate(), inlined (the hot path of every simulation).
+        torque = float(torque)
+        if not math.isfinite(torque):
+            raise ValueError(f'torque {torque!r} N*m is not finite; it never enters the state')
+        limit = self._limit
+        u = limit if torque > limit else -limit if torque < -limit else torque
         self.applied_torque = u
-        pick_before = self.shaft.pick
-        impacts = self._advance_beater(u, self.dt)
-        self.shaft.advance(self.dt)
-        self.time += self.dt
-        if self._pending and (self._pending_due or self.shaft.pick != pick_before):
+        dt = self.dt
+        shaft = self.shaft
+        if not self._pending:
+            impacts = self._advance_beater(u, dt)
+            target = shaft._target
+            if shaft.speed == target:  # shaft.advance(dt) at the set speed, inlined
+                shaft.angle += target * dt
+            else:
+                shaft.advance(dt)
+            self.time += dt
+            return impacts
+        pick_before = shaft.pick
+        impacts = self._advance_beater(u, dt)
+        shaft.advance(dt)
+        self.time += dt
+        if self._pending and (self._pending_due or shaft.pick != pick_before):
             self._pending_due = not self._apply_pending()
         return impacts
 
     # -- beater stepping with the unilateral fell --------------------------------------
 
     def _advance_beater(self, u: float, h: float) -> list[ImpactRecord]:
+        if h == self.dt:
+            # The common step: free motion over the whole step, no crossing of the fell.
+            theta, omega = self.theta, self.omega
+            p11, p12, p21, p22, g1, g2 = self._step
+            th1 = p11 * theta + p12 * omega + g1 * u
+            if th1 <= self._fell_limit:
+                om1 = p21 * theta + p22 * omega + g2 * u
+                if th1 > self._fell:  # within tolerance: rest on the fell
+                    th1, om1 = self._fell, min(om1, 0.0)
+                self.theta, self.omega = th1, om1
+                return []
         p = self._beater
         fell = p.fell_position
         theta, omega = self.theta, self.omega
