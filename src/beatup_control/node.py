@@ -441,6 +441,8 @@ class BeatupControllerNode(LifecycleNode):
                                  hardware_id=_HARDWARE_ID)
 
     def _on_diagnostics(self) -> None:
+        if self._timer is None:
+            return  # a tick the executor had queued before cleanup destroyed the timer
         array = DiagnosticArray(status=[self.diagnostics()])
         array.header.stamp = self.get_clock().now().to_msg()
         self._diag_pub.publish(array)
