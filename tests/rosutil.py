@@ -9,6 +9,7 @@ tests/conftest.py.
 from __future__ import annotations
 
 import contextlib
+import selectors
 import time
 
 import rclpy
@@ -77,3 +78,17 @@ def levels_of(status):
 
 def values_of(status) -> dict[str, str]:
     return {kv.key: kv.value for kv in status.values}
+
+
+def read_until(proc, text: str, timeout: float) -> str:
+    """Read a subprocess's stdout line by line until ``text`` shows up or ``timeout`` passes."""
+    seen, deadline = '', time.monotonic() + timeout
+    with selectors.DefaultSelector() as sel:
+        sel.register(proc.stdout, selectors.EVENT_READ)
+        while text not in seen and time.monotonic() < deadline:
+            if sel.select(timeout=0.1):
+                line = proc.stdout.readline()
+                if not line:
+                    break
+                seen += line
+    return seen

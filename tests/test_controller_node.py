@@ -18,7 +18,6 @@ import dataclasses
 import math
 import os
 from pathlib import Path
-import selectors
 import signal
 import subprocess
 import sys
@@ -33,7 +32,7 @@ from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 import rosutil
-from rosutil import levels_of, values_of
+from rosutil import levels_of, read_until, values_of
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory
@@ -738,18 +737,6 @@ def _status_of_a_configured_node():
         return ctl.diagnostics()
 
 
-def _read_until(proc, text: str, timeout: float) -> str:
-    seen, deadline = '', time.monotonic() + timeout
-    with selectors.DefaultSelector() as sel:
-        sel.register(proc.stdout, selectors.EVENT_READ)
-        while text not in seen and time.monotonic() < deadline:
-            if sel.select(timeout=0.1):
-                line = proc.stdout.readline()
-                if not line:
-                    break
-                seen += line
-    return seen
-
 
 def test_executable_configures_activates_and_exits_cleanly_on_sigint():
     exe = Path(sys.executable).parent / 'beatup_controller'
@@ -759,7 +746,7 @@ def test_executable_configures_activates_and_exits_cleanly_on_sigint():
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         env=dict(os.environ, PYTHONUNBUFFERED='1'))
     try:
-        seen = _read_until(proc, 'DRRD starts with the next pick', timeout=30.0)
+        seen = read_until(proc, 'DRRD starts with the next pick', timeout=30.0)
         assert 'feedback designed' in seen and 'DRRD starts' in seen, seen
         with session() as ros:
             rec = ros.recorder()

@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
-import selectors
 import signal
 import subprocess
 import sys
@@ -25,7 +24,7 @@ from rclpy.context import Context
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 import rosutil
-from rosutil import levels_of, values_of
+from rosutil import levels_of, read_until, values_of
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
@@ -435,24 +434,12 @@ def _loom_sim(*ros_args, executor: str = 'events'):
                                      BEATUP_EXECUTOR=executor))
 
 
-def _read_until(proc, text: str, timeout: float) -> str:
-    seen, deadline = '', time.monotonic() + timeout
-    with selectors.DefaultSelector() as sel:
-        sel.register(proc.stdout, selectors.EVENT_READ)
-        while text not in seen and time.monotonic() < deadline:
-            if sel.select(timeout=0.1):
-                line = proc.stdout.readline()
-                if not line:
-                    break
-                seen += line
-    return seen
-
 
 @pytest.mark.parametrize('executor', ['events', 'single'])
 def test_executable_runs_until_sigint_and_exits_cleanly(executor):
     proc = _loom_sim('-p', 'mode:=lockstep', '-r', '__ns:=/loom_exe', executor=executor)
     try:
-        seen = _read_until(proc, 'lockstep: state 1000 Hz', timeout=20.0)
+        seen = read_until(proc, 'lockstep: state 1000 Hz', timeout=20.0)
         assert 'lockstep: state 1000 Hz' in seen, seen
         time.sleep(0.3)  # let it reach the executor's spin
         proc.send_signal(signal.SIGINT)
