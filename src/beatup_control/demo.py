@@ -37,7 +37,7 @@ from beatup_control.record import DEFAULT_TOPICS, BagRecorder
 from beatup_control.report import write_report
 from beatup_sim.config import config_file
 from beatup_sim.executors import make_executor
-from beatup_sim.interfaces import JOINT_COMMANDS, JOINT_STATES, QOS, REFERENCE
+from beatup_sim.interfaces import IMPACT, JOINT_STATES, QOS
 from beatup_sim.model import TWO_PI
 from beatup_sim.node import LoomSimNode
 from beatup_sim.paper_cli import table1
@@ -136,16 +136,17 @@ def run_scenario(args: argparse.Namespace, control_mode: str, bag: Path,
         executor.add_node(watch.node)
         heard = recorder.matched
         if args.processes:
-            # The controller first, and the loom only once the recorder is matched with the
-            # controller: a lockstep loom steps as soon as it is answered. The loom then
-            # meets the controller and the recorder at about the same time; DDS discovery
-            # across processes gives no order, so the recorder may miss the first few states
-            # (the in-process default has no such race).
-            procs.append(_spawn('beatup_controller', ctl_p))
-            _spin_until(executor, lambda: heard(JOINT_COMMANDS) > 0 and heard(REFERENCE) > 0,
-                        30.0, 'the controller')
+            # The loom first, and the controller only once the recorder is matched with the
+            # loom's topics (match level, not just seen on the graph): a lockstep loom waits
+            # for its first command, so every state and impact is recorded. Started the
+            # other way round the recorder was seen to stop receiving the loom after a few
+            # messages in about one run in four. The controller's first commands can still
+            # reach the loom before the recorder has matched them (DDS discovery across
+            # processes gives no order): the demo warns when a bag is short.
             procs.append(_spawn('loom_sim', loom_p))
-            _spin_until(executor, lambda: heard(JOINT_STATES) > 0, 30.0, 'the loom')
+            _spin_until(executor, lambda: heard(JOINT_STATES) > 0 and heard(IMPACT) > 0,
+                        30.0, 'the loom')
+            procs.append(_spawn('beatup_controller', ctl_p))
         else:
             sim = LoomSimNode(context=ctx, cli_args=_params_files(),
                               parameter_overrides=_parameters(loom_p))
@@ -169,7 +170,7 @@ def run_scenario(args: argparse.Namespace, control_mode: str, bag: Path,
             raise TimeoutError(f'{control_mode}: {args.picks} picks not reached within '
                                f'{args.timeout:g} s')
         progress(args.picks)
-        for proc in reversed(procs):  # the loom first: the controller then falls quiet
+        for proc in procs:  # the loom first: the controller then falls quiet
             _stop(proc)
         if nodes:
             nodes[0].hold()  # the loom stops stepping: the graph falls quiet
@@ -321,17 +322,22 @@ def run_all(args: argparse.Namespace, bags: list[Path]) -> list[dict[str, Any]]:
 def format_counts_line(mode: str, run: dict[str, Any]) -> str:
     """One line per run: the loom's impact count and the bag's message count per topic.
 
-    A bag holding clearly fewer states than commands (each command answers one state) gets a
-    warning line: the recorder missed messages.
+    A bag holding clearly fewer states, commands or references than the others (each period
+    has one of each) gets a warning line: the recorder missed messages.
     """
     impacts = '' if run['impacts'] is None else f'loom counted {run["impacts"]} impacts; '
     counts = run['counts']
     line = f'  {mode}: {impacts}bag: ' + ', '.join(f'{t} {n}' for t, n in counts.items())
-    states = next((n for t, n in counts.items() if t.endswith('/joint_states')), 0)
-    commands = next((n for t, n in counts.items() if t.endswith('/joint_commands')), 0)
-    if states < 0.99 * commands:
-        line += (f'\n  WARNING: {mode}: the bag holds {states} states for {commands} commands: '
-                 'the recorder missed messages (seen with --processes, see README); '
+    def count(name: str) -> int:
+        return next((n for t, n in counts.items() if t.endswith(name)), 0)
+
+    # One state, command and reference a period; a waiting lockstep loom resends its state,
+    # so a few states more than commands are normal.
+    states, commands, refs = count('/joint_states'), count('/joint_commands'), count(
+        '/beater/reference')
+    if states < commands - 2 or abs(commands - refs) > 2 or commands < 0.98 * states:
+        line += (f'\n  WARNING: {mode}: the bag holds {states} states, {commands} commands and '
+                 f'{refs} references: the recorder missed messages (--processes, see README); '
                  'its numbers below are incomplete')
     return line
 
