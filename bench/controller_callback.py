@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     from beatup_control.params import FeedbackParams, ProfileParams
     from beatup_sim.interfaces import encode_impact
     from beatup_sim.model import BeaterParams, ShaftParams
-    from beatup_sim.ros_io import decode_state, fill_state, new_state_message
+    from beatup_sim.ros_io import decode_state, fill_reference, fill_state, new_state_message
 
     beater, shaft = BeaterParams(), ShaftParams()
     r = run(beater, shaft, picks=args.picks)
@@ -116,13 +116,8 @@ def main(argv: list[str] | None = None) -> int:
             cmd_msg.effort[0] = cmd.torque
             cmd_pub.publish(cmd_msg)
             t3 = clock()
-            ref_msg.header.stamp = msg.header.stamp
-            for point, value in zip(ref_msg.points, (cmd.reference, cmd.nominal)):
-                point.positions[0] = value.position
-                point.velocities[0] = value.velocity
-                point.accelerations[0] = value.acceleration
-                point.effort[0] = value.feedforward
-            ref_pub.publish(ref_msg)
+            ref_pub.publish(fill_reference(ref_msg, msg.header.stamp, cmd.reference,
+                                           cmd.nominal))
             t4 = clock()
             log.append(k / 1000.0, state.beater_position, state.beater_velocity,
                        cmd.nominal.position, cmd.nominal.velocity, cmd.torque,

@@ -41,7 +41,7 @@ from rclpy.clock import ClockType
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
-from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+from trajectory_msgs.msg import JointTrajectory
 
 from beatup_control.controller import BeatupController, Flags
 from beatup_control.design import DesignRefused, design
@@ -51,7 +51,6 @@ from beatup_control.params import FeedbackParams, ProfileParams
 from beatup_control.profile import InfeasibleProfile, nominal_drrd
 from beatup_sim.executors import run_node
 from beatup_sim.interfaces import (
-    BEATER_JOINT,
     DIAGNOSTICS,
     EFFORT_COMMANDS,
     IMPACT,
@@ -68,7 +67,9 @@ from beatup_sim.ros_io import (
     RejectionCounter,
     decode_state,
     diagnostic_status,
+    fill_reference,
     new_command_message,
+    new_reference_message,
 )
 from beatup_sim.ros_params import ParameterBinding
 from beatup_sim.schema import ParameterError
@@ -134,9 +135,7 @@ class BeatupControllerNode(LifecycleNode):
         self._log = PickLog()
         self._cmd = new_command_message()
         self._effort = Float64MultiArray(data=[0.0])
-        self._ref = JointTrajectory(joint_names=[BEATER_JOINT], points=[
-            JointTrajectoryPoint(positions=[0.0], velocities=[0.0], accelerations=[0.0],
-                                 effort=[0.0]) for _ in range(2)])
+        self._ref = new_reference_message()
         if p.autostart:
             if self.trigger_configure() == _SUCCESS:
                 self.trigger_activate()
@@ -335,14 +334,8 @@ class BeatupControllerNode(LifecycleNode):
         self._last_torque = cmd.torque
         self._publish_command(msg.header.stamp, cmd.torque)
         if p.publish_reference:
-            ref = self._ref
-            ref.header.stamp = msg.header.stamp
-            for point, value in zip(ref.points, (cmd.reference, cmd.nominal)):
-                point.positions[0] = value.position
-                point.velocities[0] = value.velocity
-                point.accelerations[0] = value.acceleration
-                point.effort[0] = value.feedforward
-            self._ref_pub.publish(ref)
+            self._ref_pub.publish(
+                fill_reference(self._ref, msg.header.stamp, cmd.reference, cmd.nominal))
         if cmd.flags & Flags.RUNNING:
             self._log.append(t, state.beater_position, state.beater_velocity,
                              cmd.nominal.position, cmd.nominal.velocity, cmd.torque,

@@ -36,7 +36,7 @@ from beatup_control.params import FeedbackParams, ProfileParams
 from beatup_sim.model import TWO_PI, BeaterParams, ImpactRecord, LoomModel, ShaftParams
 from beatup_sim.schema import replace
 
-__all__ = ['Run', 'run', 'compare', 'markdown_table', 'main', 'SensorLike']
+__all__ = ['Run', 'run', 'compare', 'markdown_table', 'main', 'SensorLike', 'ROWS', 'format_value']
 
 
 class SensorLike(Protocol):
@@ -220,7 +220,8 @@ def compare(picks_per_minute: float, picks: int, run_up_time: float = 0.0,
     return out
 
 
-def _fmt(value: float, spec: str) -> str:
+def format_value(value: float, spec: str) -> str:
+    """Format a table value: ``n/a`` for NaN, ``never`` for inf, else ``format(value, spec)``."""
     if isinstance(value, float) and math.isnan(value):
         return 'n/a'
     if isinstance(value, float) and math.isinf(value):
@@ -255,7 +256,7 @@ def markdown_table(results: dict[str, dict[str, Run]], torque_limit: float | Non
     head = '| metric | unit | ' + ' | '.join(f'{n} {m}' for n, m, _ in columns) + ' |'
     lines = [head, '|---|---|' + '---|' * len(columns)]
     for label, unit, get, spec in ROWS:
-        cells = ' | '.join(_fmt(get(s), spec) for _, _, s in columns)
+        cells = ' | '.join(format_value(get(s), spec) for _, _, s in columns)
         lines.append(f'| {label} | {unit} | {cells} |')
     if torque_limit is not None:
         checks = [goals(s, torque_limit) for _, _, s in columns]

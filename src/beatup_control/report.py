@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 import dataclasses
-import math
 from pathlib import Path
 import sys
 
@@ -40,7 +39,7 @@ import numpy as np
 
 from beatup_control.bagdata import BagData, read_bags
 from beatup_control.metrics import GOALS, PickMetrics, Summary, goals, pick_metrics, summarize
-from beatup_control.offline import ROWS
+from beatup_control.offline import ROWS, format_value
 from beatup_sim import paper
 from beatup_sim.model import BeaterParams
 
@@ -127,15 +126,6 @@ def _on(t: np.ndarray, t_src: np.ndarray, values: np.ndarray) -> np.ndarray:
     hit = np.abs(ts[idx] - t) <= 1e-9 * np.maximum(1.0, np.abs(t))
     out[hit] = vs[idx[hit]]
     return out
-
-
-def format_value(value: float, spec: str) -> str:
-    """Format a table value: ``n/a`` for NaN, ``never`` for inf (as ``beatup_offline``)."""
-    if isinstance(value, float) and math.isnan(value):
-        return 'n/a'
-    if isinstance(value, float) and math.isinf(value):
-        return 'never'
-    return format(value, spec)
 
 
 @dataclasses.dataclass(frozen=True)

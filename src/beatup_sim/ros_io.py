@@ -41,6 +41,7 @@ from typing import Any, NamedTuple
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from beatup_sim.interfaces import BEATER_JOINT, COMMAND_JOINTS, SHAFT_JOINT, STATE_JOINTS
 
@@ -52,6 +53,7 @@ __all__ = [
     'check_awaited_stamp', 'limit_effort', 'command_from_arrays', 'state_from_arrays',
     'stamp_to_ns', 'ns_to_stamp', 'decode_command', 'decode_state',
     'new_state_message', 'fill_state', 'new_command_message', 'fill_command',
+    'new_reference_message', 'fill_reference',
     'RejectionCounter', 'Watchdog', 'LEVELS', 'diagnostic_status', 'format_value',
 ]
 
@@ -367,6 +369,30 @@ def fill_command(msg: JointState, stamp_ns: int, torque: float) -> JointState:
     """
     ns_to_stamp(stamp_ns, msg.header.stamp)
     msg.effort[0] = torque
+    return msg
+
+
+def new_reference_message(joint: str = BEATER_JOINT) -> JointTrajectory:
+    """Return a `beater/reference` message, two one-joint points (tracked, nominal), reusable."""
+    return JointTrajectory(joint_names=[joint], points=[
+        JointTrajectoryPoint(positions=[0.0], velocities=[0.0], accelerations=[0.0],
+                             effort=[0.0]) for _ in range(2)])
+
+
+def fill_reference(msg: JointTrajectory, stamp: Time, tracked: Any, nominal: Any
+                   ) -> JointTrajectory:
+    """Fill a message from :func:`new_reference_message` in place and return it.
+
+    ``tracked`` and ``nominal`` have ``position``, ``velocity``, ``acceleration`` and
+    ``feedforward`` (``beatup_control.controller.ReferencePoint``); ``stamp`` is the stamp of
+    the state answered.
+    """
+    msg.header.stamp = stamp
+    for point, value in zip(msg.points, (tracked, nominal)):
+        point.positions[0] = value.position
+        point.velocities[0] = value.velocity
+        point.accelerations[0] = value.acceleration
+        point.effort[0] = value.feedforward
     return msg
 
 
