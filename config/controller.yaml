@@ -39,6 +39,9 @@ beatup_controller:
     autostart: true                 # -
     state_timeout: 0.05             # s (live)
     safe_torque: 0.0                # N*m (live)
+    plausible_position: 10.0        # rad (live)
+    plausible_velocity: 10000.0     # rad/s (live)
+    resync_gap: 0.05                # s (live)
     mirror_effort_commands: false   # -
     publish_reference: true         # - (live)
     diagnostics_rate: 1.0           # Hz

@@ -11,8 +11,9 @@ loom_sim:
     mode: realtime                  # realtime | lockstep
     sim_rate: 2000.0                # Hz
     state_rate: 1000.0              # Hz
-    command_timeout: 0.05           # s (live)
+    command_timeout: 0.003          # s (live)
     safe_torque: 0.0                # N*m (live)
+    safe_damping: 5.0               # N*m*s/rad (live)
     max_command: 1000.0             # N*m
     encoder_counts: 0               # counts/rev (live)
     velocity_noise: 0.0             # rad/s (live)
@@ -20,6 +21,8 @@ loom_sim:
     diagnostics_rate: 1.0           # Hz
     max_catch_up: 10                # periods
     lockstep_resend: 0.5            # s
+    drop_states: 0.0                # - (live)
+    drop_seed: 1                    # -
 /**:
   ros__parameters:
     # beater and fell (beatup_sim.model.BeaterParams)

@@ -533,7 +533,9 @@ def test_bad_states_are_refused_counted_and_never_reach_the_controller():
     safe = 0.5
     with session() as ros:
         rec = ros.recorder()
-        ctl = ros.controller(use_sim_time=False, safe_torque=safe, diagnostics_rate=20.0)
+        # A long state_timeout: the supervision (tested below) must not answer the pauses.
+        ctl = ros.controller(use_sim_time=False, safe_torque=safe, diagnostics_rate=20.0,
+                             state_timeout=1.0)
         feeder = Feeder(ros)
         wait_matched((feeder.states, 2), (ctl._cmd_pub, 1), (feeder.impacts, 2))
         controller = ctl.controller
@@ -564,7 +566,7 @@ def test_bad_states_are_refused_counted_and_never_reach_the_controller():
             (ros_io.LENGTH_MISMATCH, dict(position=(0.0,))),
             (ros_io.LENGTH_MISMATCH, dict(velocity=())),
             (ros_io.LENGTH_MISMATCH, dict(effort=(0.0, 0.0, 0.0))),
-            (ros_io.FUTURE_STAMP, dict(stamp_ns=feeder.now() + 10**9)),
+            (ros_io.FUTURE_STAMP, dict(stamp_ns=feeder.now() + 10 * 10**9)),
         ]
         for i, (reason, fields) in enumerate(bad, start=1):
             before = ctl.rejections[reason]

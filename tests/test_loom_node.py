@@ -276,7 +276,8 @@ def test_lockstep_runs_with_the_same_seed_give_identical_streams():
 
 def test_watchdog_trips_within_timeout_plus_one_period_and_recovers(ros):
     period, timeout, safe = 5 * MS, 100 * MS, -0.5
-    sim = ros.sim(state_rate=200.0, sim_rate=1000.0, command_timeout=0.1, safe_torque=safe)
+    sim = ros.sim(state_rate=200.0, sim_rate=1000.0, command_timeout=0.1, safe_torque=safe,
+                  safe_damping=0.0)  # torque off: the brake has its own test
     answering = [True]
     probe = ros.probe(lambda s: 1.0 if answering[0] else None)
     assert ros.spin_until(lambda: len(probe.sent) >= 30)

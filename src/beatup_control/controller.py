@@ -20,6 +20,14 @@ API
 ``update(stamp, theta, omega, shaft_angle, shaft_speed) -> Command``
     Once per state message (state k, stamp in seconds); returns the command answering it, to
     be applied over the period starting at state k+1 (docs/CONTRACT.md).
+``skip(periods)``
+    States that never arrived (lost messages): the estimate is carried over the gap with the
+    command the drive held through it, so the next update compares the measurement with a
+    prediction of its own instant.
+``restart()``
+    Forget the time line (a loom restarted, a clock jump): estimate, integral, pending
+    impacts and schedule; a controller that was running starts again as after
+    :meth:`start`, synchronised to the next pick of the new time line.
 ``on_impact(record)``
     An impact record (``beatup_sim.model.ImpactRecord`` or anything with ``time`` in the
     stamps' time base): the first update whose stamp is at or after ``record.time`` restarts
@@ -186,10 +194,11 @@ class BeatupController:
         self._cache: tuple[int, float, RefPoint, float, RefPoint] = (
             -1, math.nan, RefPoint(0.0, 0.0, 0.0), math.nan, RefPoint(0.0, 0.0, 0.0))
         self.counters = {'impacts': 0, 'replans': 0, 'detected': 0, 'duplicates': 0,
-                         'late': 0, 'saturated': 0, 'updates': 0}
+                         'late': 0, 'saturated': 0, 'updates': 0, 'skipped': 0,
+                         'restarts': 0}
         """Counts since construction: impact records, re-plans after impacts, impacts
         inferred from the state, records already handled by detection, late segments,
-        saturated commands, updates."""
+        saturated commands, updates, periods skipped (lost states), restarts."""
 
     def _set_model(self, beater: BeaterParams) -> None:
         self._J = beater.inertia
@@ -307,6 +316,28 @@ class BeatupController:
         self._start_requested = False
         if self._state == 'running':
             self._stop_requested = True
+
+    def skip(self, periods: int) -> None:
+        """Account for ``periods`` >= 1 control periods whose states never arrived."""
+        if periods > 0:
+            self._law.coast(periods)
+            self.counters['skipped'] += periods
+
+    def restart(self) -> None:
+        """Forget the time line; restart at the next update if running (module docstring)."""
+        running = self._state in ('running', 'stopping') or self._start_requested
+        law = ControlLaw(self._design, self._beater.torque_limit,
+                         self._feedback.integral_limit, 'off')
+        self._law = law
+        self._generator = DrrdGenerator(self._profile, self._beater, self._period)
+        self._impacts.clear()
+        self._last_replan = -math.inf
+        self._cache = (-1, math.nan, RefPoint(0.0, 0.0, 0.0), math.nan,
+                       RefPoint(0.0, 0.0, 0.0))
+        self._state = 'idle'
+        self._stop_requested = False
+        self._start_requested = running
+        self.counters['restarts'] += 1
 
     def on_impact(self, record: ImpactLike) -> None:
         """Take an impact record into account at the next update (see the module docstring)."""

@@ -20,9 +20,24 @@ to ``effort_controller/commands``; the tracked and nominal references go to
 ``beater/reference``. A state sent again with the stamp of the state answered last (the
 lockstep loom resends the state it waits on) is answered again with the same command and is
 not handed to the controller a second time. Impacts from ``beater/impact`` trigger the
-re-plan. Malformed, non-finite or stale states are refused and counted; on a stale state the
-node answers with the safe torque and reports ERROR. Per-pick metrics and loop timing are
-published on ``/diagnostics``.
+re-plan. Malformed, non-finite, implausible or stale states are refused and counted; on a
+stale state the node answers with the safe torque and reports ERROR. Per-pick metrics and loop
+timing are published on ``/diagnostics``.
+
+Faults (README "Faults"):
+
+- **no state for** ``state_timeout`` (the loom died, the link is down): a steady-clock
+  supervision timer marks the state stale, reports ERROR and, with the wall clock
+  (``use_sim_time`` false), publishes the safe torque once, stamped with the node's clock,
+  for a drive that latches its last command;
+- **lost states** (a gap of up to ``resync_gap`` in the stamps): the estimate is carried over
+  the missing periods (:meth:`BeatupController.skip`) and counted as ``missed_periods``;
+- **a new time line**: a state stamped more than ``resync_gap`` after the last one (a clock
+  jump forwards, a restarted realtime loom), or stamped before it once the state has been
+  stale (a restarted lockstep loom, sim time jumping backwards), restarts the controller
+  (:meth:`BeatupController.restart`): new time base, fresh estimate, the DRRD from the next
+  pick; counted as ``resyncs``. An earlier stamp while the state is fresh is refused as
+  ``stale`` (out of order), so an old message never rewinds the loop.
 
 Time: the controller's clock is ``(stamp - first stamp) / 1e9`` seconds, the correctly rounded
 value of the integer-nanosecond stamps, and impact times are put on the same base.
@@ -110,6 +125,8 @@ class BeatupControllerNode(LifecycleNode):
         self.stale_states = 0
         self.resent_states = 0
         self.missed_periods = 0
+        self.resyncs = 0
+        self.stale_events = 0
         self.last_metrics = None
         self.lifecycle_state = 'unconfigured'
         """Label of the lifecycle state (unconfigured, inactive, active, finalized)."""
@@ -120,10 +137,12 @@ class BeatupControllerNode(LifecycleNode):
         self._last_torque = 0.0
         self._last_state_wall = math.nan
         self._stale = False
+        self._quiet = False
         self._effort_pub = None
         self._pubs: list[Any] = []
         self._subs: list[Any] = []
         self._timer = None
+        self._watch = None
         # Opt-in timing (BEATUP_TRACE, bench/loop_latency.py); nothing is wrapped when off.
         self._trace = LoopTrace.from_env(self.get_fully_qualified_name())
         self._designed: tuple[Any, Any, Any] | None = None
@@ -206,7 +225,7 @@ class BeatupControllerNode(LifecycleNode):
         self._t0_ns = self._last_state_ns = None
         self._last_torque = 0.0
         self._shaft_speed = self._last_state_wall = math.nan
-        self._stale = False
+        self._stale = self._quiet = False
         self._compute = RingStats(p.timing_window)
         self._latency = RingStats(p.timing_window)
         self._log = PickLog()
@@ -244,6 +263,8 @@ class BeatupControllerNode(LifecycleNode):
         steady = RclpyClock(clock_type=ClockType.STEADY_TIME)
         self._timer = self.create_timer(1.0 / p.diagnostics_rate, self._on_diagnostics,
                                         clock=steady)
+        self._watch = self.create_timer(min(max(p.state_timeout / 2, 0.005), 0.5),
+                                        self._on_supervise, clock=steady)
         self.lifecycle_state = 'inactive'
         return _SUCCESS
 
@@ -270,9 +291,10 @@ class BeatupControllerNode(LifecycleNode):
             self.destroy_subscription(sub)
         for pub in self._pubs:
             self.destroy_publisher(pub)
-        if self._timer is not None:
-            self.destroy_timer(self._timer)
-        self._subs, self._pubs, self._timer = [], [], None
+        for timer in (self._timer, self._watch):
+            if timer is not None:
+                self.destroy_timer(timer)
+        self._subs, self._pubs, self._timer, self._watch = [], [], None, None
         self._effort_pub = None
         self.controller = None
         self._active = False
@@ -299,8 +321,14 @@ class BeatupControllerNode(LifecycleNode):
         p: ControllerNodeParams = self._params['node']
         now_ns = self.get_clock().now().nanoseconds
         timeout_ns = round(p.state_timeout * 1e9)
+        last = self._last_state_ns
+        # After state_timeout without a state an earlier stamp is a new time line (a restarted
+        # loom), not an old message.
         state = decode_state(msg, now_ns=now_ns, max_age_ns=timeout_ns,
-                             max_ahead_ns=timeout_ns, not_before_ns=self._last_state_ns)
+                             max_ahead_ns=timeout_ns,
+                             not_before_ns=None if self._quiet else last,
+                             max_position=p.plausible_position,
+                             max_velocity=p.plausible_velocity)
         if isinstance(state, Rejection):
             self.rejections.add(state)
             self.get_logger().warning(f'state refused: {state}', throttle_duration_sec=1.0)
@@ -311,20 +339,25 @@ class BeatupControllerNode(LifecycleNode):
                 self.stale_states += 1
                 self._publish_command(msg.header.stamp, p.safe_torque)
             return
-        self._stale = False
         stamp_ns = state.stamp_ns
-        if stamp_ns == self._last_state_ns:
+        if stamp_ns == last:
             # The state answered last, sent again (lockstep resend): answer it again with the
             # same command; the controller must see each state once.
             self.resent_states += 1
             self._publish_command(msg.header.stamp, self._last_torque)
             return
+        self._stale = self._quiet = False
+        if last is not None:
+            gap = stamp_ns - last
+            period_ns = 1e9 / ctl.feedback.control_rate
+            if gap < 0 or gap > p.resync_gap * 1e9:
+                self._resync(last, stamp_ns)
+            elif gap > 1.5 * period_ns:
+                missed = round(gap / period_ns) - 1
+                self.missed_periods += missed
+                ctl.skip(missed)
         if self._t0_ns is None:
             self._t0_ns = stamp_ns
-        last = self._last_state_ns
-        period_ns = 1e9 / ctl.feedback.control_rate
-        if last is not None and stamp_ns - last > 1.5 * period_ns:
-            self.missed_periods += round((stamp_ns - last) / period_ns) - 1
         self._last_state_ns = stamp_ns
         self._last_state_wall = time.monotonic()
         self._shaft_speed = state.shaft_velocity
@@ -343,6 +376,39 @@ class BeatupControllerNode(LifecycleNode):
         self._compute.add((time.perf_counter() - t_in) * 1e6)
         if not self._use_sim_time():
             self._latency.add((self.get_clock().now().nanoseconds - stamp_ns) * 1e-3)
+
+    def _resync(self, last_ns: int, stamp_ns: int) -> None:
+        """Restart the controller on a new time line, with a new time base."""
+        assert self.controller is not None
+        self.resyncs += 1
+        self.get_logger().warning(
+            f'new time line: state stamped {stamp_ns * 1e-9:.6f} s after '
+            f'{last_ns * 1e-9:.6f} s; controller restarted, DRRD from the next pick')
+        self.controller.restart()
+        self._t0_ns = None
+        self._log = PickLog()
+
+    def _on_supervise(self) -> None:
+        """Mark the state stale when none was accepted for state_timeout (steady clock).
+
+        With sim time a pause is no fault: the flag only lets the next state start a new
+        time line (a restarted lockstep loom); nothing is counted, logged or published.
+        """
+        if self._watch is None or self.controller is None or self._quiet:
+            return
+        p: ControllerNodeParams = self._params['node']
+        last = self._last_state_wall
+        if math.isnan(last) or time.monotonic() - last <= p.state_timeout:
+            return
+        self._quiet = True
+        if self._use_sim_time():
+            return  # sim time may pause: only the next stamp may start a new time line
+        self._stale = True
+        self.stale_events += 1
+        self.get_logger().error(
+            f'no joint_states for {time.monotonic() - last:.3f} s > state_timeout '
+            f'{p.state_timeout:g} s: state stale, holding safe torque {p.safe_torque:g} N*m')
+        self._publish_command(self.get_clock().now().to_msg(), p.safe_torque)
 
     def _use_sim_time(self) -> bool:
         return bool(self.get_parameter('use_sim_time').value)
@@ -388,10 +454,13 @@ class BeatupControllerNode(LifecycleNode):
         age = time.monotonic() - self._last_state_wall
         if ctl is None:
             level, message = 'WARN', 'not configured'
-        elif self._stale or (not math.isnan(age) and age > max(p.state_timeout, 1.0)):
-            level, message = 'ERROR', (
-                'state stale: holding safe torque' if self._stale else
-                f'no joint_states for {age:.2f} s')
+        elif self._stale and not self._use_sim_time():
+            level, message = 'ERROR', 'state stale: holding safe torque'
+        elif not math.isnan(age) and age > max(p.state_timeout, 1.0):
+            # With sim time a quiet loom may just be paused: a warning, not an error.
+            level, message = ('WARN', f'no joint_states for {age:.2f} s (sim time: the loom '
+                              f'is paused or gone)') if self._use_sim_time() else (
+                'ERROR', f'no joint_states for {age:.2f} s')
         elif math.isnan(age):
             level, message = 'WARN', 'waiting for joint_states'
         elif not self._active:
@@ -422,6 +491,8 @@ class BeatupControllerNode(LifecycleNode):
             'stale_states': self.stale_states,
             'resent_states': self.resent_states,
             'missed_periods': self.missed_periods,
+            'resyncs': self.resyncs,
+            'stale_events': self.stale_events,
             'compute_p50 [us]': self._compute.percentile(50),
             'compute_p99 [us]': self._compute.percentile(99),
             'latency_p50 [us]': self._latency.percentile(50),

@@ -30,6 +30,17 @@ class ControllerNodeParams:
         low=0.001, high=10.0, live=True)
     safe_torque: float = param(
         0.0, 'N*m', 'Torque commanded when the state is stale', low=-1e4, high=1e4, live=True)
+    plausible_position: float = param(
+        10.0, 'rad', 'A joint_states message with |beater position| above this is refused as '
+        'huge (implausible)', low=0.01, high=1e6, live=True)
+    plausible_velocity: float = param(
+        1e4, 'rad/s', 'A joint_states message with a beater or shaft |velocity| above this is '
+        'refused as huge (implausible)', low=1.0, high=1e9, live=True)
+    resync_gap: float = param(
+        0.05, 's', 'A state stamped more than this after the last one, or stamped before it '
+        'once the state has been stale, starts a new timeline: the controller restarts and '
+        'the DRRD begins with the next pick (shorter gaps are bridged by prediction)',
+        low=0.002, high=60.0, live=True)
     mirror_effort_commands: bool = param(
         False, '', 'Also publish each command on effort_controller/commands '
         '(std_msgs/Float64MultiArray) for a ros2_control forward command controller')

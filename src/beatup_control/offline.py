@@ -102,7 +102,8 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
         picks: int = 100, sim_rate: float = 2000.0, sensor: SensorLike | None = None,
         impacts_first: bool = True, time_updates: bool = False,
         update_clock: Callable[[], float] = time.perf_counter,
-        progress: Callable[[int, int], None] | None = None) -> Run:
+        progress: Callable[[int, int], None] | None = None,
+        drop: Callable[[], bool] | None = None) -> Run:
     """Run the loop until the shaft has completed ``picks`` picks.
 
     The last sample recorded is the first state of pick ``picks``, so the metrics see
@@ -130,6 +131,12 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
         ``time.thread_time`` (CPU time, which other processes on the machine inflate less).
     progress : callable, optional
         Called as ``progress(pick, picks)`` at each new pick.
+    drop : callable, optional
+        Lost states: called once for every state after the first (e.g. a
+        ``beatup_sim.faults.DropInjector``, as the loom node's ``drop_states``); True loses
+        it: no update, the command held for one more period, and the next state that gets
+        through is preceded by :meth:`BeatupController.skip`, as the controller node does.
+        The row of a lost state holds the references at its stamp and the held command.
 
     """
     beater = beater or BeaterParams()
@@ -153,6 +160,7 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
     impacts: list[ImpactRecord] = []
     pending: list[ImpactRecord] = []
     held = 0.0
+    lost = 0
     k = 0
     shown = -1
     update = ctrl.update
@@ -168,10 +176,28 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
         omega = true_omega = model.omega
         if sensor is not None:
             theta, omega = sensor.position(theta), sensor.velocity(omega)
+        angle, speed = shaft_.angle, shaft_.speed
+        if drop is not None and k > 0 and drop():
+            # Lost: no answer; the period passes with the command held (torque = held).
+            lost += 1
+            ref, nom = ctrl.generator.tracked(stamp), ctrl.nominal(stamp)
+            row_((stamp, true_theta, true_omega, ref[0], ref[1], nom[0], nom[1], held, held,
+                  angle, speed, 0))
+            if shaft_.angle // TWO_PI >= picks:
+                break
+            for _ in steps:
+                records = step(held)
+                if records:
+                    pending.extend(records)
+                    impacts.extend(records)
+            k += 1
+            continue
+        if lost:
+            ctrl.skip(lost)
+            lost = 0
         if pending and impacts_first:
             for record in pending:
                 on_impact(record)
-        angle, speed = shaft_.angle, shaft_.speed
         if time_updates:
             t0 = clock()
             cmd = update(stamp, theta, omega, angle, speed)
@@ -191,8 +217,7 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
             records = step(held)
             if records:
                 pending.extend(records)
-        if pending:
-            impacts.extend(pending)
+                impacts.extend(records)
         held = torque
         k += 1
         if progress is not None and shaft_.pick != shown:

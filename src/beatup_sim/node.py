@@ -14,15 +14,22 @@ Two clock modes (parameter ``mode``):
     ``max_catch_up`` periods in one tick; a longer lag is skipped and counted as an overrun.
     ``header.stamp`` = start stamp (node clock) + k T. The torque over the period that
     starts at state k+1 is the latest good command received by then (one-period delay),
-    or ``safe_torque`` while the watchdog is tripped: before the first command, and while
+    or the drive's brake while the watchdog is tripped: before the first command, and while
     the last good command is more than ``command_timeout`` older than the state being
-    produced.
+    produced. The brake is ``safe_torque - safe_damping θ'`` clipped to the torque limit,
+    recomputed at every model step (:func:`beatup_sim.faults.brake_torque`).
 ``lockstep``
     State k is published with ``/clock`` = k T (sim time from 0); the node then waits for
     the command stamped k and steps k -> k+1 with the command answering state k-1 (for
     k = 0, ``safe_torque``), keeping command k for the next period. Nothing steps while
     it waits; the awaited state is published again every ``lockstep_resend`` seconds, and
     ``/diagnostics`` says that it waits.
+
+Fault injection: ``drop_states`` > 0 leaves that share of the ``joint_states`` messages
+unpublished (seeded, :class:`beatup_sim.faults.DropInjector`; the first state is always sent).
+In realtime the period then passes with the command held; in lockstep the loom steps past
+a dropped state at once with the command held, which is what the realtime loom does at the
+deadline, so a lockstep run with losses is deterministic.
 
 Live parameters (loom speed, fell position, impact law, encoder, noise) take effect at the
 start of the next pick (:meth:`LoomModel.schedule`), with no jump in θ or θ'; the watchdog's
@@ -46,6 +53,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from beatup_sim.executors import run_node
+from beatup_sim.faults import DropInjector, brake_torque
 from beatup_sim.interfaces import (
     CLOCK,
     DIAGNOSTICS,
@@ -112,6 +120,9 @@ class LoomSimNode(Node):
         self._sensor = Sensor(p.encoder_counts, p.velocity_noise, p.seed)
         self._pending_sensor: tuple[int, float] | None = None
         self._safe_torque = p.safe_torque
+        self._safe_damping = p.safe_damping
+        self._drop = DropInjector(p.drop_states, p.drop_seed) if p.drop_states > 0 else None
+        self.states_dropped = 0
         self._max_command = p.max_command
         self._max_catch_up = p.max_catch_up
 
@@ -212,11 +223,14 @@ class LoomSimNode(Node):
         """Stamp of the current state: base + j T, rounded to whole ns."""
         return self._stamp_base_ns + offset_ns(self._j, self._period)
 
-    def _advance(self, torque: float) -> None:
-        """Step the model over one control period with ``torque`` held."""
+    def _advance(self, torque: float, brake: bool = False) -> None:
+        """Step the model over one control period with ``torque`` held (or the brake)."""
         model = self._model
         pick = model.shaft.pick
         for _ in range(self._substeps):
+            if brake:
+                torque = brake_torque(model.omega, self._safe_torque, self._safe_damping,
+                                      model.beater.torque_limit)
             impacts = model.step(torque)
             if impacts:
                 for record in impacts:
@@ -227,9 +241,13 @@ class LoomSimNode(Node):
             self._sensor.configure(*self._pending_sensor)
             self._pending_sensor = None
 
-    def _publish_state(self) -> None:
+    def _publish_state(self) -> bool:
+        """Publish the state (and /clock); False when drop_states dropped it."""
         stamp = self._stamp_ns()
         self.state_stamp_ns = stamp
+        if self._drop is not None and self._k > 0 and self._drop():
+            self.states_dropped += 1
+            return False
         model, sensor = self._model, self._sensor
         if self.clock_publisher is not None:
             ns_to_stamp(stamp, self._clock_msg.clock)
@@ -238,6 +256,7 @@ class LoomSimNode(Node):
                    sensor.velocity(model.omega), model.applied_torque, model.shaft.angle,
                    model.shaft.speed)
         self._send_state(self._state_msg)
+        return True
 
     def _publish_impact(self, record: ImpactRecord) -> None:
         # Realtime: the start stamp, plus the periods skipped after overruns.
@@ -267,8 +286,8 @@ class LoomSimNode(Node):
             lag = 1
         for _ in range(lag):
             now = self._stamp_base_ns + offset_ns(self._j + 1, self._period)
-            torque = self._safe_torque if self.watchdog.update(now) else self._held
-            self._advance(torque)
+            tripped = self.watchdog.update(now)
+            self._advance(self._safe_torque if tripped else self._held, brake=tripped)
             self._publish_state()
             latest = self._latest
             self._held = self._safe_torque if latest is None else latest.torque
@@ -302,7 +321,9 @@ class LoomSimNode(Node):
         self._previous_ns = result.stamp_ns
         self.watchdog.update(result.stamp_ns)
         self._advance(torque)
-        self._publish_state()
+        while not self._publish_state():
+            # A dropped state gets no answer: its period passes with the command held.
+            self._advance(self._held)
         self._last_step_wall_ns = self._last_command_wall_ns
 
     def _on_resend(self) -> None:
@@ -329,6 +350,10 @@ class LoomSimNode(Node):
             self._pending_sensor = (p.encoder_counts, p.velocity_noise)
         self.watchdog.timeout_ns = round(p.command_timeout * 1e9)
         self._safe_torque = p.safe_torque
+        self._safe_damping = p.safe_damping
+        if (p.drop_states, p.drop_seed) != (q.drop_states, q.drop_seed):
+            self._drop = (DropInjector(p.drop_states, p.drop_seed) if p.drop_states > 0
+                          else None)
         if not self.watchdog.fed and self._k == 0:
             self._held = p.safe_torque
         changed = [f.name for g in new for f in dataclasses.fields(new[g])
@@ -385,7 +410,7 @@ class LoomSimNode(Node):
             'command_age': 'none' if age is None else age,
             'command_timeout': p.command_timeout,
             'watchdog_tripped': wd.tripped, 'watchdog_trips': wd.trips,
-            'safe_torque': self._safe_torque,
+            'safe_torque': self._safe_torque, 'safe_damping': self._safe_damping,
             'waiting': waiting, 'wait_time': waited if self._lockstep else 0.0,
             'commands_accepted': self.commands_accepted,
             'commands_clamped': self.commands_clamped,
@@ -396,6 +421,7 @@ class LoomSimNode(Node):
             'impacts': model.impact_count, 'impacts_published': self.impacts_published,
             'real_time_factor': self.real_time_factor,
             'overruns': self.overruns, 'skipped_periods': self.skipped_periods,
+            'states_dropped': self.states_dropped,
         })
         return diagnostic_status(self.get_fully_qualified_name(), level, message, values,
                                  hardware_id=_HARDWARE_ID)

@@ -20,7 +20,9 @@ What is refused, by reason (the first failing check wins, in this order):
 ``non_finite``      NaN or inf in a value that is used
 ``huge``            a command with ``|effort| > max_effort`` (implausible: refused, not
                     saturated); ``torque_limit < |effort| <= max_effort`` is saturated to
-                    ``±torque_limit`` and accepted (``Command.clamped``)
+                    ``±torque_limit`` and accepted (``Command.clamped``); a state with
+                    ``|beater position| > max_position``, a velocity above
+                    ``max_velocity`` or ``|shaft angle| >`` :data:`MAX_SHAFT_ANGLE`
 ``future_stamp``    stamped after the receiver's clock (plus ``max_ahead_ns``), or in
                     lockstep after the awaited stamp
 ``stale``           older than ``max_age_ns`` relative to the receiver's clock, older than
@@ -55,6 +57,7 @@ __all__ = [
     'new_state_message', 'fill_state', 'new_command_message', 'fill_command',
     'new_reference_message', 'fill_reference',
     'RejectionCounter', 'Watchdog', 'LEVELS', 'diagnostic_status', 'format_value',
+    'MAX_SHAFT_ANGLE', 'check_plausible_state',
 ]
 
 UNKNOWN_JOINT = 'unknown_joint'
@@ -66,6 +69,9 @@ HUGE = 'huge'
 FUTURE_STAMP = 'future_stamp'
 STALE = 'stale'
 DUPLICATE = 'duplicate'
+#: Largest plausible |unwrapped shaft angle| [rad]: beyond it a double resolves the shaft
+#: phase to worse than 1.2e-4 rad (its spacing at 1e12 rad), so a pick cannot be located.
+MAX_SHAFT_ANGLE = 1e12
 #: Every rejection reason, in the order the checks run.
 REASONS = (UNKNOWN_JOINT, DUPLICATE_JOINT, MISSING_JOINT, LENGTH_MISMATCH, NON_FINITE, HUGE,
            FUTURE_STAMP, STALE, DUPLICATE)
@@ -129,11 +135,14 @@ def check_joint_names(names: Sequence[str], *, required: Sequence[str],
         are ignored.
 
     """
+    if allowed is not None:
+        # Every name first, then duplicates: the order of the reasons in the module table.
+        for name in names:
+            if name not in allowed:
+                return Rejection(UNKNOWN_JOINT, f'unknown joint {name!r}; expected '
+                                 f'{", ".join(allowed)}')
     index: dict[str, int] = {}
     for i, name in enumerate(names):
-        if allowed is not None and name not in allowed:
-            return Rejection(UNKNOWN_JOINT, f'unknown joint {name!r}; expected '
-                             f'{", ".join(allowed)}')
         if name in index:
             return Rejection(DUPLICATE_JOINT, f'joint {name!r} named twice')
         index[name] = i
@@ -163,6 +172,28 @@ def check_finite(values: Iterable[float], what: str) -> Rejection | None:
     for v in values:
         if not math.isfinite(v):
             return Rejection(NON_FINITE, f'{what} {v!r} is not finite')
+    return None
+
+
+def check_plausible_state(beater_position: float, beater_velocity: float,
+                          shaft_position: float, shaft_velocity: float, *,
+                          max_position: float, max_velocity: float) -> Rejection | None:
+    """Return a ``huge`` Rejection for finite but implausible state values.
+
+    ``|beater_position| <= max_position``, both ``|velocity| <= max_velocity`` and
+    ``|shaft_position| <=`` :data:`MAX_SHAFT_ANGLE` pass. Such values would otherwise drive
+    the estimator's arithmetic to overflow (inf - inf is NaN).
+    """
+    if abs(beater_position) > max_position:
+        return Rejection(HUGE, f'beater position {beater_position!r} rad exceeds the '
+                         f'plausible {max_position:g} rad')
+    for what, v in (('beater', beater_velocity), ('shaft', shaft_velocity)):
+        if abs(v) > max_velocity:
+            return Rejection(HUGE, f'{what} velocity {v!r} rad/s exceeds the plausible '
+                             f'{max_velocity:g} rad/s')
+    if abs(shaft_position) > MAX_SHAFT_ANGLE:
+        return Rejection(HUGE, f'shaft angle {shaft_position!r} rad exceeds the plausible '
+                         f'{MAX_SHAFT_ANGLE:g} rad')
     return None
 
 
@@ -267,14 +298,16 @@ def state_from_arrays(
         names: Sequence[str], position: Sequence[float], velocity: Sequence[float],
         effort: Sequence[float], stamp_ns: int, *, now_ns: int | None = None,
         max_age_ns: int | None = None, max_ahead_ns: int = 0,
-        not_before_ns: int | None = None, beater: str = BEATER_JOINT,
+        not_before_ns: int | None = None, max_position: float = math.inf,
+        max_velocity: float = math.inf, beater: str = BEATER_JOINT,
         shaft: str = SHAFT_JOINT) -> LoomState | Rejection:
     """Validate a loom state given as JointState fields.
 
     ``beater`` and ``shaft`` must be named (other joints are ignored), ``position`` and
     ``velocity`` must have one value per name, ``effort`` one per name or none (the beater
-    effort is then NaN). The values of the two joints must be finite. The stamp is checked
-    with :func:`check_stamp` when ``now_ns`` is given.
+    effort is then NaN). The values of the two joints must be finite and plausible
+    (:func:`check_plausible_state`). The stamp is checked with :func:`check_stamp` when
+    ``now_ns`` is given.
     """
     index = check_joint_names(names, required=(beater, shaft))
     if isinstance(index, Rejection):
@@ -289,6 +322,9 @@ def state_from_arrays(
     bad = check_finite(values, f'{beater}/{shaft} position or velocity')
     if bad is None and len(effort):
         bad = check_finite((beater_effort,), f'{beater} effort')
+    if bad is None:
+        bad = check_plausible_state(*values, max_position=max_position,
+                                    max_velocity=max_velocity)
     if bad is None and now_ns is not None:
         bad = check_stamp(stamp_ns, now_ns, max_age_ns=max_age_ns, max_ahead_ns=max_ahead_ns,
                           not_before_ns=not_before_ns)

@@ -48,12 +48,16 @@ class LoomNodeParams:
         1000.0, 'Hz', 'Control rate: joint_states published and one command applied per '
         'period T = 1/state_rate', low=1.0, high=10000.0)
     command_timeout: float = param(
-        0.05, 's', 'Watchdog: the safe torque is applied when the last good command is older '
+        0.003, 's', 'Watchdog: the safe torque is applied when the last good command is older '
         'than this; older commands are refused as stale (realtime)', low=0.001, high=10.0,
         live=True)
     safe_torque: float = param(
         0.0, 'N*m', 'Torque applied while the watchdog is tripped or before the first command',
         low=-1e4, high=1e4, live=True)
+    safe_damping: float = param(
+        5.0, 'N*m*s/rad', 'While the watchdog is tripped the drive brakes: torque = '
+        'safe_torque - safe_damping * beater velocity, clipped to torque_limit, at every model '
+        'step (0: safe_torque alone)', low=0.0, high=1e4, live=True)
     max_command: float = param(
         1000.0, 'N*m', 'Commands with |effort| above this are refused as implausible; between '
         'torque_limit and this they are saturated to torque_limit', low=0.01, high=1e9)
@@ -66,6 +70,13 @@ class LoomNodeParams:
     seed: int = param(
         0, '', 'Seed of the velocity-noise generator (numpy default_rng)', low=0,
         high=2**31 - 1)
+    drop_states: float = param(
+        0.0, '', 'Fault injection: share of joint_states messages not published (seeded by '
+        'drop_seed; the first state is always sent). In lockstep a dropped state is stepped '
+        'past at once with the held command, as a realtime loom does at the deadline',
+        low=0.0, high=0.9, live=True)
+    drop_seed: int = param(
+        1, '', 'Seed of the drop_states generator', low=0, high=2**31 - 1)
     diagnostics_rate: float = param(
         1.0, 'Hz', 'Rate of the /diagnostics status', low=0.1, high=100.0)
     max_catch_up: int = param(
