@@ -13,7 +13,9 @@ API
     when the DRRD cannot be met at that loom speed (configure time).
 ``start()``
     Arm: from the next :meth:`update` the reference holds the beater where it is and the DRRD
-    begins with the next pick whose rise has not yet begun (synchronised to the shaft).
+    begins with the next pick whose rise has not yet begun (synchronised to the shaft). A
+    beater found moving (faster than 0.01 rad/s, as after :meth:`restart`) is brought to rest
+    at ``back_position`` by a jerk-limited segment first.
 ``stop()``
     From the next :meth:`update`, a jerk-limited Ruckig stop to rest at ``back_position``, then
     zero torque (:attr:`stopped`).
@@ -119,6 +121,8 @@ _STOPPING, _STOPPED, _REDESIGNED, _IDLE = 128, 256, 512, 1024
 _STATE_FLAGS = {'idle': _IDLE, 'running': _RUNNING, 'stopping': _STOPPING,
                 'stopped': _STOPPED}
 _tuple_new = tuple.__new__
+#: Above this |θ'| [rad/s] a start finds the beater moving and brings it to rest first.
+_MOVING = 1e-2
 
 
 class ReferencePoint(NamedTuple):
@@ -387,7 +391,10 @@ class BeatupController:
         if self._start_requested:
             self._start_requested = False
             self._state = 'running'
-            gen.start(th)
+            if abs(om) > _MOVING:
+                gen.start(th, om, stamp)  # moving (a restart): jerk-limited to rest first
+            else:
+                gen.start(th)
             law.mode = self._feedback.mode
         replanned = False
         state = self._state

@@ -338,6 +338,7 @@ class DrrdGenerator:
         self._rise: Segment | None = None
         self._ret: Segment | None = None
         self._override: Segment | None = None
+        self._settle_until = -math.inf
         self._speed = 0.0
         self._join_hint = (0.0, 0.0)  # (shaft speed, join offset [s]) of the last re-plan
         self.version = 0
@@ -381,16 +382,31 @@ class DrrdGenerator:
         self._beater = beater
         self._join_hint = (0.0, 0.0)
 
-    def start(self, position: float | None = None) -> None:
+    def start(self, position: float | None = None, velocity: float = 0.0,
+              t0: float | None = None) -> None:
         """Start generating, synchronised to the next pick whose rise has not begun.
 
         ``position`` [rad] is the rest the reference holds until that rise (default:
-        ``back_position``); the rise starts from it.
+        ``back_position``); the rise starts from it. A beater found moving (``velocity``
+        [rad/s] given with the time ``t0`` [s] it was measured at, as after a restart on a
+        new time line) is first brought to rest at ``back_position`` by a jerk-limited
+        segment from ``(position, velocity, 0)``, and the pick is the first whose rise
+        begins after that segment ends.
         """
         self._apply_profile()
         rest = self._profile.back_position if position is None else position
-        self._rest = RefPoint(rest, 0.0, 0.0)
         self._rise = self._ret = self._override = None
+        self._settle_until = -math.inf
+        if t0 is not None and position is not None and velocity != 0.0:
+            back = RefPoint(self._profile.back_position, 0.0, 0.0)
+            try:
+                self._override = self._planner.plan(RefPoint(position, velocity, 0.0), back,
+                                                    t0, None)
+                self._settle_until = self._override.t1
+                rest = back.position
+            except InfeasibleProfile:
+                self._override = None
+        self._rest = RefPoint(rest, 0.0, 0.0)
         self.version += 1
         self._stage = _WAIT
         self._pick = -1  # chosen at the next advance, from the shaft angle
@@ -465,7 +481,9 @@ class DrrdGenerator:
         late = False
         if stage == _WAIT:
             if self._pick < 0:
-                self._choose_pick(shaft_angle)
+                # (after a settling segment: the shaft angle at its end, at this speed)
+                ahead = max(0.0, self._settle_until - t) * max(shaft_speed, 0.0)
+                self._choose_pick(shaft_angle + ahead)
             if shaft_speed < self._profile.min_shaft_speed:
                 return False
             a_r0, a_r1, a_ret = self._angles
