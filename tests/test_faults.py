@@ -143,6 +143,41 @@ def test_lost_states_keep_the_closed_loop_bounded(loss_free, ppm, fraction):
     assert np.isfinite(mine.settling_time).all()
 
 
+def test_lockstep_ros_run_with_dropped_states_equals_the_offline_loop():
+    """drop_states over ROS: the same losses, the same physics, the counts agree."""
+    fraction, seed, picks = 0.05, 11, 6
+    with session() as ros:
+        rec = Listener(ros, sim_time=True)
+        ctl = ros.add(BeatupControllerNode(context=ros.context, parameter_overrides=[
+            Parameter('use_sim_time', value=True)]))
+        sim = ros.add(LoomSimNode(context=ros.context, parameter_overrides=[
+            Parameter('mode', value='lockstep'), Parameter('lockstep_resend', value=0.05),
+            Parameter('drop_states', value=fraction), Parameter('drop_seed', value=seed)]))
+        period = round(60.0 / ShaftParams().picks_per_minute / T)
+        assert ros.spin_until(lambda: sim.step_index >= picks * period + 5, 120.0)
+        sim.hold()
+        assert ros.spin_until(lambda: len(rec.impacts) == sim.impacts_published
+                              == ctl.impacts_received, 10.0)
+        ros.spin_for(0.2)
+        dropped, missed = sim.states_dropped, ctl.missed_periods
+        skipped = ctl.controller.counters['skipped']
+    off = offline_run(picks=picks, drop=DropInjector(fraction, seed))
+    n = off.t.size
+    states = {s[0]: s for s in rec.states}
+    answers = {s: u for s, u, _ in rec.commands}
+    k_sent = [k for k in range(n) if k * 1_000_000 in states]
+    lost = [k for k in range(n) if k * 1_000_000 not in states]
+    assert len(lost) > 0.02 * n and 0 not in lost
+    # Every state the loom sent is the offline loop's, and so is the answer to it.
+    for k in k_sent:
+        stamp, theta, omega, _, _ = states[k * 1_000_000]
+        assert (theta, omega) == (off.theta[k], off.omega[k]), k
+        assert answers[stamp] == off.command[k], k
+    # The counts agree: each lost state was seen missing and bridged once.
+    assert dropped == missed == skipped >= len(lost)
+    assert [t for t, _, _ in rec.impacts if t <= off.t[-1]] == [r.time for r in off.impacts]
+
+
 # -- restart: a new time line ------------------------------------------------------------
 
 
@@ -212,13 +247,15 @@ class Listener:
 
 
 def _normal(v: float) -> bool:
-    """A normal realtime pick: the beat-up velocity within 20 %.
+    """A served realtime pick: the beat-up velocity within 50 %.
 
-    Quiet, the realtime loop holds it to 0.1 %; on a loaded machine late commands trip the
-    3 ms watchdog now and then and spread the picks, so the bound only catches what is no
-    pick of this loop at all (a lost beat-up, a runaway).
+    Quiet, the realtime loop holds it to 0.1 %. On this 2-core machine loaded to 8 by other
+    jobs, late commands trip the 3 ms watchdog now and then and its brake spreads the picks
+    over 2.6 to 4.2 rad/s; the bound catches what is no served pick at all (a lost beat-up, a
+    runaway: with a 50 ms watchdog the same load gave 45 to 73 rad/s).
     """
-    return abs(v - ProfileParams().beat_up_velocity) <= 0.2 * ProfileParams().beat_up_velocity
+    v0 = ProfileParams().beat_up_velocity
+    return 0.5 * v0 <= v <= 1.5 * v0
 
 
 def start(exe: str, *args: str) -> subprocess.Popen:
