@@ -388,12 +388,13 @@ class LoomSimNode(Node):
                     f'{self.state_stamp_ns * 1e-9:.6f} s (state {self._k}) for {waited:.3f} s')
         elif not wd.fed:
             level, message = 'WARN', (
-                f'realtime: no command yet; applying safe torque {self._safe_torque:g} N*m')
+                f'realtime: no command yet; braking (safe torque {self._safe_torque:g} N*m, '
+                f'safe damping {self._safe_damping:g} N*m*s/rad)')
         elif wd.tripped:
             level, message = 'ERROR', (
                 f'realtime: watchdog tripped, last good command {age:.3f} s old > '
-                f'command_timeout {p.command_timeout:g} s; applying safe torque '
-                f'{self._safe_torque:g} N*m')
+                f'command_timeout {p.command_timeout:g} s; braking (safe torque '
+                f'{self._safe_torque:g} N*m, safe damping {self._safe_damping:g} N*m*s/rad)')
         elif self.real_time_factor < RTF_WARN:
             level, message = 'WARN', (
                 f'realtime: running slower than real time (factor '
