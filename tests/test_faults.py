@@ -143,9 +143,10 @@ def test_lost_states_keep_the_closed_loop_bounded(loss_free, ppm, fraction):
     assert np.isfinite(mine.settling_time).all()
 
 
-def test_lockstep_ros_run_with_dropped_states_equals_the_offline_loop():
+@pytest.mark.parametrize('fraction', [0.05, 0.2])
+def test_lockstep_ros_run_with_dropped_states_equals_the_offline_loop(fraction):
     """drop_states over ROS: the same losses, the same physics, the counts agree."""
-    fraction, seed, picks = 0.05, 11, 6
+    seed, picks = 11, 6
     with session() as ros:
         rec = Listener(ros, sim_time=True)
         ctl = ros.add(BeatupControllerNode(context=ros.context, parameter_overrides=[
@@ -167,7 +168,7 @@ def test_lockstep_ros_run_with_dropped_states_equals_the_offline_loop():
     answers = {s: u for s, u, _ in rec.commands}
     k_sent = [k for k in range(n) if k * 1_000_000 in states]
     lost = [k for k in range(n) if k * 1_000_000 not in states]
-    assert len(lost) > 0.02 * n and 0 not in lost
+    assert len(lost) > 0.5 * fraction * n and 0 not in lost
     # Every state the loom sent is the offline loop's, and so is the answer to it.
     for k in k_sent:
         stamp, theta, omega, _, _ = states[k * 1_000_000]
