@@ -3,13 +3,16 @@
 In-process: a publisher node and the recorder share one context and one executor; the bag
 reads back with rosbags with every message, byte for byte, under the contract's types and
 the QoS the publishers offered. As a process: the CLI is stopped with SIGINT and with SIGTERM
-right after the publisher's messages were acknowledged by the recorder's reader (reliable
-QoS: the acknowledgement means the sample sits in the recorder's subscription queue), and
-every one of them must be in the closed bag.
+right after a burst of messages, and every message published must be in the closed bag; it
+is killed with SIGKILL mid-run, and ``reindex`` must recover every message published more
+than the chunk interval (plus a slack) before the kill, each equal to the one published.
+``beatup_control.bagrepair`` alone: bags written with rosbags and cut at many places give
+back every complete chunk, and the complete messages of a chunk cut short, and nothing else.
 """
 
 from __future__ import annotations
 
+from collections import Counter
 import os
 from pathlib import Path
 import re
@@ -25,16 +28,18 @@ from rclpy.context import Context
 from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.serialization import deserialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.interfaces import QosDurability, QosReliability
-from rosbags.rosbag2 import Reader
+from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 import yaml
 
-from beatup_control.record import CONTRACT_TYPES, DEFAULT_TOPICS, BagRecorder
+from beatup_control import bagrepair
+from beatup_control.record import CHUNK_INTERVAL, CONTRACT_TYPES, DEFAULT_TOPICS, BagRecorder
+from beatup_control.record import main as record_main
 from beatup_sim.executors import EXECUTORS, make_executor
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -123,6 +128,34 @@ def read_back(bag: Path) -> dict[str, list[bytes]]:
     return out
 
 
+def recorder_process(bag: Path, namespace: str, *args: str) -> subprocess.Popen:
+    """Start ``beatup_record`` on joint_states and beater/impact in ``namespace``."""
+    return subprocess.Popen(
+        [sys.executable, '-m', 'beatup_control.record', '-o', str(bag), 'joint_states',
+         'beater/impact', *args, '--ros-args', '-r', f'__ns:={namespace}'],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=bag.parent,
+        env=dict(os.environ, PYTHONUNBUFFERED='1'))
+
+
+def publish_paced(pub, make, n: int, rate: float, also=None) -> tuple[list, list[float]]:
+    """Publish ``make(k)`` for k < n at ``rate`` [Hz]; return the messages and their times.
+
+    ``also(k)`` runs after each publish (the impacts). Times are ``time.monotonic()``.
+    """
+    sent, times = [], []
+    t0 = time.monotonic()
+    for k in range(n):
+        delay = t0 + k / rate - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        sent.append(make(k))
+        pub.publish(sent[-1])
+        times.append(time.monotonic())
+        if also is not None:
+            also(k)
+    return sent, times
+
+
 @pytest.mark.parametrize('kind', EXECUTORS)
 def test_in_process_recording_holds_every_message_with_types_and_qos(context, tmp_path, kind):
     n = 1000
@@ -150,7 +183,9 @@ def test_in_process_recording_holds_every_message_with_types_and_qos(context, tm
             executor.spin_once(timeout_sec=0)
         for pub in pubs.values():
             assert pub.wait_for_all_acked(Duration(seconds=5))
-        recorder.drain(executor)
+        # About 2300 messages are queued here; the SingleThreadedExecutor takes one a spin,
+        # which on a loaded 2-core machine can take longer than the CLI's 3 s (seen: 917).
+        recorder.drain(executor, timeout=30.0)
         expected = {pub_node.resolve_topic_name(t): m for t, m in sent.items()}
         assert recorder.counts == {t: len(m) for t, m in expected.items()}
     finally:
@@ -209,37 +244,30 @@ def test_topics_of_unknown_type_are_recorded_once_discovered(context, tmp_path):
 
 
 @pytest.mark.parametrize('signum', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
-def test_cli_closes_the_bag_on_signal_with_every_acknowledged_message(context, tmp_path,
-                                                                      signum):
-    acked, burst = 1500, 1500
+def test_cli_closes_the_bag_on_signal_with_every_published_message(context, tmp_path, signum):
+    rate, paced, burst = 500.0, 500, 1500
     bag = tmp_path / 'bag'
-    proc = subprocess.Popen(
-        [sys.executable, '-m', 'beatup_control.record', '-o', str(bag), 'joint_states',
-         'beater/impact', '--ros-args', '-r', '__ns:=/loom7'],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
-        env=dict(os.environ, PYTHONUNBUFFERED='1'))
     node = rclpy.create_node('fake_loom', namespace='/loom7', context=context)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
+    states = node.create_publisher(JointState, 'joint_states', QoSProfile(depth=paced + burst))
+    impacts = node.create_publisher(Float64MultiArray, 'beater/impact', 100)
+    proc = recorder_process(bag, '/loom7')  # after the publishers: discovery overlaps start-up
     try:
         assert proc.stdout.readline().startswith(f'Recording to {bag}')
-        states = node.create_publisher(JointState, 'joint_states',
-                                       QoSProfile(depth=acked + burst))
-        impacts = node.create_publisher(Float64MultiArray, 'beater/impact', 1000)
         assert spin_until(executor, lambda: states.get_subscription_count() > 0
                           and impacts.get_subscription_count() > 0, 15.0)
-        sent = []
-        for k in range(acked):
-            sent.append(joint_state(k))
-            states.publish(sent[-1])
-            if k % 100 == 0:
-                impacts.publish(impact(k))
-        # Acknowledged by the recorder's reader (reliable QoS): these must all be in the bag.
-        assert states.wait_for_all_acked(Duration(seconds=10))  # ~3 s: DDS heartbeat period
-        assert impacts.wait_for_all_acked(Duration(seconds=10))
-        # A second burst, signalled at once: what the recorder took of it is in the queue
-        # or on the wire when the signal lands, so the drain on shutdown brings it in.
-        for k in range(acked, acked + burst):
+        sent_impacts = []
+
+        def impact_every_50(k: int) -> None:
+            if k % 50 == 0:
+                sent_impacts.append(impact(k))
+                impacts.publish(sent_impacts[-1])
+
+        # One second at the loom's pace, then a burst as fast as rclpy publishes, signalled
+        # at once: what the recorder has not taken yet is in its queue or on the wire.
+        sent, _ = publish_paced(states, joint_state, paced, rate, impact_every_50)
+        for k in range(paced, paced + burst):
             sent.append(joint_state(k))
             states.publish(sent[-1])
         proc.send_signal(signum)
@@ -253,14 +281,15 @@ def test_cli_closes_the_bag_on_signal_with_every_acknowledged_message(context, t
     assert proc.returncode == 0, err
     got = read_back(bag)
     recorded = [deserialize_message(raw, JointState) for raw in got['/loom7/joint_states']]
-    # Every acknowledged message, and of the rest a gapless prefix: nothing received lost.
-    assert len(recorded) >= acked
+    # Every message published, in order, as published: the drain took what was queued.
     assert recorded == sent[:len(recorded)]
-    assert len(got['/loom7/beater/impact']) == acked // 100
+    assert len(recorded) == paced + burst
+    assert [deserialize_message(raw, Float64MultiArray)
+            for raw in got['/loom7/beater/impact']] == sent_impacts
     assert re.search(rf'Topic: /loom7/joint_states +\| Type: sensor_msgs/msg/JointState \| '
                      rf'Count: {len(recorded)} ', out), out
-    assert re.search(rf'Topic: /loom7/beater/impact +\| .* Count: {acked // 100} ', out), out
-    assert (bag / 'metadata.yaml').is_file() and (bag / 'bag.mcap').is_file()
+    assert re.search(rf'Topic: /loom7/beater/impact +\| .* Count: {len(sent_impacts)} ', out), out
+    assert sorted(p.name for p in bag.iterdir()) == ['bag.mcap', 'metadata.yaml']
 
 
 def test_cli_help_and_refuses_an_existing_folder(tmp_path):
@@ -270,3 +299,228 @@ def test_cli_help_and_refuses_an_existing_folder(tmp_path):
     run = subprocess.run([sys.executable, '-m', 'beatup_control.record', '-o', str(tmp_path)],
                          capture_output=True, text=True)
     assert run.returncode == 2 and 'exists already' in run.stderr
+
+
+#: Allowance on top of the chunk interval for what a SIGKILL loses [s]: the recorder's timer
+#: latency and its lag behind the publisher, milliseconds on a quiet machine, up to 0.35 s
+#: seen on this 2-core machine at a load of 9 (README, "Signals, and recovery after SIGKILL").
+KILL_SLACK = 0.5
+
+
+@pytest.mark.parametrize('interval', [None, 0.25], ids=['default_1s', '0.25s'])
+def test_cli_after_sigkill_reindex_recovers_all_but_the_last_chunk_interval(
+        context, tmp_path, interval):
+    rate, n = 500.0, 1000  # 2 s of joint_states at 500 Hz, an impact every 50th
+    chunk_interval = CHUNK_INTERVAL if interval is None else interval
+    bag = tmp_path / 'bag'
+    node = rclpy.create_node('fake_loom', namespace='/loom8', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    states = node.create_publisher(JointState, 'joint_states', QoSProfile(depth=n))
+    impacts = node.create_publisher(Float64MultiArray, 'beater/impact', 100)
+    proc = recorder_process(bag, '/loom8',
+                            *([] if interval is None else ['--chunk-interval', str(interval)]))
+    try:
+        assert proc.stdout.readline().startswith(f'Recording to {bag}')
+        assert spin_until(executor, lambda: states.get_subscription_count() > 0
+                          and impacts.get_subscription_count() > 0, 15.0)
+        sent_impacts = []
+
+        def impact_every_50(k: int) -> None:
+            if k % 50 == 0:
+                sent_impacts.append(impact(k))
+                impacts.publish(sent_impacts[-1])
+
+        sent, times = publish_paced(states, joint_state, n, rate, impact_every_50)
+        proc.kill()
+        killed_at, killed_ns = time.monotonic(), time.time_ns()
+        proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        executor.shutdown()
+        node.destroy_node()
+    assert proc.returncode == -signal.SIGKILL
+    # What the kill leaves: an MCAP file, no metadata.yaml; not a bag for rosbags.
+    assert [p.name for p in bag.iterdir()] == ['bag.mcap']
+    assert not bagrepair.bag_opens(bag)
+    with pytest.raises(FileNotFoundError, match='metadata'):
+        Reader(bag)
+
+    result = bagrepair.reindex(bag)
+    assert result.scan is not None and not result.scan.closed
+    assert sorted(p.name for p in bag.iterdir()) == ['bag.mcap', 'bag.mcap.truncated',
+                                                     'metadata.yaml']
+    got = read_back(bag)
+    recorded = [deserialize_message(raw, JointState)
+                for raw in got.get('/loom8/joint_states', [])]
+    impacts_back = [deserialize_message(raw, Float64MultiArray)
+                    for raw in got.get('/loom8/beater/impact', [])]
+    # Every recovered message is the published one at its index: in order, none corrupt.
+    assert recorded == sent[:len(recorded)]
+    assert impacts_back == sent_impacts[:len(impacts_back)]
+    # The bound: every message published more than chunk_interval + slack before the kill
+    # (of 1000: at least 250 with the default 1 s, 625 with 0.25 s; none without the timer).
+    window = chunk_interval + KILL_SLACK
+    due = sum(t < killed_at - window for t in times)
+    assert due >= n - rate * (window + 0.25)  # the publisher kept its pace: a real bound
+    lost_window = killed_at - times[len(recorded)] if len(recorded) < n else 0.0
+    assert len(recorded) >= due, f'{n - len(recorded)} lost: the last {lost_window:.3f} s'
+    assert len(impacts_back) >= sum(t < killed_at - window for t in times[::50])
+    assert result.counts == {'/loom8/joint_states': len(recorded),
+                             '/loom8/beater/impact': len(impacts_back)}
+    # On the recorder's own clock: the newest message on file was taken (receive stamp) at
+    # most chunk_interval + slack before the kill, whatever the publisher's pace.
+    meta = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    newest_ns = meta['starting_time']['nanoseconds_since_epoch'] + meta['duration']['nanoseconds']
+    assert (killed_ns - newest_ns) * 1e-9 <= window
+    # The rewritten bag keeps types, type hashes and QoS as a closed recording has them.
+    topics = {t['topic_metadata']['name']: t['topic_metadata']
+              for t in meta['topics_with_message_count']}
+    assert topics['/loom8/joint_states']['type_description_hash'] == TYPESTORE.hash_rihs01(
+        'sensor_msgs/msg/JointState')
+    assert got['_types'] == {'/loom8/joint_states': 'sensor_msgs/msg/JointState',
+                             '/loom8/beater/impact': 'std_msgs/msg/Float64MultiArray'}
+    assert got['_qos']['/loom8/joint_states'][0].reliability == QosReliability.RELIABLE
+    # metadata.yaml alone (what ros2 bag reindex writes) does not make the old file readable.
+    alone = tmp_path / 'metadata_only'
+    alone.mkdir()
+    (bag / 'bag.mcap.truncated').rename(alone / 'bag.mcap')
+    (alone / 'metadata.yaml').write_text((bag / 'metadata.yaml').read_text())
+    with pytest.raises(ReaderError, match='magic'):
+        Reader(alone).open()
+
+
+# -- bagrepair alone: bags written with rosbags, truncated at known places --------------------
+
+def closed_bag(path: Path, per_chunk: int = 40, n: int = 200):
+    """Write a closed bag of ``n`` joint_states (an impact every 10th), a chunk per 40.
+
+    Returns the messages as ``(topic, bytes)`` in write order, the number of messages
+    written before each chunk boundary, and the file offset of each boundary (after the
+    chunk's message index), the way BagRecorder's chunk interval closes them.
+    """
+    written, counts, ends = [], [], []
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        states = writer.add_connection('/joint_states', 'sensor_msgs/msg/JointState',
+                                       typestore=TYPESTORE)
+        impacts = writer.add_connection('/beater/impact', 'std_msgs/msg/Float64MultiArray',
+                                        typestore=TYPESTORE)
+        for k in range(n):
+            written.append(('/joint_states', serialize_message(joint_state(k))))
+            writer.write(states, 1_000_000 * k, written[-1][1])
+            if k % 10 == 0:
+                written.append(('/beater/impact', serialize_message(impact(k))))
+                writer.write(impacts, 1_000_000 * k + 1, written[-1][1])
+            if (k + 1) % per_chunk == 0:
+                writer.storage.close_chunk()
+                counts.append(len(written))
+                ends.append(writer.storage.bio.tell())
+    return written, counts, ends
+
+
+def bag_messages(bag: Path) -> list[tuple[str, bytes]]:
+    with Reader(bag) as reader:
+        return [(conn.topic, bytes(raw)) for conn, _, raw in reader.messages()]
+
+
+def truncated_copy(source: Path, folder: Path, size: int, tail: bytes = b'') -> Path:
+    folder.mkdir()
+    data = source.read_bytes()[:size] + tail
+    (folder / f'{folder.name}.mcap').write_bytes(data)
+    return folder
+
+
+def test_reindex_keeps_every_complete_chunk_and_message_at_any_truncation(tmp_path):
+    written, counts, ends = closed_bag(tmp_path / 'whole')
+    source = tmp_path / 'whole' / 'whole.mcap'
+    data = source.read_bytes()
+    header_end = 8 + 9 + int.from_bytes(data[9:17], 'little')  # magic, then the header record
+    cuts = sorted({*ends, *(e + 1 for e in ends), *range(header_end, len(data), len(data) // 20),
+                   len(data)})
+    recovered_before = 0
+    partial_seen = 0
+    for cut in cuts:
+        bag = truncated_copy(source, tmp_path / f'cut{cut}', cut)
+        result = bagrepair.reindex(bag)
+        got = bag_messages(bag)
+        # What comes back is what was written, in order, from the start: nothing altered.
+        assert got == written[:len(got)], cut
+        complete = max([c for c, e in zip(counts, ends) if e <= cut], default=0)
+        started = min([c for c, e in zip(counts, ends) if e > cut], default=len(written))
+        assert complete <= len(got) <= started, cut  # every complete chunk, no invention
+        if cut in ends or cut >= ends[-1]:
+            assert len(got) == complete, cut
+        assert len(got) >= recovered_before, cut  # a longer file never gives less
+        recovered_before = len(got)
+        partial_seen += result.scan.partial
+        assert {t: c for t, c in result.counts.items() if c} == Counter(t for t, _ in got)
+    assert recovered_before == len(written) == counts[-1]
+    assert partial_seen > 0  # cuts inside a chunk gave its complete leading messages
+
+
+def test_reindex_stops_at_a_zero_filled_tail_and_keeps_types_and_qos(tmp_path):
+    written, counts, ends = closed_bag(tmp_path / 'whole')
+    source = tmp_path / 'whole' / 'whole.mcap'
+    bag = truncated_copy(source, tmp_path / 'zeros', ends[1], tail=bytes(4096))
+    result = bagrepair.reindex(bag)
+    assert bag_messages(bag) == written[:counts[1]]
+    assert result.scan.chunks == 2 and 'opcode 0' in result.scan.stop
+    assert result.scan.size - result.scan.kept == 4096
+    assert result.original == bag / 'zeros.mcap.truncated'
+    assert result.original.read_bytes() == source.read_bytes()[:ends[1]] + bytes(4096)
+    with Reader(tmp_path / 'whole') as whole, Reader(bag) as repaired:
+        def info(reader):
+            return [(c.topic, c.msgtype, c.digest, c.msgdef, c.ext.offered_qos_profiles)
+                    for c in reader.connections]
+        assert info(repaired) == info(whole)
+
+
+def test_reindex_leaves_a_whole_bag_and_refuses_what_is_not_one(tmp_path):
+    written, _, _ = closed_bag(tmp_path / 'whole')
+    before = sorted(p.name for p in (tmp_path / 'whole').iterdir())
+    result = bagrepair.reindex(tmp_path / 'whole')
+    assert result.scan is None and result.original is None
+    assert result.counts == {'/joint_states': 200, '/beater/impact': 20}
+    assert sorted(p.name for p in (tmp_path / 'whole').iterdir()) == before
+    for name, content, match in [('empty', b'', 'empty'), ('text', b'hello world', 'magic'),
+                                 ('header_cut', bagrepair.MAGIC + b'\x01\x1a', 'header')]:
+        folder = tmp_path / name
+        folder.mkdir()
+        (folder / f'{name}.mcap').write_bytes(content)
+        with pytest.raises(bagrepair.BagRepairError, match=match):
+            bagrepair.reindex(folder)
+        assert sorted(p.name for p in folder.iterdir()) == [f'{name}.mcap']  # untouched
+    (tmp_path / 'two').mkdir()
+    for name in ('a.mcap', 'b.mcap'):
+        (tmp_path / 'two' / name).write_bytes(bagrepair.MAGIC)
+    with pytest.raises(bagrepair.BagRepairError, match='2 .mcap files'):
+        bagrepair.reindex(tmp_path / 'two')
+
+
+def test_cli_reindex_prints_what_it_recovered(tmp_path, capsys):
+    written, counts, ends = closed_bag(tmp_path / 'whole')
+    bag = truncated_copy(tmp_path / 'whole' / 'whole.mcap', tmp_path / 'run', ends[2] + 100)
+    assert record_main(['beatup_record', '--reindex', str(bag)]) == 0
+    out = capsys.readouterr().out
+    assert f'Reindexed {bag}: {counts[2]} messages recovered from 3 complete chunks' in out
+    assert re.search(rf'Topic: /joint_states +\| Type: sensor_msgs/msg/JointState \| '
+                     rf'Count: {sum(t == "/joint_states" for t, _ in written[:counts[2]])} ',
+                     out), out
+    assert record_main(['beatup_record', '--reindex', str(bag)]) == 0
+    assert 'opens as a bag already' in capsys.readouterr().out
+    assert record_main(['beatup_record', '--reindex', str(tmp_path / 'nothing')]) == 1
+    assert 'not a bag folder' in capsys.readouterr().err
+
+
+def test_reindex_refuses_a_bag_that_is_still_being_recorded(context, tmp_path):
+    recorder = BagRecorder(context, tmp_path / 'live', ['joint_states'])
+    recorder.start()
+    try:
+        with pytest.raises(bagrepair.BagRepairError, match='still being recorded'):
+            bagrepair.reindex(tmp_path / 'live')
+        assert [p.name for p in (tmp_path / 'live').iterdir()] == ['live.mcap']
+    finally:
+        recorder.close()
+    assert bagrepair.reindex(tmp_path / 'live').scan is None  # closed: a bag, left alone

@@ -33,6 +33,15 @@ one whose publishers are all transient-local is read transient-local.
 On SIGINT or SIGTERM the CLI stops spinning, takes every message still queued in the
 subscriptions (:meth:`BagRecorder.drain`), closes the bag (MCAP summary and
 ``metadata.yaml``) and prints the message count of each topic.
+
+SIGKILL cannot be caught: the bag is left without ``metadata.yaml`` and its MCAP file without
+summary and footer, which the rosbags reader refuses. What reached the file is kept:
+rosbags fills one MCAP chunk in memory and writes it once it holds 1 MiB, so the recorder
+also closes the open chunk every ``chunk_interval`` seconds (:data:`CHUNK_INTERVAL`, 1 s)
+and flushes the file after each chunk. A SIGKILL then loses the messages taken in the last
+``chunk_interval`` seconds (plus the timer's latency), and those not taken yet.
+``beatup_record --reindex BAG``
+(:func:`beatup_control.bagrepair.reindex`) makes such a folder a whole bag again.
 """
 
 from __future__ import annotations
@@ -49,6 +58,7 @@ import threading
 import time
 
 import rclpy
+from rclpy.clock import Clock, ClockType
 from rclpy.context import Context
 from rclpy.executors import Executor
 from rclpy.node import Node
@@ -69,12 +79,13 @@ from rosbags.interfaces import (
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
+from beatup_control.bagrepair import BagRepairError, ReindexResult, lock_recording, reindex
 from beatup_sim import interfaces as contract
 from beatup_sim.executors import make_executor
 
 __all__ = [
-    'BagRecorder', 'CONTRACT_TYPES', 'DEFAULT_TOPICS', 'SUBSCRIPTION_DEPTH', 'bag_qos',
-    'format_counts', 'main',
+    'BagRecorder', 'CHUNK_INTERVAL', 'CONTRACT_TYPES', 'DEFAULT_TOPICS', 'SUBSCRIPTION_DEPTH',
+    'bag_qos', 'format_counts', 'main',
 ]
 
 #: Topics recorded when none are given (relative names resolve in the node's namespace).
@@ -98,6 +109,9 @@ SUBSCRIPTION_DEPTH = 10_000
 BAG_VERSION = 9
 #: How often topics of still unknown type are looked up on the graph [s].
 DISCOVERY_PERIOD = 0.5
+#: Longest a taken message stays in the open MCAP chunk, in memory, before the chunk is
+#: written to the file [s] (steady clock); what a SIGKILL can lose.
+CHUNK_INTERVAL = 1.0
 
 _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
@@ -134,6 +148,35 @@ def _message_class(msgtype: str) -> type:
     return getattr(importlib.import_module(f'{package}.{kind}'), name)
 
 
+class _ChunkFlusher:
+    """Puts the open MCAP chunk of a rosbags writer into the file (rosbags 0.11 ``McapWriter``).
+
+    The rosbags MCAP writer builds each chunk in memory (``chunk``, holding the schema,
+    channel and message records since the last one) and writes it through a buffered file
+    (``bio``) once it exceeds 1 MiB; ``close_chunk()`` writes it at once. These are that
+    class's attributes, not the ``Writer`` API: rosbags is pinned in requirements/base.txt
+    and the constructor refuses a writer without them rather than lose the bound silently.
+    """
+
+    def __init__(self, storage: object) -> None:
+        missing = [name for name in ('chunk', 'bio', 'close_chunk') if not hasattr(storage, name)]
+        if missing:
+            raise RuntimeError(f'rosbags MCAP writer without {missing}: cannot bound the '
+                               'loss on SIGKILL with this rosbags version')
+        self._storage = storage
+
+    def after_write(self) -> None:
+        """Flush the file if the write just made rosbags write a full chunk."""
+        if self._storage.chunk.bio.tell() == 0:  # a fresh chunk: the last one was written
+            self._storage.bio.flush()
+
+    def flush(self) -> None:
+        """Write the open chunk to the file if it holds messages; flush the file."""
+        if self._storage.chunk.msgs:
+            self._storage.close_chunk()
+        self._storage.bio.flush()
+
+
 @dataclasses.dataclass
 class _Topic:
     """One recorded topic: its subscription, its bag connection and its count."""
@@ -166,6 +209,11 @@ class BagRecorder:
         Bag storage, MCAP by default.
     node_name, namespace : str
         Name and namespace of the node created from a context.
+    chunk_interval : float or None
+        MCAP storage: the open chunk is written to the file at this period [s] (a steady
+        timer on the node), besides whenever it reaches 1 MiB, so that a process killed
+        without a chance to close the bag loses at most that much recording. ``None``: only
+        at 1 MiB, as the rosbags writer alone does.
 
     Notes
     -----
@@ -186,7 +234,10 @@ class BagRecorder:
                  topics: Iterable[str] = DEFAULT_TOPICS, *,
                  types: dict[str, str] | None = None, depth: int = SUBSCRIPTION_DEPTH,
                  storage: StoragePlugin = StoragePlugin.MCAP,
-                 node_name: str = 'beatup_record', namespace: str | None = None) -> None:
+                 node_name: str = 'beatup_record', namespace: str | None = None,
+                 chunk_interval: float | None = CHUNK_INTERVAL) -> None:
+        if chunk_interval is not None and not chunk_interval > 0.0:
+            raise ValueError(f'chunk_interval must be positive or None, not {chunk_interval}')
         if isinstance(node_or_context, Node):
             self.node = node_or_context
             self._own_node = False
@@ -203,8 +254,12 @@ class BagRecorder:
             if name not in self._topics:
                 self._topics[name] = _Topic(name, self._known_type(topic, name))
         self._writer = Writer(self.path, version=BAG_VERSION, storage_plugin=storage)
+        self._storage = storage
+        self.chunk_interval = chunk_interval
+        self._flusher: _ChunkFlusher | None = None
         self._lock = threading.Lock()
         self._timer: Timer | None = None
+        self._chunk_timer: Timer | None = None
         self._started = False
         self._closed = False
 
@@ -241,6 +296,14 @@ class BagRecorder:
             raise RuntimeError('BagRecorder.start() called twice')
         self._started = True
         self._writer.open()
+        if self._storage == StoragePlugin.MCAP:
+            self._flusher = _ChunkFlusher(self._writer.storage)
+            self._flusher.flush()  # the MCAP magic and header: a file to reindex from now on
+            lock_recording(self._writer.storage.bio)  # --reindex refuses a live recording
+            if self.chunk_interval is not None:
+                self._chunk_timer = self.node.create_timer(
+                    self.chunk_interval, self._flush_chunk,
+                    clock=Clock(clock_type=ClockType.STEADY_TIME))
         for rec in list(self._topics.values()):
             self._subscribe(rec)
         if any(rec.subscription is None for rec in self._topics.values()):
@@ -251,22 +314,33 @@ class BagRecorder:
 
         Call it after the publishers stopped (or after a signal) and before :meth:`close`, so
         that the messages already queued in the subscriptions reach the bag. Returns the
-        number of messages taken while draining. If the publishers keep publishing, it stops
-        after ``timeout`` seconds (3 s: below the 5 s after which ``ros2 launch`` escalates
-        SIGINT to SIGTERM); the EventsExecutor takes some 40 000 queued messages a second
-        (measured), so a full 10 000-message queue drains in a quarter of a second.
+        number of messages taken while draining. Quiet means both ``quiet`` seconds and as
+        many spins of 20 ms without a message (ten by default): on a loaded machine the
+        process can be descheduled for longer than ``quiet`` with messages still queued,
+        which the clock alone would take for silence (seen in-process on 2 cores at a load
+        of 8). If the publishers keep publishing, it stops after ``timeout`` seconds (3 s:
+        below the 5 s after which ``ros2 launch`` escalates SIGINT to SIGTERM); the
+        EventsExecutor takes some 40 000 queued messages a second (measured), so a full
+        10 000-message queue drains in a quarter of a second.
         """
+        period = min(0.02, quiet)
+        spins = max(1, round(quiet / period))
         total = sum(self.counts.values())
         taken = 0
         deadline = time.monotonic() + timeout
         idle_since = time.monotonic()
-        while time.monotonic() < deadline and time.monotonic() - idle_since < quiet:
-            executor.spin_once(timeout_sec=min(0.02, quiet))
+        empty = 0
+        while time.monotonic() < deadline and (
+                empty < spins or time.monotonic() - idle_since < quiet):
+            executor.spin_once(timeout_sec=period)
             now_total = sum(self.counts.values())
             if now_total != total:
                 taken += now_total - total
                 total = now_total
                 idle_since = time.monotonic()
+                empty = 0
+            else:
+                empty += 1
         return taken
 
     def close(self) -> dict[str, int]:
@@ -279,9 +353,10 @@ class BagRecorder:
             if self._closed:
                 return self.counts
             self._closed = True
-        if self._timer is not None:
-            self.node.destroy_timer(self._timer)
-            self._timer = None
+        for timer in (self._timer, self._chunk_timer):
+            if timer is not None:
+                self.node.destroy_timer(timer)
+        self._timer = self._chunk_timer = None
         for rec in self._topics.values():
             if rec.subscription is not None:
                 self.node.destroy_subscription(rec.subscription)
@@ -368,6 +443,11 @@ class BagRecorder:
             self.node.destroy_timer(self._timer)
             self._timer = None
 
+    def _flush_chunk(self) -> None:
+        with self._lock:
+            if not self._closed:
+                self._flusher.flush()
+
     def _add_connection(self, rec: _Topic) -> Connection:
         """Add the topic to the bag with the QoS its publishers offer (lock held)."""
         offered = [bag_qos(info.qos_profile) for info in self._publishers(rec)]
@@ -378,6 +458,7 @@ class BagRecorder:
     def _callback(self, rec: _Topic):
         lock = self._lock
         writer = self._writer
+        flusher = self._flusher
 
         def on_message(data: bytes) -> None:
             stamp = time.time_ns()
@@ -388,6 +469,8 @@ class BagRecorder:
                     rec.connection = self._add_connection(rec)
                 writer.write(rec.connection, stamp, data)
                 rec.count += 1
+                if flusher is not None:
+                    flusher.after_write()
 
         return on_message
 
@@ -410,7 +493,10 @@ def _parser() -> argparse.ArgumentParser:
                     'messages, with the QoS each publisher offers. Stop with Ctrl-C (SIGINT) '
                     'or SIGTERM: the bag is closed and the count per topic printed.',
         epilog='Relative topic names resolve in the node namespace: '
-               '--ros-args -r __ns:=/loom2 records the loom in /loom2.')
+               '--ros-args -r __ns:=/loom2 records the loom in /loom2. After a SIGKILL '
+               '(no metadata.yaml, MCAP file not closed), beatup_record --reindex BAG '
+               'recovers every message written to the file: all but those of the last '
+               '--chunk-interval seconds.')
     parser.add_argument('-o', '--output', type=Path, default=None,
                         help='bag folder to create (must not exist); default '
                              'rosbag2_YYYY_MM_DD-HH_MM_SS as ros2 bag record names it')
@@ -418,13 +504,61 @@ def _parser() -> argparse.ArgumentParser:
                         help=f'topics to record (default: {" ".join(DEFAULT_TOPICS)})')
     parser.add_argument('-s', '--storage', choices=('mcap', 'sqlite3'), default='mcap',
                         help='storage plugin (default: mcap)')
+    parser.add_argument('--chunk-interval', type=_positive, default=CHUNK_INTERVAL,
+                        metavar='SECONDS',
+                        help='mcap: write the open chunk to the file at least this often, '
+                             'which bounds what a SIGKILL loses (default: '
+                             f'{CHUNK_INTERVAL:g}; chunks are also written at 1 MiB)')
+    parser.add_argument('--reindex', type=Path, metavar='BAG', default=None,
+                        help='do not record: make the MCAP bag folder BAG, left unclosed by '
+                             'a killed recorder, a whole bag again (the equivalent of ros2 '
+                             'bag reindex plus mcap recover); the original file is kept as '
+                             '<name>.mcap.truncated')
     return parser
+
+
+def _positive(text: str) -> float:
+    value = float(text)
+    if not value > 0.0:
+        raise argparse.ArgumentTypeError(f'must be positive, not {text}')
+    return value
+
+
+def _format_reindex(result: ReindexResult) -> str:
+    """Summary of :func:`beatup_control.bagrepair.reindex`, counts listed as ros2 bag info does."""
+    counts = result.counts
+    scan = result.scan
+    if scan is None:
+        head = f'{result.bag} opens as a bag already: left as it is'
+    else:
+        head = (f'Reindexed {result.bag}: {sum(counts.values())} messages recovered from '
+                f'{scan.chunks} complete chunks'
+                + (f' and {scan.partial} from a chunk cut short' if scan.partial else '')
+                + f'; complete records up to byte {scan.kept} of {scan.size} ({scan.stop}); '
+                  f'original kept as {result.original.name}')
+    width = max((len(name) for name in counts), default=0)
+    lines = [head] + [f'  Topic: {name:<{width}} | Type: {result.types[name]} | '
+                      f'Count: {count} | Serialization Format: cdr'
+                      for name, count in counts.items()]
+    return '\n'.join(lines)
+
+
+def _reindex_main(bag: Path) -> int:
+    try:
+        result = reindex(bag)
+    except BagRepairError as exc:
+        print(f'beatup_record --reindex: {exc}', file=sys.stderr)
+        return 1
+    print(_format_reindex(result), flush=True)
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``beatup_record``."""
     argv = list(sys.argv if argv is None else argv)
     args = _parser().parse_args(remove_ros_args(argv)[1:])
+    if args.reindex is not None:
+        return _reindex_main(args.reindex)
     output = args.output or Path(
         datetime.datetime.now().strftime('rosbag2_%Y_%m_%d-%H_%M_%S'))
     if output.exists():
@@ -445,7 +579,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     executor = make_executor(context)
     executor.add_node(node)
     recorder = BagRecorder(node, output, args.topics,
-                           storage=StoragePlugin[args.storage.upper()])
+                           storage=StoragePlugin[args.storage.upper()],
+                           chunk_interval=args.chunk_interval)
     try:
         recorder.start()
         print(f'Recording to {output}: {" ".join(recorder.topics)}', flush=True)
