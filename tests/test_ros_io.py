@@ -38,6 +38,8 @@ def reason(result):
     ([SHAFT_JOINT], [], [], [1.0], ros_io.UNKNOWN_JOINT),
     ([BEATER_JOINT, 'elbow'], [], [], [1.0, 2.0], ros_io.UNKNOWN_JOINT),
     ([BEATER_JOINT, BEATER_JOINT], [], [], [1.0, 1.0], ros_io.DUPLICATE_JOINT),
+    # the table's order: an unknown name wins over a duplicate named before it
+    ([BEATER_JOINT, BEATER_JOINT, 'elbow'], [], [], [1.0, 1.0, 1.0], ros_io.UNKNOWN_JOINT),
     ([BEATER_JOINT], [], [], [], ros_io.LENGTH_MISMATCH),
     ([BEATER_JOINT], [], [], [1.0, 2.0], ros_io.LENGTH_MISMATCH),
     ([BEATER_JOINT], [0.0, 0.0], [], [1.0], ros_io.LENGTH_MISMATCH),

@@ -299,8 +299,11 @@ def design(beater: BeaterParams, feedback: FeedbackParams) -> Design:
     k = np.asarray(k).ravel()
     if feedback.observer == 'kalman':
         rn = np.diag([feedback.position_noise**2, feedback.velocity_noise**2])
-        _, cov, _ = control.dlqe(phi, gamma, np.eye(2), np.array([[feedback.process_noise**2]]),
-                                 rn)
+        # Process noise enters through the torque input: Q = Γ Γᵀ σ², symmetrised (dlqe
+        # checks symmetry exactly, and the product's rounding breaks it for some σ).
+        g = np.asarray(gamma).reshape(2, 1)
+        qn = g @ g.T * feedback.process_noise**2
+        _, cov, _ = control.dlqe(phi, np.eye(2), np.eye(2), (qn + qn.T) / 2, rn)
         m = np.asarray(cov) @ np.linalg.inv(np.asarray(cov) + rn)
     else:
         m = np.eye(2)

@@ -203,9 +203,12 @@ class BeatupControllerNode(LifecycleNode):
         self._designed = None
         beater_changed = beater != old['beater']
         feedback_changed = feedback != old['feedback']
+        # Install the set that was validated as a whole (_validate designed the new beater
+        # with the new feedback and checked the new profile with both): the beater without a
+        # profile check of its own (the old profile may not suit the new fell), then the
+        # profile, then the feedback, each with the validated design.
         if beater_changed:
-            # With the feedback unchanged the validated design is the one to install.
-            ctl.set_beater(beater, speed, designed if not feedback_changed else None)
+            ctl.set_beater(beater, None, designed)
         if new['profile'] != old['profile']:
             ctl.set_profile(new['profile'], speed)
         if feedback_changed:

@@ -175,7 +175,9 @@ class _Planner:
         trajectory = Trajectory(1)
         try:
             result = self._otg.calculate(inp, trajectory)
-        except RuckigError as exc:
+        except (RuckigError, ValueError) as exc:
+            # (ruckig 0.19.4's Python Result enum lacks some error codes, e.g. -101 for an
+            # input it cannot time: that surfaces as ValueError)
             raise InfeasibleProfile(f'Ruckig refused the input: {exc}') from exc
         if result not in (Result.Working, Result.Finished):
             raise InfeasibleProfile(

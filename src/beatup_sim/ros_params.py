@@ -6,13 +6,17 @@ field is ``live``); values given at start-up (``--params-file config/*.yaml`` or
 ``parameter_overrides``) are validated by the dataclass, so a bad value fails with the field's
 name and its allowed range. At run time a ``set_parameters`` call is validated in the on-set
 callback without side effects (the dataclass, then the node's own cross-checks) and applied in
-the post-set callback, so a refused change leaves everything as it was.
+the post-set callback, so a refused change leaves everything as it was. Every refusal names
+the parameters of the call and says why; a check that raises anything but
+:class:`~beatup_sim.schema.ParameterError` refuses the change (and logs the traceback) rather
+than take the node down.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import sys
+import traceback
 from typing import Any, Callable
 
 from rcl_interfaces.msg import (
@@ -123,12 +127,35 @@ class ParameterBinding:
         return new
 
     def _on_set(self, params: list[Parameter]) -> SetParametersResult:
+        self._pending = None
+        if any(p.name == '' for p in params):
+            # rclpy's check for undeclared names tests them for truth: it lets '' through,
+            # and would declare it. (Any other name is either declared or refused by then;
+            # a declaration after start-up calls this callback too, so only '' is refused.)
+            return SetParametersResult(successful=False, reason=(
+                "undeclared parameter(s) ['']: the node has none of that name"))
         try:
             self._pending = self.candidate(params)
         except ParameterError as err:
-            self._pending = None
-            return SetParametersResult(successful=False, reason=str(err))
+            return SetParametersResult(successful=False, reason=self._reason(params, err))
+        except Exception as err:  # a check that fails refuses the change, never crashes
+            self._node.get_logger().error(
+                f'parameter check failed:\n{traceback.format_exc()}')
+            return SetParametersResult(successful=False, reason=self._reason(
+                params, f'could not be checked ({type(err).__name__}: {err})'))
         return SetParametersResult(successful=True)
+
+    def _reason(self, params: list[Parameter], err: ParameterError | str) -> str:
+        """Return the reason of a refusal, naming the parameters set when ``err`` does not.
+
+        A check across fields or groups names what it checks (``feedback`` for a refused
+        design, ``profile`` for an infeasible profile, ``return_fraction`` for a sum of
+        fractions): prefixed with the parameters of the call, the reason names them too.
+        """
+        names = [p.name for p in params if p.name in self._owner]
+        if isinstance(err, ParameterError) and (err.name in names or not names):
+            return str(err)
+        return f'{", ".join(names)}: {err}'
 
     def _post_set(self, params: list[Parameter]) -> None:
         new, self._pending = self._pending, None
