@@ -92,7 +92,7 @@ def test_losing_the_controller_at_any_phase_never_hits_harder_than_a_controlled_
     shaft = ShaftParams(picks_per_minute=ppm)
     loss = controller_loss(shaft=shaft, command_timeout=node.command_timeout,
                            safe_torque=node.safe_torque, safe_damping=node.safe_damping)
-    assert loss.held == 3 == held_periods(node.command_timeout, T)
+    assert loss.held == 2 == held_periods(node.command_timeout, T)
     assert loss.phase.size == round(60.0 / ppm / T)  # every period of the pick was tried
     assert 2.9 < loss.nominal_impact < 3.1
     # The impact that follows is never harder than the controlled one (only the phases at
@@ -100,9 +100,9 @@ def test_losing_the_controller_at_any_phase_never_hits_harder_than_a_controlled_
     assert loss.worst <= loss.nominal_impact * (1 + 1e-9)
     assert (loss.impacts <= 1).all()
     assert np.isfinite(loss.rest_time).all() and loss.rest_time.max() < 1.3
-    # The old 50 ms timeout held the last command for 50 periods: several times harder.
+    # The old 50 ms timeout held the last command for 49 periods: several times harder.
     old = controller_loss(shaft=shaft, command_timeout=0.05, phases=slice(0, None, 4))
-    assert old.held == 50 and old.worst > 5 * loss.nominal_impact
+    assert old.held == 49 and old.worst > 5 * loss.nominal_impact
 
 
 # -- lost states: the loop stays bounded ---------------------------------------------------
@@ -300,7 +300,11 @@ def test_killed_controller_the_loom_brakes_and_a_new_controller_takes_over():
             # machine late commands trip the 3 ms watchdog now and then and spread the picks.
             before = [v for _, v, _ in rec.impacts[-5:]]
             nominal = max(ProfileParams().beat_up_velocity, *before[-2:])
-            ros.spin_for(0.137)  # somewhere in a pick
+            # In the rise or the return, so that the brake's torque differs from the last
+            # command's (at rest both are 0).
+            n = len(rec.states)
+            assert ros.spin_until(lambda: any(abs(s[2]) > 2.0 for s in rec.states[n:]), 5.0)
+            skipped_before = sim.skipped_periods
             ctl.kill()  # SIGKILL: no goodbye
             ctl.wait()
             killed = time.monotonic()
@@ -309,16 +313,18 @@ def test_killed_controller_the_loom_brakes_and_a_new_controller_takes_over():
             ctl.kill()
         last_ns = sim.watchdog.last_ns
         (last_cmd,) = {u for s, u, _ in rec.commands if s == last_ns}
-        after = [s for s in rec.states if s[0] > last_ns]
-        # The last command is applied while it is at most command_timeout old; from the
-        # period that starts command_timeout + one period after its stamp the drive brakes
-        # (that period's torque shows in the state at its end, one period later).
-        first_brake = next(s for s in after if s[3] != last_cmd)
         period_ns = round(T * 1e9)
         timeout_ns = round(p.command_timeout * 1e9)
-        if sim.skipped_periods == 0:
-            assert first_brake[0] - last_ns == timeout_ns + 2 * period_ns
-        assert first_brake[0] - last_ns <= (timeout_ns + (2 + sim.skipped_periods) * period_ns)
+        # The last command (answering the state stamped last_ns) is applied from the next
+        # period on while the period's end is at most command_timeout after its stamp; the
+        # drive brakes from the period that starts command_timeout after it, and the state at
+        # that period's end (one period later) reports the brake's torque.
+        after = [s for s in rec.states if s[0] > last_ns + period_ns]
+        first_brake = next(s for s in after if s[3] != last_cmd)
+        skipped = sim.skipped_periods - skipped_before
+        if skipped == 0:
+            assert first_brake[0] - last_ns == timeout_ns + period_ns
+        assert first_brake[0] - last_ns <= timeout_ns + (1 + skipped) * period_ns
         assert sim.watchdog.tripped and sim.watchdog.trips >= 1
         errors = [d for d in rec.diagnostics if d[0] == sim.get_fully_qualified_name()
                   and d[1] == 2 and 'watchdog tripped' in d[2]]

@@ -8,10 +8,13 @@ ROS: the closed loop runs up to a steady pick, the controller goes silent after 
 state of a given phase, and the beater is followed until it rests. Every phase of one pick is
 tried, so the result is the worst case, not a lucky instant.
 
-With the last command answering state ``c - 1`` stamped ``(c - 1) T``, the period that starts
-at state ``m >= c`` is braked once ``(m - c + 1) T > command_timeout``: the command is held for
-``floor(command_timeout / T)`` periods (3 at 3 ms and 1 kHz), which is where the watchdog's
-"within ``command_timeout`` plus one period" comes from.
+The node judges each period by the stamp at its end: with the last command answering state
+``L`` (stamped ``L T``), the period from state ``m`` to ``m + 1`` is braked once
+``(m + 1 - L) T > command_timeout``. The command is meant for the period from ``L + 1``; it
+is applied there and for ``floor(command_timeout / T) - 2`` periods more, so
+:func:`held_periods` gives 2 at 3 ms and 1 kHz, and the brake starts ``command_timeout`` after
+the last command's stamp (the watchdog's "within ``command_timeout`` plus one period" is when
+the state reports it).
 
 ``bench/controller_loss.py`` sweeps the timeout and the brake and draws the figure of README
 "Faults"; ``tests/test_faults.py`` holds the defaults to the bound this gives.
@@ -39,8 +42,8 @@ REST_VELOCITY = 1e-3
 
 
 def held_periods(command_timeout: float, period: float) -> int:
-    """Return the periods the last command is still applied after the controller falls silent."""
-    return int(math.floor(command_timeout / period * (1.0 + 1e-12)))
+    """Return the periods the last command is applied for, its own included (module docstring)."""
+    return max(0, int(math.floor(command_timeout / period * (1.0 + 1e-12))) - 1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,7 +62,7 @@ class LossResult:
     nominal_impact: float
     """|impact velocity| of the controlled pick before [rad/s]."""
     held: int
-    """Periods the last command was held before the brake."""
+    """Periods the last command was applied for (its own included) before the brake."""
 
     @property
     def worst(self) -> float:
