@@ -747,7 +747,9 @@ def assert_rejections_reported(values: dict[str, str], counts: dict[str, int]) -
 def test_after_the_command_fuzz_the_loom_runs_on_and_reports_every_refusal(rig):
     rig.after('commands')
     tally = rig.loom
-    assert sum(tally.counts.values()) > 1000 * min(SCALE, 1.0) and tally.accepted > 500
+    # (about a thousand of each; hypothesis' generation may stop a little short of the
+    # examples asked for, so the floor is below the usual count)
+    assert sum(tally.counts.values()) >= 800 * min(SCALE, 1.0) and tally.accepted > 500
     assert all(tally.counts[r] > 0 for r in REASONS), tally.counts  # every reason was tried
     stamps = [s for s, _ in rig.fz.loom_states]
     assert stamps == [k * T_NS for k in range(stamps[0] // T_NS, tally.accepted + 1)]
