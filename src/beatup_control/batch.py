@@ -48,6 +48,7 @@ import numpy as np
 from beatup_control import controller as _controller
 from beatup_control.controller import BeatupController
 from beatup_control.law import held_feedforward, zoh_predict
+from beatup_control.offline import model_substeps
 from beatup_control.params import FeedbackParams, ProfileParams
 from beatup_control.profile import DrrdGenerator, RefPoint, Segment
 from beatup_sim.model import BeaterParams, ImpactRecord, LoomModel, ShaftParams
@@ -266,10 +267,7 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
         raise ValueError('run_batch runs looms at constant speed (run_up_time = 0)')
     T = feedbacks[0].period
     rate = feedbacks[0].control_rate
-    substeps = round(sim_rate * T)
-    if substeps < 1 or abs(substeps - sim_rate * T) > 1e-9 * sim_rate * T:
-        raise ValueError(f'sim_rate {sim_rate!r} Hz is not an integer multiple of the control '
-                         f'rate {feedbacks[0].control_rate!r} Hz')
+    substeps = model_substeps(sim_rate, feedbacks[0])
     dt = T / substeps
 
     # Per-loom objects, used at events only; looms with the same beater and feedback share

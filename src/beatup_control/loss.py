@@ -31,6 +31,7 @@ import math
 import numpy as np
 
 from beatup_control.controller import BeatupController
+from beatup_control.offline import model_substeps
 from beatup_control.params import FeedbackParams, ProfileParams
 from beatup_sim.faults import brake_torque
 from beatup_sim.model import BeaterParams, LoomModel, ShaftParams
@@ -99,7 +100,7 @@ def controller_loss(beater: BeaterParams | None = None, shaft: ShaftParams | Non
     profile = profile or ProfileParams()
     feedback = feedback or FeedbackParams()
     T = feedback.period
-    substeps = round(sim_rate * T)
+    substeps = model_substeps(sim_rate, feedback)
     per_pick = round(60.0 / shaft.picks_per_minute / T)
     model = LoomModel(beater, shaft, T / substeps)
     ctrl = BeatupController(beater, profile, feedback, shaft_speed=shaft.speed)

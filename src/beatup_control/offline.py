@@ -36,7 +36,8 @@ from beatup_control.params import FeedbackParams, ProfileParams
 from beatup_sim.model import TWO_PI, BeaterParams, ImpactRecord, LoomModel, ShaftParams
 from beatup_sim.schema import replace
 
-__all__ = ['Run', 'run', 'compare', 'markdown_table', 'main', 'SensorLike', 'ROWS', 'format_value']
+__all__ = ['Run', 'run', 'model_substeps', 'compare', 'markdown_table', 'main', 'SensorLike',
+           'ROWS', 'format_value']
 
 
 class SensorLike(Protocol):
@@ -97,6 +98,16 @@ class Run:
         return summarize(self.metrics(), skip=skip)
 
 
+def model_substeps(sim_rate: float, feedback: FeedbackParams) -> int:
+    """Return the model steps a control period, ``sim_rate / control_rate``; raise ValueError."""
+    T = feedback.period
+    substeps = round(sim_rate * T)
+    if substeps < 1 or abs(substeps - sim_rate * T) > 1e-9 * sim_rate * T:
+        raise ValueError(f'sim_rate {sim_rate!r} Hz is not an integer multiple of the control '
+                         f'rate {feedback.control_rate!r} Hz')
+    return substeps
+
+
 def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
         profile: ProfileParams | None = None, feedback: FeedbackParams | None = None,
         picks: int = 100, sim_rate: float = 2000.0, sensor: SensorLike | None = None,
@@ -144,10 +155,7 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
     profile = profile or ProfileParams()
     feedback = feedback or FeedbackParams()
     T = feedback.period
-    substeps = round(sim_rate * T)
-    if substeps < 1 or abs(substeps - sim_rate * T) > 1e-9 * sim_rate * T:
-        raise ValueError(f'sim_rate {sim_rate!r} Hz is not an integer multiple of the control '
-                         f'rate {feedback.control_rate!r} Hz')
+    substeps = model_substeps(sim_rate, feedback)
     model = LoomModel(beater, shaft, T / substeps)
     ctrl = BeatupController(beater, profile, feedback, shaft_speed=shaft.speed)
     ctrl.start()
@@ -178,41 +186,33 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
             theta, omega = sensor.position(theta), sensor.velocity(omega)
         angle, speed = shaft_.angle, shaft_.speed
         if drop is not None and k > 0 and drop():
-            # Lost: no answer; the period passes with the command held (torque = held).
+            # Lost: no answer; the period passes with the command held, and the impacts of
+            # the periods before wait for the next state that gets through.
             lost += 1
+            torque, flags = held, 0
             ref, nom = ctrl.generator.tracked(stamp), ctrl.nominal(stamp)
-            row_((stamp, true_theta, true_omega, ref[0], ref[1], nom[0], nom[1], held, held,
-                  angle, speed, 0))
-            if shaft_.angle // TWO_PI >= picks:
-                break
-            for _ in steps:
-                records = step(held)
-                if records:
-                    pending.extend(records)
-                    impacts.extend(records)
-            k += 1
-            continue
-        if lost:
-            ctrl.skip(lost)
-            lost = 0
-        if pending and impacts_first:
-            for record in pending:
-                on_impact(record)
-        if time_updates:
-            t0 = clock()
-            cmd = update(stamp, theta, omega, angle, speed)
-            ut_(clock() - t0)
         else:
-            cmd = update(stamp, theta, omega, angle, speed)
-        if pending and not impacts_first:
-            for record in pending:
-                on_impact(record)
-        torque, ref, nom, flags = cmd
+            if lost:
+                ctrl.skip(lost)
+                lost = 0
+            if pending and impacts_first:
+                for record in pending:
+                    on_impact(record)
+            if time_updates:
+                t0 = clock()
+                cmd = update(stamp, theta, omega, angle, speed)
+                ut_(clock() - t0)
+            else:
+                cmd = update(stamp, theta, omega, angle, speed)
+            if pending and not impacts_first:
+                for record in pending:
+                    on_impact(record)
+            pending = []
+            torque, ref, nom, flags = cmd
         row_((stamp, true_theta, true_omega, ref[0], ref[1], nom[0], nom[1], held, torque,
               angle, speed, flags))
         if shaft_.angle // TWO_PI >= picks:  # shaft_.pick, inlined
             break  # this first sample of pick `picks` completes the last pick
-        pending = []
         for _ in steps:
             records = step(held)
             if records:
