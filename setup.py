@@ -22,13 +22,13 @@ def requirements(name: str) -> list[str]:
 
 
 EXECUTABLES = {
-    'beatup_paper': 'beatup_sim.paper_cli:main',
-    'beatup_demo': 'beatup_control.demo:main',
-    'beatup_monitor': 'beatup_control.monitor:main',
-    'loom_sim': 'beatup_sim.node:main',
-    'beatup_controller': 'beatup_control.node:main',
-    'beatup_record': 'beatup_control.record:main',
-    'beatup_report': 'beatup_control.report:main',
+    'beatup_paper': 'beatup_sim.tools.paper_cli:main',
+    'beatup_demo': 'beatup_control.tools.demo:main',
+    'beatup_monitor': 'beatup_control.tools.monitor:main',
+    'loom_sim': 'beatup_sim.ros.node:main',
+    'beatup_controller': 'beatup_control.ros.node:main',
+    'beatup_record': 'beatup_control.tools.record:main',
+    'beatup_report': 'beatup_control.tools.report:main',
     'beatup_offline': 'beatup_control.offline:main',
 }
 

@@ -2,7 +2,7 @@
 
 Two numbers: the rosbags ``Writer.write`` call alone on a serialized JointState (what the
 callback spends in the writer), and the whole recorder callback (lock, connection lookup,
-count) as :class:`beatup_control.record.BagRecorder` runs it, timed by calling the callback
+count) as :class:`beatup_control.tools.record.BagRecorder` runs it, timed by calling the callback
 the executor would call with the bytes the DDS layer hands over. Run:
 
     .venv/bin/python bench/bench_record.py [N]
@@ -23,7 +23,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 from sensor_msgs.msg import JointState
 
-from beatup_control.record import BagRecorder
+from beatup_control.tools.record import BagRecorder
 
 
 def joint_state_bytes() -> bytes:

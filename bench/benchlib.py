@@ -8,7 +8,7 @@
   CPU time and resident memory of the benchmark's processes twice a second, so that each
   result is reported beside the load it was measured under;
 - :func:`load_traces` and :func:`loop_stats`: read the ``BEATUP_TRACE`` files of the nodes
-  (:mod:`beatup_sim.trace`) and compute round trips, served periods and compute times.
+  (:mod:`beatup_common.ros.trace`) and compute round trips, served periods and compute times.
 """
 
 from __future__ import annotations
@@ -30,8 +30,8 @@ import psutil
 
 REPO = Path(__file__).resolve().parent.parent
 CONFIG = [str(REPO / 'config' / 'loom.yaml'), str(REPO / 'config' / 'controller.yaml')]
-SIM_MODULE = 'beatup_sim.node'
-CONTROLLER_MODULE = 'beatup_control.node'
+SIM_MODULE = 'beatup_sim.ros.node'
+CONTROLLER_MODULE = 'beatup_control.ros.node'
 PERIOD_NS = 1_000_000  # 1 kHz
 
 

@@ -43,13 +43,18 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.context import Context
     from rclpy.parameter import Parameter
 
+    from beatup_common.interfaces import encode_impact
+    from beatup_common.ros.messages import (
+        decode_state,
+        fill_reference,
+        fill_state,
+        new_state_message,
+    )
     from beatup_control.controller import BeatupController, Flags
-    from beatup_control.node import BeatupControllerNode
     from beatup_control.offline import run
     from beatup_control.params import FeedbackParams, ProfileParams
-    from beatup_sim.interfaces import encode_impact
+    from beatup_control.ros.node import BeatupControllerNode
     from beatup_sim.model import BeaterParams, ShaftParams
-    from beatup_sim.ros_io import decode_state, fill_reference, fill_state, new_state_message
 
     beater, shaft = BeaterParams(), ShaftParams()
     r = run(beater, shaft, picks=args.picks)

@@ -31,7 +31,7 @@ import rclpy
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
-from beatup_sim.executors import make_executor
+from beatup_common.ros.executors import make_executor
 
 QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                  history=HistoryPolicy.KEEP_LAST)
@@ -120,7 +120,7 @@ def echo_main(executor: str, construct: str, freeze: bool) -> None:
     ex.add_node(node)
     if freeze:
         gc.freeze()
-    from beatup_sim.executors import spin
+    from beatup_common.ros.executors import spin
     spin(ex)
     rclpy.try_shutdown()
 

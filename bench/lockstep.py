@@ -7,10 +7,10 @@ Four measurements in one invocation, each in its own process and on its own fres
   process, one EventsExecutor, reused messages, gc.freeze): the most this stack can do;
 - ``one process``: ``loom_sim`` (lockstep) and ``beatup_controller`` (``use_sim_time``) in one
   process on one executor, as ``beatup_demo`` runs them;
-- ``one process + recorder``: the same with the bag recorder (``beatup_control.record``,
+- ``one process + recorder``: the same with the bag recorder (``beatup_control.tools.record``,
   its default topics, MCAP) on the same executor, exactly as ``beatup_demo`` runs a scenario;
-- ``two processes``: ``python -m beatup_sim.node`` and ``python -m beatup_control.node`` over
-  DDS, periods counted from the loom's ``BEATUP_TRACE``.
+- ``two processes``: ``python -m beatup_sim.ros.node`` and
+  ``python -m beatup_control.ros.node`` over DDS, periods counted from the loom's ``BEATUP_TRACE``.
 
 Each run skips a warm-up, then counts ``--periods`` control periods (default 20000, 20 s of
 loom time, 100 picks at 300 ppm). The load is recorded beside each result.
@@ -57,10 +57,10 @@ def child(kind: str, periods: int) -> dict[str, Any]:
     from rclpy.context import Context
     from rclpy.parameter import Parameter
 
-    from beatup_control.node import BeatupControllerNode
-    from beatup_control.record import DEFAULT_TOPICS, BagRecorder
-    from beatup_sim.executors import make_executor
-    from beatup_sim.node import LoomSimNode
+    from beatup_common.ros.executors import make_executor
+    from beatup_control.ros.node import BeatupControllerNode
+    from beatup_control.tools.record import DEFAULT_TOPICS, BagRecorder
+    from beatup_sim.ros.node import LoomSimNode
 
     cli = ['--ros-args'] + [x for path in CONFIG for x in ('--params-file', path)]
     ctx = Context()

@@ -1,19 +1,19 @@
 """The 1 kHz loop over DDS against the rclpy floor: ``loom_sim`` + ``beatup_controller``.
 
 Runs, in one invocation and on one fresh ROS domain, the realtime loom (``python -m
-beatup_sim.node``, config/loom.yaml, ``mode:=realtime``, 1 kHz) against
+beatup_sim.ros.node``, config/loom.yaml, ``mode:=realtime``, 1 kHz) against
 
 1. ``echo``: a bare rclpy node (this file with ``--echo``) that answers each
    ``joint_states`` with a ``joint_commands`` message and computes nothing: the same message
-   types, QoS (``beatup_sim.interfaces.QOS``), executor and spin loop
-   (``beatup_sim.executors``) as the controller; the baseline;
-2. ``controller``: ``python -m beatup_control.node`` with config/loom.yaml and
+   types, QoS (``beatup_common.interfaces.QOS``), executor and spin loop
+   (``beatup_common.ros.executors``) as the controller; the baseline;
+2. ``controller``: ``python -m beatup_control.ros.node`` with config/loom.yaml and
    config/controller.yaml (autostart, closed loop, Ruckig re-plan after every impact);
 
 each for ``--seconds`` (default 60) after a 3 s warm-up, each as its own pair of processes.
 Extra controller variants can be added (``--variant publish_reference:=false``).
 
-Timing comes from the nodes' opt-in traces (``BEATUP_TRACE``, :mod:`beatup_sim.trace`):
+Timing comes from the nodes' opt-in traces (``BEATUP_TRACE``, :mod:`beatup_common.ros.trace`):
 the loom keeps the monotonic time of every state it sends and every command it receives,
 the responder the time its state callback starts and ends and the time its command publish
 returns. From them: the round trip from the state's stamp (the instant the period was due)
@@ -65,10 +65,10 @@ def echo_main() -> int:
     from rclpy.executors import ExternalShutdownException
     from sensor_msgs.msg import JointState
 
-    from beatup_sim.executors import make_executor, spin
-    from beatup_sim.interfaces import JOINT_COMMANDS, JOINT_STATES, QOS
-    from beatup_sim.ros_io import new_command_message
-    from beatup_sim.trace import LoopTrace
+    from beatup_common.interfaces import JOINT_COMMANDS, JOINT_STATES, QOS
+    from beatup_common.ros.executors import make_executor, spin
+    from beatup_common.ros.messages import new_command_message
+    from beatup_common.ros.trace import LoopTrace
 
     rclpy.init()
     node = rclpy.create_node('bench_echo')

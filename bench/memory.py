@@ -1,6 +1,6 @@
 """Resident memory of each node at start and after 20,000 picks (lockstep, two processes).
 
-``python -m beatup_sim.node`` (``mode:=lockstep``) and ``python -m beatup_control.node``
+``python -m beatup_sim.ros.node`` (``mode:=lockstep``) and ``python -m beatup_control.ros.node``
 (``use_sim_time:=true``) run as two processes on a fresh ROS domain, as fast as lockstep goes,
 at ``--ppm`` (default 600, near the fastest the default profile allows, to get there
 quickly). The resident set size (psutil) of each process is sampled with the pick count the
@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     import rclpy
     from rclpy.context import Context
 
-    from beatup_sim.interfaces import DIAGNOSTICS, QOS
+    from beatup_common.interfaces import DIAGNOSTICS, QOS
 
     info = machine()
     log(f'{info["nproc"]} cores ({info["cpu"]}), load {info["loadavg"]}, domain '

@@ -1,7 +1,7 @@
 """Many looms on one machine: N namespaced loom_sim + beatup_controller pairs.
 
-Each loom K is its own pair of processes (``python -m beatup_sim.node`` and ``python -m
-beatup_control.node``, config/loom.yaml and config/controller.yaml, ``--ros-args -r
+Each loom K is its own pair of processes (``python -m beatup_sim.ros.node`` and ``python -m
+beatup_control.ros.node``, config/loom.yaml and config/controller.yaml, ``--ros-args -r
 __ns:=/loomK``), as a deployment would run them.
 
 - ``realtime`` at 1 kHz, all looms on one ROS domain (no ``/clock``): for N = 1, 2, 4, ...

@@ -4,7 +4,7 @@
 ``use_sim_time:=true``) run as **two processes** over DDS on a fresh domain, as a deployment
 runs them, so that each node's resident memory is measured on its own. Each process is this
 script in a child role that builds the node class of the executable and spins it the way
-``beatup_sim.executors.run_node`` does (one EventsExecutor, ``gc.freeze()``); the node code
+``beatup_common.ros.executors.run_node`` does (one EventsExecutor, ``gc.freeze()``); the node code
 is unchanged, the child only adds what the soak reads:
 
 - ``--child loom``: holds the loom (``LoomSimNode.hold``) on the first period of pick
@@ -133,8 +133,8 @@ def run_loom_child(status: Path, hold_at: int, ros_args: list[str]) -> int:
     import gc
 
     stop, rclpy = _child_context(ros_args)
-    from beatup_sim.executors import make_executor
-    from beatup_sim.node import LoomSimNode
+    from beatup_common.ros.executors import make_executor
+    from beatup_sim.ros.node import LoomSimNode
 
     parent = os.getppid()
     sim = None
@@ -210,7 +210,7 @@ class PickSink:
 
 def soak_controller_class() -> type:
     """Return the controller node subclass of the soak (imports rclpy when called)."""
-    from beatup_control.node import BeatupControllerNode
+    from beatup_control.ros.node import BeatupControllerNode
 
     class SoakController(BeatupControllerNode):
         """BeatupControllerNode whose diagnostics tick also streams its per-pick metrics."""
@@ -245,7 +245,7 @@ def soak_controller_class() -> type:
 def run_controller_child(status: Path, picks_csv: Path, ros_args: list[str]) -> int:
     """``beatup_controller`` as run_node spins it, streaming its per-pick metrics."""
     stop, rclpy = _child_context(ros_args)
-    from beatup_sim.executors import make_executor, spin
+    from beatup_common.ros.executors import make_executor, spin
 
     sink = PickSink(picks_csv)
     node = None

@@ -35,7 +35,7 @@ beatup_controller:
     min_gain_margin: 6.0            # dB (live)
     min_phase_margin: 35.0          # deg (live)
     impact_detection: 1.0           # rad/s (live)
-    # node (beatup_control.node_params.ControllerNodeParams)
+    # node (beatup_control.ros.node_params.ControllerNodeParams)
     autostart: true                 # -
     state_timeout: 0.05             # s (live)
     safe_torque: 0.0                # N*m (live)

@@ -7,7 +7,7 @@
 #  both: rcl applies the blocks in file order, and `-p` joins the `/**` block)
 loom_sim:
   ros__parameters:
-    # node (beatup_sim.sim_params.LoomNodeParams)
+    # node (beatup_sim.ros.node_params.LoomNodeParams)
     mode: realtime                  # realtime | lockstep
     sim_rate: 2000.0                # Hz
     state_rate: 1000.0              # Hz

@@ -16,8 +16,8 @@ import rclpy
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 
-from beatup_sim.executors import make_executor
-from beatup_sim.node import LoomSimNode
+from beatup_common.ros.executors import make_executor
+from beatup_sim.ros.node import LoomSimNode
 
 
 class Ros:
@@ -123,7 +123,7 @@ def probe_main(argv: list[str]) -> int:
     """
     from sensor_msgs.msg import JointState
 
-    from beatup_sim.interfaces import JOINT_STATES, QOS, SHAFT_JOINT
+    from beatup_common.interfaces import JOINT_STATES, QOS, SHAFT_JOINT
     from beatup_sim.model import TWO_PI
 
     picks, wanted = int(argv[0]), [spec.split(':') for spec in argv[1:]]

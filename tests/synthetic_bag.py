@@ -16,8 +16,8 @@ from rclpy.qos import QoSProfile
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from beatup_control.record import bag_qos
-from beatup_sim.interfaces import encode_impact
+from beatup_common.interfaces import encode_impact
+from beatup_control.tools.record import bag_qos
 from beatup_sim.model import TWO_PI, BeaterParams, LoomModel, ShaftParams
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)

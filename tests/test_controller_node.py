@@ -38,13 +38,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory
 import yaml
 
-from beatup_control.metrics import pick_metrics, summarize
-from beatup_control.node import BeatupControllerNode
-from beatup_control.node_params import ControllerNodeParams
-from beatup_control.offline import run as offline_run
-from beatup_control.params import FeedbackParams, ProfileParams
-from beatup_sim import ros_io
-from beatup_sim.interfaces import (
+from beatup_common.interfaces import (
     BEATER_JOINT,
     DIAGNOSTICS,
     EFFORT_COMMANDS,
@@ -56,8 +50,14 @@ from beatup_sim.interfaces import (
     STATE_QOS,
     decode_impact,
 )
+from beatup_common.ros import messages as ros_io
+from beatup_common.schema import markdown_table, specs
+from beatup_control.metrics import pick_metrics, summarize
+from beatup_control.offline import run as offline_run
+from beatup_control.params import FeedbackParams, ProfileParams
+from beatup_control.ros.node import BeatupControllerNode
+from beatup_control.ros.node_params import ControllerNodeParams
 from beatup_sim.model import TWO_PI, BeaterParams, ShaftParams
-from beatup_sim.schema import markdown_table, specs
 
 ROOT = Path(__file__).resolve().parents[1]
 LOOM_YAML = ROOT / 'config' / 'loom.yaml'
@@ -769,7 +769,7 @@ def test_a_live_feedback_retune_designs_once(monkeypatch):
     """The change is designed when it is validated, and that design is the one installed."""
     import beatup_control.controller as controller_module
     from beatup_control.design import design as real_design
-    import beatup_control.node as node_module
+    import beatup_control.ros.node as node_module
 
     calls = []
 

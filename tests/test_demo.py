@@ -9,9 +9,9 @@ import sys
 
 import pytest
 
-from beatup_control.bagdata import read_bag
 from beatup_control.metrics import summarize
-from beatup_control.report import bag_metrics, metrics_table, physical_values
+from beatup_control.tools.bagdata import read_bag
+from beatup_control.tools.report import bag_metrics, metrics_table, physical_values
 
 PICKS = 12
 

@@ -43,15 +43,15 @@ import rosutil
 from rosutil import read_until
 from sensor_msgs.msg import JointState
 
-from beatup_control.bagdata import JointStates, read_bag
+from beatup_common.interfaces import IMPACT, JOINT_COMMANDS, JOINT_STATES, QOS, SHAFT_JOINT
 from beatup_control.metrics import PickMetrics
-from beatup_control.node import BeatupControllerNode
 from beatup_control.offline import run as offline_run
-from beatup_control.record import BagRecorder
-from beatup_control.report import bag_metrics
-from beatup_sim.interfaces import IMPACT, JOINT_COMMANDS, JOINT_STATES, QOS, SHAFT_JOINT
+from beatup_control.ros.node import BeatupControllerNode
+from beatup_control.tools.bagdata import JointStates, read_bag
+from beatup_control.tools.record import BagRecorder
+from beatup_control.tools.report import bag_metrics
 from beatup_sim.model import TWO_PI, ShaftParams
-from beatup_sim.node import LoomSimNode
+from beatup_sim.ros.node import LoomSimNode
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent

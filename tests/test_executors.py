@@ -12,12 +12,12 @@ import time
 
 import pytest
 
-from beatup_sim.executors import make_executor
+from beatup_common.ros.executors import make_executor
 
 SCRIPT = r'''
 import sys, time
 import rclpy
-from beatup_sim.executors import make_executor, spin
+from beatup_common.ros.executors import make_executor, spin
 rclpy.init()
 node = rclpy.create_node('timer_probe')
 fired = [0]

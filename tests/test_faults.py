@@ -30,14 +30,7 @@ from rosutil import levels_of, values_of
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from beatup_control.controller import BeatupController
-from beatup_control.loss import controller_loss, held_periods
-from beatup_control.node import BeatupControllerNode
-from beatup_control.offline import run as offline_run
-from beatup_control.params import FeedbackParams, ProfileParams
-from beatup_sim import ros_io
-from beatup_sim.faults import DropInjector, brake_torque
-from beatup_sim.interfaces import (
+from beatup_common.interfaces import (
     BEATER_JOINT,
     DIAGNOSTICS,
     IMPACT,
@@ -46,9 +39,16 @@ from beatup_sim.interfaces import (
     SHAFT_JOINT,
     decode_impact,
 )
+from beatup_common.ros import messages as ros_io
+from beatup_control.controller import BeatupController
+from beatup_control.loss import controller_loss, held_periods
+from beatup_control.offline import run as offline_run
+from beatup_control.params import FeedbackParams, ProfileParams
+from beatup_control.ros.node import BeatupControllerNode
+from beatup_sim.faults import DropInjector, brake_torque
 from beatup_sim.model import TWO_PI, BeaterParams, ShaftParams
-from beatup_sim.node import LoomSimNode
-from beatup_sim.sim_params import LoomNodeParams
+from beatup_sim.ros.node import LoomSimNode
+from beatup_sim.ros.node_params import LoomNodeParams
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS_FILES = ['--ros-args', '--params-file', str(ROOT / 'config' / 'controller.yaml'),

@@ -10,8 +10,8 @@ on its own: the fuzz node spins until the node has taken it (its accepted and re
 counters moved), then
 
 - the outcome is the one an oracle written here from the reason table of
-  :mod:`beatup_sim.ros_io` predicts (and the pure checks of ros_io agree with it), and every
-  per-reason counter of the node equals the test's own tally: each refusal is counted once,
+  :mod:`beatup_common.ros.messages` predicts (and its pure checks agree with it), and
+  every per-reason counter of the node equals the test's own tally: each refusal is counted once,
   under its reason;
 - nothing non-finite entered the loom's model or any message the nodes published: states,
   impacts, commands (every effort also within the torque limit), references; every answer
@@ -70,13 +70,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
 
-from beatup_control.design import DesignRefused, design
-from beatup_control.node import BeatupControllerNode
-from beatup_control.node_params import ControllerNodeParams
-from beatup_control.params import FeedbackParams, ProfileParams
-from beatup_control.profile import InfeasibleProfile, nominal_drrd
-from beatup_sim import ros_io
-from beatup_sim.interfaces import (
+from beatup_common.interfaces import (
     BEATER_JOINT,
     CLOCK_QOS,
     COMMAND_QOS,
@@ -90,9 +84,8 @@ from beatup_sim.interfaces import (
     decode_impact,
     encode_impact,
 )
-from beatup_sim.model import BeaterParams, LoomModel, ShaftParams
-from beatup_sim.node import LoomSimNode
-from beatup_sim.ros_io import (
+from beatup_common.ros import messages as ros_io
+from beatup_common.ros.messages import (
     DUPLICATE,
     DUPLICATE_JOINT,
     FUTURE_STAMP,
@@ -105,9 +98,16 @@ from beatup_sim.ros_io import (
     STALE,
     UNKNOWN_JOINT,
 )
-from beatup_sim.ros_params import ParameterBinding
-from beatup_sim.schema import ParameterError, ParamSpec, replace, specs
-from beatup_sim.sim_params import LoomNodeParams, check_groups
+from beatup_common.ros.params import ParameterBinding
+from beatup_common.schema import ParameterError, ParamSpec, replace, specs
+from beatup_control.design import DesignRefused, design
+from beatup_control.params import FeedbackParams, ProfileParams
+from beatup_control.profile import InfeasibleProfile, nominal_drrd
+from beatup_control.ros.node import BeatupControllerNode
+from beatup_control.ros.node_params import ControllerNodeParams
+from beatup_sim.model import BeaterParams, LoomModel, ShaftParams
+from beatup_sim.ros.node import LoomSimNode
+from beatup_sim.ros.node_params import LoomNodeParams, check_groups
 
 if 'HYPOTHESIS_STORAGE_DIRECTORY' not in os.environ:
     # Hypothesis caches what it learns even without an example database: not in the tree.
@@ -388,7 +388,7 @@ def rig():
         r.close()
 
 
-# -- the oracle: the reason table of beatup_sim.ros_io, written out -----------------------
+# -- the oracle: the reason table of beatup_common.ros.messages, written out ---------------------
 
 
 class Accepted(NamedTuple):
@@ -1294,7 +1294,7 @@ def test_after_the_parameter_fuzz_both_nodes_run_on(rig):
 
 
 def test_refusals_name_what_was_set_and_a_failing_check_refuses(rig):
-    """What the fuzz found in beatup_sim.ros_params, pinned down on a node of its own."""
+    """What the fuzz found in beatup_common.ros.params, pinned down on a node of its own."""
     node = rclpy.create_node('binding', context=rig.ros.context)
     try:
         def validator(groups):

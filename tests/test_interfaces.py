@@ -1,4 +1,4 @@
-"""Names, QoS and the impact message of beatup_sim.interfaces match docs/CONTRACT.md."""
+"""Names, QoS and the impact message of beatup_common.interfaces match docs/CONTRACT.md."""
 
 import math
 
@@ -6,7 +6,7 @@ import pytest
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 
-from beatup_sim import interfaces as itf
+from beatup_common import interfaces as itf
 from beatup_sim.model import ImpactRecord
 
 RECORD = ImpactRecord(time=1.2345, pick=6, tau=0.8, velocity_before=3.1,

@@ -28,8 +28,7 @@ from rosutil import levels_of, read_until, values_of
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from beatup_sim import ros_io
-from beatup_sim.interfaces import (
+from beatup_common.interfaces import (
     BEATER_JOINT,
     CLOCK,
     CLOCK_QOS,
@@ -44,11 +43,12 @@ from beatup_sim.interfaces import (
     STATE_QOS,
     decode_impact,
 )
+from beatup_common.ros import messages as ros_io
+from beatup_common.ros.messages import LoomState
+from beatup_common.schema import specs
 from beatup_sim.model import TWO_PI, BeaterParams, LoomModel, ShaftParams
-from beatup_sim.node import LoomSimNode
-from beatup_sim.ros_io import LoomState
-from beatup_sim.schema import specs
-from beatup_sim.sim_params import LoomNodeParams
+from beatup_sim.ros.node import LoomSimNode
+from beatup_sim.ros.node_params import LoomNodeParams
 
 ROOT = Path(__file__).resolve().parents[1]
 YAML = ROOT / 'config' / 'loom.yaml'

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
+from beatup_common.schema import ParameterError, specs
 from beatup_sim import paper
 from beatup_sim.model import BeaterParams, LoomModel, ShaftParams, paper_velocity_jump, transition
-from beatup_sim.schema import ParameterError, specs
 
 FAR_FELL = BeaterParams(max_displacement=1.5, fell_position=1.5)  # no impact in reach
 

@@ -6,10 +6,10 @@ import time
 import rclpy
 from rclpy.parameter import Parameter
 
-from beatup_control.monitor import LoomMonitor, Panel
-from beatup_control.node import BeatupControllerNode
-from beatup_sim.executors import make_executor
-from beatup_sim.node import LoomSimNode
+from beatup_common.ros.executors import make_executor
+from beatup_control.ros.node import BeatupControllerNode
+from beatup_control.tools.monitor import LoomMonitor, Panel
+from beatup_sim.ros.node import LoomSimNode
 
 
 def test_monitor_follows_its_namespace_only():

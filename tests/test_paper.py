@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from beatup_sim import paper
-from beatup_sim.paper_cli import main, table1
+from beatup_sim.tools.paper_cli import main, table1
 
 
 def test_table1_matches_the_paper():

@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 
+from beatup_common.schema import ParameterError
 from beatup_control.params import ProfileParams
 from beatup_control.profile import (
     DrrdGenerator,
@@ -18,7 +19,6 @@ from beatup_control.profile import (
     window_durations,
 )
 from beatup_sim.model import TWO_PI, BeaterParams
-from beatup_sim.schema import ParameterError
 
 BEATER = BeaterParams()
 PROFILE = ProfileParams()

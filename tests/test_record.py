@@ -6,7 +6,7 @@ the QoS the publishers offered. As a process: the CLI is stopped with SIGINT and
 right after a burst of messages, and every message published must be in the closed bag; it
 is killed with SIGKILL mid-run, and ``reindex`` must recover every message published more
 than the chunk interval (plus a slack) before the kill, each equal to the one published.
-``beatup_control.bagrepair`` alone: bags written with rosbags and cut at many places give
+``beatup_control.tools.bagrepair`` alone: bags written with rosbags and cut at many places give
 back every complete chunk, and the complete messages of a chunk cut short, and nothing else.
 """
 
@@ -37,10 +37,10 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 import yaml
 
-from beatup_control import bagrepair
-from beatup_control.record import CHUNK_INTERVAL, CONTRACT_TYPES, DEFAULT_TOPICS, BagRecorder
-from beatup_control.record import main as record_main
-from beatup_sim.executors import EXECUTORS, make_executor
+from beatup_common.ros.executors import EXECUTORS, make_executor
+from beatup_control.tools import bagrepair
+from beatup_control.tools.record import CHUNK_INTERVAL, CONTRACT_TYPES, DEFAULT_TOPICS, BagRecorder
+from beatup_control.tools.record import main as record_main
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
@@ -131,7 +131,7 @@ def read_back(bag: Path) -> dict[str, list[bytes]]:
 def recorder_process(bag: Path, namespace: str, *args: str) -> subprocess.Popen:
     """Start ``beatup_record`` on joint_states and beater/impact in ``namespace``."""
     return subprocess.Popen(
-        [sys.executable, '-m', 'beatup_control.record', '-o', str(bag), 'joint_states',
+        [sys.executable, '-m', 'beatup_control.tools.record', '-o', str(bag), 'joint_states',
          'beater/impact', *args, '--ros-args', '-r', f'__ns:={namespace}'],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=bag.parent,
         env=dict(os.environ, PYTHONUNBUFFERED='1'))
@@ -293,11 +293,12 @@ def test_cli_closes_the_bag_on_signal_with_every_published_message(context, tmp_
 
 
 def test_cli_help_and_refuses_an_existing_folder(tmp_path):
-    run = subprocess.run([sys.executable, '-m', 'beatup_control.record', '--help'],
+    run = subprocess.run([sys.executable, '-m', 'beatup_control.tools.record', '--help'],
                          capture_output=True, text=True, check=True)
     assert 'joint_states' in run.stdout and '__ns' in run.stdout
-    run = subprocess.run([sys.executable, '-m', 'beatup_control.record', '-o', str(tmp_path)],
-                         capture_output=True, text=True)
+    run = subprocess.run(
+        [sys.executable, '-m', 'beatup_control.tools.record', '-o', str(tmp_path)],
+        capture_output=True, text=True)
     assert run.returncode == 2 and 'exists already' in run.stderr
 
 

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 from synthetic_bag import write_synthetic_bag
 
-from beatup_control.bagdata import read_bag, read_bags
 from beatup_control.metrics import GOALS, goals, pick_metrics, summarize
 from beatup_control.offline import ROWS
-from beatup_control.report import (
+from beatup_control.tools.bagdata import read_bag, read_bags
+from beatup_control.tools.report import (
     PLOTS,
     format_value,
     main,

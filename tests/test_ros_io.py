@@ -1,4 +1,4 @@
-"""The pure checks of beatup_sim.ros_io (no node, no spinning)."""
+"""The pure checks of beatup_common.ros.messages (no node, no spinning)."""
 
 import math
 
@@ -6,9 +6,9 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticStatus
 import pytest
 
-from beatup_sim import ros_io
-from beatup_sim.interfaces import BEATER_JOINT, SHAFT_JOINT
-from beatup_sim.ros_io import (
+from beatup_common.interfaces import BEATER_JOINT, SHAFT_JOINT
+from beatup_common.ros import messages as ros_io
+from beatup_common.ros.messages import (
     REASONS,
     Command,
     LoomState,

@@ -7,9 +7,9 @@ from pathlib import Path
 import pytest
 import yaml
 
+from beatup_common.schema import ParameterError, markdown_table, param, replace, specs
 from beatup_sim.model import BeaterParams, ShaftParams
-from beatup_sim.schema import ParameterError, markdown_table, param, replace, specs
-from beatup_sim.sim_params import (
+from beatup_sim.ros.node_params import (
     LoomNodeParams,
     check_groups,
     offset_ns,

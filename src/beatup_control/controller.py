@@ -78,12 +78,12 @@ import enum
 import math
 from typing import NamedTuple, Protocol
 
+from beatup_common.schema import ParameterError
 from beatup_control.design import Design, DesignReport, design
 from beatup_control.law import ControlLaw, held_feedforward
 from beatup_control.params import FeedbackParams, ProfileParams
 from beatup_control.profile import DrrdGenerator, NominalDrrd, RefPoint, nominal_drrd
 from beatup_sim.model import BeaterParams
-from beatup_sim.schema import ParameterError
 
 __all__ = ['BeatupController', 'Command', 'ReferencePoint', 'Flags', 'ImpactLike']
 

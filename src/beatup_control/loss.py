@@ -1,6 +1,6 @@
 """What the loom does when its controller falls silent: the worst case over the pick.
 
-The loom node's watchdog (``beatup_sim.node``, realtime) keeps applying the last good command
+The loom node's watchdog (``beatup_sim.ros.node``, realtime) keeps applying the last good command
 while it is at most ``command_timeout`` older than the state being produced, then brakes:
 ``safe_torque - safe_damping θ'`` clipped to the torque limit at every model step
 (:func:`beatup_sim.faults.brake_torque`). :func:`controller_loss` replays exactly that, without

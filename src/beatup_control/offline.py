@@ -30,11 +30,11 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from beatup_common.schema import replace
 from beatup_control.controller import BeatupController
 from beatup_control.metrics import GOALS, PickMetrics, Summary, goals, pick_metrics, summarize
 from beatup_control.params import FeedbackParams, ProfileParams
 from beatup_sim.model import TWO_PI, BeaterParams, ImpactRecord, LoomModel, ShaftParams
-from beatup_sim.schema import replace
 
 __all__ = ['Run', 'run', 'model_substeps', 'compare', 'markdown_table', 'main', 'SensorLike',
            'ROWS', 'format_value']

@@ -1,6 +1,6 @@
 """Parameters of the beat-up controller: the DRRD profile and the feedback design.
 
-Two frozen, validated dataclasses built with :func:`beatup_sim.schema.param`, so the
+Two frozen, validated dataclasses built with :func:`beatup_common.schema.param`, so the
 controller node declares its ROS parameters (unit, range, description, live or read-only)
 from them and the README table is rendered from them:
 
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from beatup_sim.schema import ParameterError, param, validate
+from beatup_common.schema import ParameterError, param, validate
 
 __all__ = ['ProfileParams', 'FeedbackParams', 'MODES', 'OBSERVERS']
 

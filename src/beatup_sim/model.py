@@ -21,8 +21,9 @@ import dataclasses
 import math
 from typing import NamedTuple
 
+from beatup_common.records import ImpactRecord
+from beatup_common.schema import ParameterError, param, validate
 from beatup_sim import paper
-from beatup_sim.schema import ParameterError, param, validate
 
 __all__ = [
     'BeaterParams', 'ShaftParams', 'ImpactRecord', 'Transition', 'transition',
@@ -113,23 +114,6 @@ class ShaftParams:
     def speed(self) -> float:
         """Nominal shaft speed Ω [rad/s]."""
         return self.picks_per_minute * TWO_PI / 60.0
-
-
-class ImpactRecord(NamedTuple):
-    """One impact of the beater on the cloth fell."""
-
-    time: float
-    """Instant of impact [s] (sim time)."""
-    pick: int
-    """Pick number (completed main-shaft revolutions) at the impact."""
-    tau: float
-    """Non-dimensional displacement at impact, ``θ/β``."""
-    velocity_before: float
-    """Beater velocity just before [rad/s]."""
-    velocity_after: float
-    """Beater velocity just after [rad/s]."""
-    impulse: float
-    """Angular impulse ``J Δθ'`` [N·m·s] (negative: it pushes the beater back)."""
 
 
 class Transition(NamedTuple):

@@ -1,9 +1,9 @@
 """The simulated loom: ``ros2 run beatup loom_sim``.
 
 :class:`LoomSimNode` is a translator around :class:`beatup_sim.model.LoomModel`: it decodes
-``joint_commands`` (:mod:`beatup_sim.ros_io`), steps the model, and publishes
+``joint_commands`` (:mod:`beatup_common.ros.messages`), steps the model, and publishes
 ``joint_states``, ``beater/impact``, ``/diagnostics`` and, in lockstep, ``/clock``
-(names and QoS from :mod:`beatup_sim.interfaces`, timing as in docs/CONTRACT.md). No physics
+(names and QoS from :mod:`beatup_common.interfaces`, timing as in docs/CONTRACT.md). No physics
 is computed here.
 
 Two clock modes (parameter ``mode``):
@@ -52,9 +52,7 @@ from rclpy.qos import QoSProfile
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
-from beatup_sim.executors import run_node
-from beatup_sim.faults import DropInjector, brake_torque
-from beatup_sim.interfaces import (
+from beatup_common.interfaces import (
     CLOCK,
     DIAGNOSTICS,
     IMPACT,
@@ -63,8 +61,8 @@ from beatup_sim.interfaces import (
     QOS,
     encode_impact,
 )
-from beatup_sim.model import BeaterParams, ImpactRecord, LoomModel, ShaftParams
-from beatup_sim.ros_io import (
+from beatup_common.ros.executors import run_node
+from beatup_common.ros.messages import (
     Command,
     Rejection,
     RejectionCounter,
@@ -75,10 +73,12 @@ from beatup_sim.ros_io import (
     new_state_message,
     ns_to_stamp,
 )
-from beatup_sim.ros_params import ParameterBinding
+from beatup_common.ros.params import ParameterBinding
+from beatup_common.ros.trace import LoopTrace
+from beatup_sim.faults import DropInjector, brake_torque
+from beatup_sim.model import BeaterParams, ImpactRecord, LoomModel, ShaftParams
+from beatup_sim.ros.node_params import LoomNodeParams, check_groups, offset_ns, period_ns
 from beatup_sim.sensor import Sensor
-from beatup_sim.sim_params import LoomNodeParams, check_groups, offset_ns, period_ns
-from beatup_sim.trace import LoopTrace
 
 __all__ = ['LoomSimNode', 'main', 'NODE_NAME']
 
@@ -96,7 +96,7 @@ class LoomSimNode(Node):
     node_name : str
         Node name, ``loom_sim`` by default.
     qos : mapping, optional
-        Topic name to QoS profile, replacing entries of :data:`beatup_sim.interfaces.QOS`
+        Topic name to QoS profile, replacing entries of :data:`beatup_common.interfaces.QOS`
         (the contract's profiles) for tests or other mains.
     **kwargs
         Passed to :class:`rclpy.node.Node` (``context``, ``namespace``,
@@ -444,8 +444,8 @@ class LoomSimNode(Node):
 def main(args: list[str] | None = None) -> int:
     """Run the loom node until Ctrl-C or shutdown (``ros2 run beatup loom_sim``).
 
-    One persistent executor (:func:`beatup_sim.executors.make_executor`, the EventsExecutor
-    unless ``BEATUP_EXECUTOR=single``) spun by :func:`beatup_sim.executors.spin`. Returns
+    One persistent executor (:func:`beatup_common.ros.executors.make_executor`, the EventsExecutor
+    unless ``BEATUP_EXECUTOR=single``) spun by :func:`beatup_common.ros.executors.spin`. Returns
     the exit status: 0, or 1 when the parameters are refused at start-up.
     """
     return run_node(LoomSimNode, args, name=NODE_NAME)

@@ -23,7 +23,7 @@ from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedE
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
-from beatup_sim.schema import ParameterError
+from beatup_common.schema import ParameterError
 
 __all__ = ['EXECUTORS', 'make_executor', 'spin', 'run_node']
 

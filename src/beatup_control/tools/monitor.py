@@ -28,8 +28,8 @@ from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from beatup_sim.executors import run_node
-from beatup_sim.interfaces import DIAGNOSTICS, IMPACT, JOINT_STATES, QOS, decode_impact
+from beatup_common.interfaces import DIAGNOSTICS, IMPACT, JOINT_STATES, QOS, decode_impact
+from beatup_common.ros.executors import run_node
 from beatup_sim.model import TWO_PI
 
 __all__ = ['LoomMonitor', 'main']

@@ -4,7 +4,7 @@ Every parameter set of the project (the beater model, the loom node, the control
 frozen dataclass whose fields are built with :func:`param`. The field metadata carries the
 unit, the allowed range or choices, a description and whether the value may change while the
 loom runs. :func:`validate` checks every field against it and raises :class:`ParameterError`
-naming the field and the allowed range; the ROS side (:mod:`beatup_sim.ros_params`) declares
+naming the field and the allowed range; the ROS side (:mod:`beatup_common.ros.params`) declares
 ROS parameters from the same metadata, so names and ranges are never repeated by hand.
 
 This module imports nothing from ROS.

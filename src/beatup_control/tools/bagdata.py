@@ -1,7 +1,7 @@
 """Read a beatup rosbag2 bag into numpy arrays, one small record per topic.
 
 The bag is read with :class:`rosbags.rosbag2.Reader` and decoded with the rosbags typestore
-of ROS 2 Jazzy (the impact message with :func:`beatup_sim.interfaces.decode_impact`, which
+of ROS 2 Jazzy (the impact message with :func:`beatup_common.interfaces.decode_impact`, which
 reads the rosbags message as it reads an rclpy one). The topics are those of ``docs/CONTRACT.md``:
 
 - ``joint_states`` -> :class:`JointStates` (``header.stamp``, beater θ/θ'/effort, shaft
@@ -36,8 +36,8 @@ from rosbags.interfaces import Connection, Qos
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
-from beatup_sim import interfaces as contract
-from beatup_sim.interfaces import BEATER_JOINT, SHAFT_JOINT, decode_impact
+from beatup_common import interfaces as contract
+from beatup_common.interfaces import BEATER_JOINT, SHAFT_JOINT, decode_impact
 from beatup_sim.model import ImpactRecord
 
 __all__ = [
@@ -309,7 +309,7 @@ def _read_to_pickle(argv: list[str]) -> None:
     Path(out).write_bytes(pickle.dumps(data, protocol=pickle.HIGHEST_PROTOCOL))
 
 
-_WORKER = ('import sys; from beatup_control.bagdata import _read_to_pickle; '
+_WORKER = ('import sys; from beatup_control.tools.bagdata import _read_to_pickle; '
            '_read_to_pickle(sys.argv[1:])')
 
 

@@ -16,7 +16,7 @@ import math
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from beatup_sim.model import ImpactRecord
+from beatup_common.records import ImpactRecord
 
 __all__ = [
     'BEATER_JOINT', 'SHAFT_JOINT', 'STATE_JOINTS', 'COMMAND_JOINTS',
@@ -69,7 +69,7 @@ QOS = {JOINT_STATES: STATE_QOS, JOINT_COMMANDS: COMMAND_QOS,
        EFFORT_COMMANDS: EFFORT_COMMAND_QOS, IMPACT: IMPACT_QOS, REFERENCE: REFERENCE_QOS,
        CLOCK: CLOCK_QOS, DIAGNOSTICS: DIAGNOSTICS_QOS}
 
-#: Field order of ``beater/impact``, matching :class:`beatup_sim.model.ImpactRecord`.
+#: Field order of ``beater/impact``, matching :class:`beatup_common.records.ImpactRecord`.
 IMPACT_FIELDS = ImpactRecord._fields
 IMPACT_LABEL = ','.join(IMPACT_FIELDS)
 

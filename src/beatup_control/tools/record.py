@@ -13,8 +13,9 @@ gets the serialized CDR bytes and hands them to the writer; nothing is decoded o
 Each message is stamped with the system time at which the callback takes it (nanoseconds
 since the epoch), as ``ros2 bag record`` does without ``--use-sim-time``; the message-info
 callback form, which would give the DDS reception time, is not used because rclpy's
-``EventsExecutor`` (which the CLI spins, :func:`beatup_sim.executors.make_executor`) fails on
-it in these wheels. The analysis uses the header stamps anyway. The QoS each publisher offers is
+``EventsExecutor`` (which the CLI spins,
+:func:`beatup_common.ros.executors.make_executor`) fails on it in these wheels. The analysis
+uses the header stamps anyway. The QoS each publisher offers is
 read from the ROS graph (:meth:`rclpy.node.Node.get_publishers_info_by_topic`) when the
 topic's connection is added to the bag: at start if the publishers are already up, else at
 the first message. DDS discovery does not carry history and depth, so those are recorded as
@@ -41,7 +42,7 @@ also closes the open chunk every ``chunk_interval`` seconds (:data:`CHUNK_INTERV
 and flushes the file after each chunk. A SIGKILL then loses the messages taken in the last
 ``chunk_interval`` seconds (plus the timer's latency), and those not taken yet.
 ``beatup_record --reindex BAG``
-(:func:`beatup_control.bagrepair.reindex`) makes such a folder a whole bag again.
+(:func:`beatup_control.tools.bagrepair.reindex`) makes such a folder a whole bag again.
 """
 
 from __future__ import annotations
@@ -79,9 +80,9 @@ from rosbags.interfaces import (
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from beatup_control.bagrepair import BagRepairError, ReindexResult, lock_recording, reindex
-from beatup_sim import interfaces as contract
-from beatup_sim.executors import make_executor
+from beatup_common import interfaces as contract
+from beatup_common.ros.executors import make_executor
+from beatup_control.tools.bagrepair import BagRepairError, ReindexResult, lock_recording, reindex
 
 __all__ = [
     'BagRecorder', 'CHUNK_INTERVAL', 'CONTRACT_TYPES', 'DEFAULT_TOPICS', 'SUBSCRIPTION_DEPTH',
@@ -92,7 +93,7 @@ __all__ = [
 DEFAULT_TOPICS = (contract.JOINT_STATES, contract.IMPACT, contract.REFERENCE,
                   contract.JOINT_COMMANDS, contract.DIAGNOSTICS)
 
-#: Message types of the topics of docs/CONTRACT.md (names of beatup_sim.interfaces).
+#: Message types of the topics of docs/CONTRACT.md (names of beatup_common.interfaces).
 CONTRACT_TYPES = {
     contract.JOINT_STATES: 'sensor_msgs/msg/JointState',
     contract.JOINT_COMMANDS: 'sensor_msgs/msg/JointState',
@@ -525,7 +526,7 @@ def _positive(text: str) -> float:
 
 
 def _format_reindex(result: ReindexResult) -> str:
-    """Summary of :func:`beatup_control.bagrepair.reindex`, counts listed as ros2 bag info does."""
+    """Summary of a :func:`~beatup_control.tools.bagrepair.reindex`, counted as ros2 bag info."""
     counts = result.counts
     scan = result.scan
     if scan is None:

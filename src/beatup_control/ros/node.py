@@ -58,14 +58,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
 
-from beatup_control.controller import BeatupController, Flags
-from beatup_control.design import DesignRefused, design
-from beatup_control.node_params import ControllerNodeParams
-from beatup_control.online import PickLog, RingStats
-from beatup_control.params import FeedbackParams, ProfileParams
-from beatup_control.profile import InfeasibleProfile, nominal_drrd
-from beatup_sim.executors import run_node
-from beatup_sim.interfaces import (
+from beatup_common.interfaces import (
     DIAGNOSTICS,
     EFFORT_COMMANDS,
     IMPACT,
@@ -75,8 +68,8 @@ from beatup_sim.interfaces import (
     REFERENCE,
     decode_impact,
 )
-from beatup_sim.model import BeaterParams, ShaftParams
-from beatup_sim.ros_io import (
+from beatup_common.ros.executors import run_node
+from beatup_common.ros.messages import (
     STALE,
     Rejection,
     RejectionCounter,
@@ -86,9 +79,16 @@ from beatup_sim.ros_io import (
     new_command_message,
     new_reference_message,
 )
-from beatup_sim.ros_params import ParameterBinding
-from beatup_sim.schema import ParameterError
-from beatup_sim.trace import LoopTrace
+from beatup_common.ros.params import ParameterBinding
+from beatup_common.ros.trace import LoopTrace
+from beatup_common.schema import ParameterError
+from beatup_control.controller import BeatupController, Flags
+from beatup_control.design import DesignRefused, design
+from beatup_control.online import PickLog, RingStats
+from beatup_control.params import FeedbackParams, ProfileParams
+from beatup_control.profile import InfeasibleProfile, nominal_drrd
+from beatup_control.ros.node_params import ControllerNodeParams
+from beatup_sim.model import BeaterParams, ShaftParams
 
 __all__ = ['BeatupControllerNode', 'main', 'NODE_NAME']
 

@@ -4,7 +4,7 @@ Usage::
 
     ros2 run beatup beatup_report BAG [BAG ...] -o DIR [--label NAME ...]
 
-Each bag is read with :func:`beatup_control.bagdata.read_bag`; the per-pick metrics come
+Each bag is read with :func:`beatup_control.tools.bagdata.read_bag`; the per-pick metrics come
 from :mod:`beatup_control.metrics` (the same functions the demo and the tests use). The
 first bag is the one under study, the second (if any) its comparison, e.g. closed loop
 against the feedforward-only baseline. Written to ``DIR``:
@@ -37,9 +37,9 @@ import sys
 
 import numpy as np
 
-from beatup_control.bagdata import BagData, read_bags
 from beatup_control.metrics import GOALS, PickMetrics, Summary, goals, pick_metrics, summarize
 from beatup_control.offline import ROWS, format_value
+from beatup_control.tools.bagdata import BagData, read_bags
 from beatup_sim import paper
 from beatup_sim.model import BeaterParams
 
@@ -457,7 +457,7 @@ def write_report(bags: Sequence[Path | str | BagData], out_dir: Path | str,
     title : str
         Heading of ``report.md``.
     jobs : int, optional
-        Processes reading the bags (:func:`beatup_control.bagdata.read_bags`; default:
+        Processes reading the bags (:func:`beatup_control.tools.bagdata.read_bags`; default:
         parallel for large bags).
 
     Returns

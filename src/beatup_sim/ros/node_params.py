@@ -3,7 +3,7 @@
 The physics lives in :class:`beatup_sim.model.BeaterParams` and
 :class:`beatup_sim.model.ShaftParams`; :class:`LoomNodeParams` holds what only the ROS node
 needs. Like every parameter set of the project it is a frozen dataclass built with
-:func:`beatup_sim.schema.param`, so the node declares its ROS parameters from it and the
+:func:`beatup_common.schema.param`, so the node declares its ROS parameters from it and the
 README table is rendered from it.
 
 This module imports nothing from ROS.
@@ -15,8 +15,8 @@ import dataclasses
 from fractions import Fraction
 from typing import Any
 
+from beatup_common.schema import ParameterError, markdown_table, param, validate
 from beatup_sim.model import BeaterParams, ShaftParams
-from beatup_sim.schema import ParameterError, markdown_table, param, validate
 
 __all__ = ['LoomNodeParams', 'MODES', 'substeps', 'period_ns', 'offset_ns', 'check_groups',
            'parameter_table']
@@ -139,7 +139,7 @@ def check_groups(groups: dict[str, Any]) -> None:
 def parameter_table() -> str:
     """Return the markdown table of every ``loom_sim`` parameter (README.md holds it).
 
-    Regenerate with ``python -c 'from beatup_sim.sim_params import parameter_table as t;
+    Regenerate with ``python -c 'from beatup_sim.ros.node_params import parameter_table as t;
     print(t())'``; ``tests/test_sim_params.py`` fails when the README copy is out of date.
     """
     return markdown_table(BeaterParams, ShaftParams, LoomNodeParams)

@@ -4,7 +4,7 @@ What ``make demo`` runs. It starts ``loom_sim`` and ``beatup_controller`` (and t
 recorder) for a number of picks, once in ``closed_loop`` and once in ``feedforward_only`` on
 the same scenario, shows a progress bar for each run, prints the side-by-side metrics table
 and writes everything under ``runs/<timestamp>/``: the two bags, ``report.md`` and the plots
-(:func:`beatup_control.report.write_report`, the code ``beatup_report`` runs).
+(:func:`beatup_control.tools.report.write_report`, the code ``beatup_report`` runs).
 
 By default the loom runs in ``lockstep`` (reproducible numbers, as fast as the loop goes) with
 every node in one process and one executor; ``--realtime`` runs on the wall clock at 1 kHz,
@@ -32,15 +32,15 @@ from rclpy.context import Context
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
-from beatup_control.node import BeatupControllerNode
-from beatup_control.record import DEFAULT_TOPICS, BagRecorder
-from beatup_control.report import write_report
-from beatup_sim.config import config_file
-from beatup_sim.executors import make_executor
-from beatup_sim.interfaces import IMPACT, JOINT_STATES, QOS
+from beatup_common.config import config_file
+from beatup_common.interfaces import IMPACT, JOINT_STATES, QOS
+from beatup_common.ros.executors import make_executor
+from beatup_control.ros.node import BeatupControllerNode
+from beatup_control.tools.record import DEFAULT_TOPICS, BagRecorder
+from beatup_control.tools.report import write_report
 from beatup_sim.model import TWO_PI
-from beatup_sim.node import LoomSimNode
-from beatup_sim.paper_cli import table1
+from beatup_sim.ros.node import LoomSimNode
+from beatup_sim.tools.paper_cli import table1
 
 __all__ = ['main', 'run_scenario', 'MODES']
 
@@ -191,7 +191,7 @@ def _parameters(values: dict[str, Any]) -> list[Parameter]:
 
 
 def _spawn(executable: str, params: dict[str, Any]) -> subprocess.Popen:
-    module = {'loom_sim': 'beatup_sim.node', 'beatup_controller': 'beatup_control.node'}
+    module = {'loom_sim': 'beatup_sim.ros.node', 'beatup_controller': 'beatup_control.ros.node'}
     cmd = [sys.executable, '-m', module[executable], *_params_files()]
     for name, value in params.items():
         text = str(value).lower() if isinstance(value, bool) else str(value)

@@ -1,4 +1,4 @@
-"""ROS parameters declared from the validated dataclasses of :mod:`beatup_sim.schema`.
+"""ROS parameters declared from the validated dataclasses of :mod:`beatup_common.schema`.
 
 A node hands its parameter dataclasses to :class:`ParameterBinding`. Each field becomes a ROS
 parameter with a descriptor (type, range, unit in the description, ``read_only`` unless the
@@ -8,7 +8,7 @@ name and its allowed range. At run time a ``set_parameters`` call is validated i
 callback without side effects (the dataclass, then the node's own cross-checks) and applied in
 the post-set callback, so a refused change leaves everything as it was. Every refusal names
 the parameters of the call and says why; a check that raises anything but
-:class:`~beatup_sim.schema.ParameterError` refuses the change (and logs the traceback) rather
+:class:`~beatup_common.schema.ParameterError` refuses the change (and logs the traceback) rather
 than take the node down.
 """
 
@@ -30,7 +30,7 @@ from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from beatup_sim.schema import ParameterError, ParamSpec, replace, specs
+from beatup_common.schema import ParameterError, ParamSpec, replace, specs
 
 __all__ = ['ParameterBinding', 'descriptor']
 

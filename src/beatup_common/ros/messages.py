@@ -45,7 +45,7 @@ from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from beatup_sim.interfaces import BEATER_JOINT, COMMAND_JOINTS, SHAFT_JOINT, STATE_JOINTS
+from beatup_common.interfaces import BEATER_JOINT, COMMAND_JOINTS, SHAFT_JOINT, STATE_JOINTS
 
 __all__ = [
     'UNKNOWN_JOINT', 'DUPLICATE_JOINT', 'MISSING_JOINT', 'LENGTH_MISMATCH', 'NON_FINITE',

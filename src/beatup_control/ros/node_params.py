@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from beatup_sim.schema import param, validate
+from beatup_common.schema import param, validate
 
 __all__ = ['ControllerNodeParams']
 

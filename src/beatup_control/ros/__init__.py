@@ -1,0 +1,1 @@
+"""The controller node (``beatup_controller``) and its node-level parameters."""

@@ -1,0 +1,1 @@
+"""The loom node (``loom_sim``) and its node-level parameters."""
