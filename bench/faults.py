@@ -11,7 +11,7 @@ Two studies of the pure core, both deterministic (no timing is measured):
    run.
 
 Writes ``bench/results/faults.json``, ``docs/img/controller_loss.png`` and
-``docs/img/lost_states.png``, and prints the two markdown tables of README "Faults".
+``docs/img/lost_states.png``, and prints the two markdown tables of docs/faults.md.
 
     .venv/bin/python bench/faults.py [--picks 40]
 """

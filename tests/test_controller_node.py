@@ -702,7 +702,7 @@ def test_mirror_is_off_by_default(closed_loop):
     assert closed_loop.rec.mirror == []
 
 
-# -- 8. parameter files, README, the executable ----------------------------------------
+# -- 8. parameter files, docs/nodes.md, the executable ----------------------------------------
 
 
 def _controller_yaml() -> dict:
@@ -719,17 +719,17 @@ def test_yaml_holds_every_controller_parameter_at_its_dataclass_default():
         assert type(value) is type(expected[name]), name  # 1000.0, not 1000
 
 
-def test_readme_holds_the_rendered_controller_parameter_table():
+def test_nodes_doc_holds_the_rendered_controller_parameter_table():
     table = markdown_table(*CONTROL_GROUPS)
     assert table.count('\n') == 2 + sum(len(specs(g)) for g in CONTROL_GROUPS)
-    readme = (ROOT / 'README.md').read_text()
-    assert table in readme, ('README controller parameter table is out of date: paste '
+    readme = (ROOT / 'docs' / 'nodes.md').read_text()
+    assert table in readme, ('docs/nodes.md controller parameter table is out of date: paste '
                              'markdown_table(ProfileParams, FeedbackParams, '
                              'ControllerNodeParams)')
     section = readme[readme.index('\n## beatup_controller'):]
     status = values_of(_status_of_a_configured_node())
     for key in status:
-        assert f'`{key}`' in section, f'/diagnostics key {key!r} is not in the README'
+        assert f'`{key}`' in section, f'/diagnostics key {key!r} is not in docs/nodes.md'
 
 
 def _status_of_a_configured_node():

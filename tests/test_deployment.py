@@ -13,7 +13,7 @@ The recorder is no part of the lockstep loop, which runs as fast as the two node
 the loom's writers keep 10 samples: a recorder that falls behind loses messages for good. So
 the run starts the loom first, the controller last, gives the recorder a higher priority and
 every participant 4 MiB socket buffers (each measure answers a loss seen on this loaded
-2-core machine, see README "Two hosts"), and checks that the bag holds every message.
+2-core machine, see docs/deployment.md), and checks that the bag holds every message.
 
 The namespaces need root (``ip netns add``); the test skips with the reason where that fails.
 Each run uses namespace and veth names with its pid and a random DDS domain, and deletes them.

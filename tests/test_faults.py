@@ -134,7 +134,7 @@ def test_lost_states_keep_the_closed_loop_bounded(loss_free, ppm, fraction):
     assert np.abs(run.torque).max() <= BeaterParams().torque_limit
     # Bounded: every pick's metrics within twice the loss-free run's worst pick, except the
     # settling time, the most sensitive (a lost state in the post-impact transient): up to
-    # 3.02 times the loss-free worst pick, 2.12 times its mean (README "Faults", measured by
+    # 3.02 times the loss-free worst pick, 2.12 times its mean (docs/faults.md, measured by
     # bench/faults.py).
     for k in METRICS:
         worst = np.abs(getattr(mine, k)[10:]).max() / np.abs(getattr(theirs, k)[10:]).max()

@@ -304,7 +304,8 @@ def test_cli_help_and_refuses_an_existing_folder(tmp_path):
 
 #: Allowance on top of the chunk interval for what a SIGKILL loses [s]: the recorder's timer
 #: latency and its lag behind the publisher, milliseconds on a quiet machine, up to 0.35 s
-#: seen on this 2-core machine at a load of 9 (README, "Signals, and recovery after SIGKILL").
+#: seen on this 2-core machine at a load of 9 (docs/recording.md, "Signals, and recovery
+#: after SIGKILL").
 KILL_SLACK = 0.5
 
 

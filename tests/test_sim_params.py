@@ -1,4 +1,4 @@
-"""The loom node's parameter set, its YAML file and its README table (no rclpy)."""
+"""The loom node's parameter set, its YAML file and its table in docs/nodes.md (no rclpy)."""
 
 import dataclasses
 from fractions import Fraction
@@ -90,12 +90,12 @@ def test_yaml_values_validate_as_a_whole():
     check_groups(built)
 
 
-def test_readme_holds_the_rendered_parameter_table():
+def test_nodes_doc_holds_the_rendered_parameter_table():
     table = parameter_table()
     assert table == markdown_table(*GROUPS)
     assert table.count('\n') == 2 + sum(len(specs(g)) for g in GROUPS)
-    readme = (ROOT / 'README.md').read_text()
-    assert table in readme, 'README parameter table is out of date: paste markdown_table()'
+    readme = (ROOT / 'docs' / 'nodes.md').read_text()
+    assert table in readme, 'docs/nodes.md parameter table is out of date: paste markdown_table()'
 
 
 @dataclasses.dataclass(frozen=True)

@@ -16,8 +16,8 @@ is applied there and for ``floor(command_timeout / T) - 2`` periods more, so
 the last command's stamp (the watchdog's "within ``command_timeout`` plus one period" is when
 the state reports it).
 
-``bench/controller_loss.py`` sweeps the timeout and the brake and draws the figure of README
-"Faults"; ``tests/test_faults.py`` holds the defaults to the bound this gives.
+``bench/faults.py`` sweeps the timeout and the brake and draws the figure of
+docs/faults.md; ``tests/test_faults.py`` holds the defaults to the bound this gives.
 
 This module imports nothing from ROS.
 """

@@ -2,7 +2,7 @@
 
 Two frozen, validated dataclasses built with :func:`beatup_common.schema.param`, so the
 controller node declares its ROS parameters (unit, range, description, live or read-only)
-from them and the README table is rendered from them:
+from them and the table of docs/nodes.md is rendered from them:
 
 - :class:`ProfileParams`: the Dwell-Rise-Return-Dwell reference of each pick, locked to the
   main-shaft phase, and its kinematic limits (the Ruckig limits);

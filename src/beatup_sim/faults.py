@@ -3,7 +3,7 @@
 - :func:`brake_torque`: what the drive applies while the watchdog is tripped, a viscous brake
   around ``safe_torque`` clipped to the torque limit, recomputed at every model step (the
   drive's own loop, not the controller's period). With zero damping it is ``safe_torque``
-  alone (torque off). README "Faults" gives the measured worst case that chose the defaults.
+  alone (torque off). docs/faults.md gives the measured worst case that chose the defaults.
 - :class:`DropInjector`: seeded Bernoulli losses of a share of the ``joint_states`` messages
   (parameter ``drop_states``), the same sequence for a given seed in the node and in the
   offline loop, so a lockstep run with losses is reproducible and comparable.

@@ -24,7 +24,7 @@ re-plan. Malformed, non-finite, implausible or stale states are refused and coun
 stale state the node answers with the safe torque and reports ERROR. Per-pick metrics and loop
 timing are published on ``/diagnostics``.
 
-Faults (README "Faults"):
+Faults (docs/faults.md):
 
 - **no state for** ``state_timeout`` (the loom died, the link is down): a steady-clock
   supervision timer marks the state stale, reports ERROR and, with the wall clock

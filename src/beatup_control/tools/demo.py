@@ -337,7 +337,8 @@ def format_counts_line(mode: str, run: dict[str, Any]) -> str:
         '/beater/reference')
     if states < commands - 2 or abs(commands - refs) > 2 or commands < 0.98 * states:
         line += (f'\n  WARNING: {mode}: the bag holds {states} states, {commands} commands and '
-                 f'{refs} references: the recorder missed messages (--processes, see README); '
+                 f'{refs} references: the recorder missed messages (--processes, see '
+                 'docs/recording.md); '
                  'its numbers below are incomplete')
     return line
 

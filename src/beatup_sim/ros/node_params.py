@@ -4,7 +4,7 @@ The physics lives in :class:`beatup_sim.model.BeaterParams` and
 :class:`beatup_sim.model.ShaftParams`; :class:`LoomNodeParams` holds what only the ROS node
 needs. Like every parameter set of the project it is a frozen dataclass built with
 :func:`beatup_common.schema.param`, so the node declares its ROS parameters from it and the
-README table is rendered from it.
+table of docs/nodes.md is rendered from it.
 
 This module imports nothing from ROS.
 """
@@ -137,9 +137,9 @@ def check_groups(groups: dict[str, Any]) -> None:
 
 
 def parameter_table() -> str:
-    """Return the markdown table of every ``loom_sim`` parameter (README.md holds it).
+    """Return the markdown table of every ``loom_sim`` parameter (docs/nodes.md holds it).
 
     Regenerate with ``python -c 'from beatup_sim.ros.node_params import parameter_table as t;
-    print(t())'``; ``tests/test_sim_params.py`` fails when the README copy is out of date.
+    print(t())'``; ``tests/test_sim_params.py`` fails when the docs/nodes.md copy is out of date.
     """
     return markdown_table(BeaterParams, ShaftParams, LoomNodeParams)
