@@ -8,7 +8,9 @@
   CPU time and resident memory of the benchmark's processes twice a second, so that each
   result is reported beside the load it was measured under;
 - :func:`load_traces` and :func:`loop_stats`: read the ``BEATUP_TRACE`` files of the nodes
-  (:mod:`beatup_common.ros.trace`) and compute round trips, served periods and compute times.
+  (:mod:`beatup_common.ros.trace`) and compute round trips, served periods and compute times;
+- :func:`shown` and :func:`scrub`: paths as results print them (repository-relative, never
+  the checkout's absolute path or a scratch folder).
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ import random
 import signal
 import subprocess
 import sys
+import sysconfig
+import tempfile
 import threading
 import time
 from typing import Any
@@ -33,6 +37,28 @@ CONFIG = [str(REPO / 'config' / 'loom.yaml'), str(REPO / 'config' / 'controller.
 SIM_MODULE = 'beatup_sim.ros.node'
 CONTROLLER_MODULE = 'beatup_control.ros.node'
 PERIOD_NS = 1_000_000  # 1 kHz
+
+
+def shown(path: str | os.PathLike[str]) -> str:
+    """Return ``path`` as a result may print it: relative to the repository, else its name.
+
+    Results in ``bench/results/`` carry no machine paths: a path inside the checkout is
+    written relative to it, any other (a scratch folder, another checkout) as ``<name>``.
+    """
+    path = Path(path).resolve()
+    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else f'<{path.name}>'
+
+
+def scrub(text: str) -> str:
+    """Return ``text`` with the machine's absolute paths made relative (profiles, logs).
+
+    The interpreter's site-packages becomes ``<site-packages>``, the checkout the empty
+    prefix (repository-relative), the temporary folder ``<tmp>``.
+    """
+    for prefix, name in ((sysconfig.get_paths()['purelib'], '<site-packages>'),
+                         (str(REPO), ''), (tempfile.gettempdir(), '<tmp>')):
+        text = text.replace(prefix + os.sep, name + os.sep if name else '')
+    return text
 
 
 def random_domain() -> int:

@@ -53,6 +53,7 @@ from benchlib import (
     pct,
     random_domain,
     ros_env,
+    shown,
 )
 import numpy as np
 
@@ -279,12 +280,12 @@ def main(argv: list[str] | None = None) -> int:
     rows = [summary(r) for r in kept]
     print(markdown(rows, rows[0]))
     plot_cdf(kept, args.plot)
-    log(f'plot: {args.plot}')
+    log(f'plot: {shown(args.plot)}')
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps({'machine': info, 'seconds': args.seconds,
                                      'domain': domain, 'kept': rows,
                                      'attempts': everything}, indent=1))
-    log(f'json: {args.json}')
+    log(f'json: {shown(args.json)}')
     return 0
 
 

@@ -64,6 +64,7 @@ def measure(src: Path, picks: int, dump: Path) -> dict:
                          check=True, capture_output=True, text=True).stdout
     r = json.loads(out)
     assert Path(r['file']).resolve().is_relative_to(src.resolve()), r['file']
+    r['file'] = str(Path(r['file']).resolve().relative_to(src.resolve()))  # no machine path
     n = r['periods'] - 1  # the loop's clock starts after period 0
     r['rtf_wall'] = n / 1000.0 / r['loop_wall']
     r['rtf_cpu'] = n / 1000.0 / r['loop_cpu']

@@ -28,6 +28,7 @@ import pstats
 import sys
 import time
 
+from benchlib import scrub
 import numpy as np
 
 from beatup_control.batch import run_batch
@@ -112,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         start = next(i for i, x in enumerate(lines) if x.lstrip().startswith('ncalls'))
         print('cProfile of offline.run (50 picks), top 15 by own time:\n')
         print('```')
-        print('\n'.join(x[:140] for x in lines[start:start + 16]))
+        print('\n'.join(scrub(x)[:140] for x in lines[start:start + 16]))
         print('```\n')
 
     rows = []

@@ -58,6 +58,7 @@ from benchlib import (
     node_command,
     random_domain,
     ros_env,
+    shown,
 )
 import numpy as np
 
@@ -702,11 +703,11 @@ def run(args: argparse.Namespace) -> int:
     shutil.rmtree(work, ignore_errors=True)
     try:
         plot(result, args.plot)
-        log(f'soak: plot {args.plot}')
+        log(f'soak: plot {_relative(args.plot)}')
     except Exception as err:  # a plot failure must not lose the result
         log(f'soak: no plot: {type(err).__name__}: {err}')
     print(markdown(result))
-    log(f'soak: {status} in {result["wall_s"]:.0f} s; result {args.json}')
+    log(f'soak: {status} in {result["wall_s"]:.0f} s; result {_relative(args.json)}')
     return code
 
 
@@ -958,8 +959,7 @@ def _verdict(result: dict[str, Any]) -> str:
 
 def _relative(path: Path) -> str:
     """Return ``path`` relative to the repository when it is inside it."""
-    path = path.resolve()
-    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
+    return shown(path)
 
 
 def _read_picks(path: Path) -> np.ndarray:

@@ -312,7 +312,7 @@ def closed_loop() -> Finished:
     return run_loop(PICKS)
 
 
-def test_closed_loop_meets_the_issue_4_bounds(closed_loop):
+def test_closed_loop_meets_the_goals(closed_loop):
     run = closed_loop
     assert run.groups == default_groups()  # the two files give every dataclass default
     m = run.loop.metrics(run.loop.until_pick(PICKS))

@@ -132,10 +132,11 @@ def test_lost_states_keep_the_closed_loop_bounded(loss_free, ppm, fraction):
     assert len(mine) == len(theirs) == 40
     assert (mine.impacts[10:] == 1).all() and (mine.secondary_impacts == 0).all()
     assert np.abs(run.torque).max() <= BeaterParams().torque_limit
-    # Bounded: every pick's metrics within twice the loss-free run's worst pick, except the
-    # settling time, the most sensitive (a lost state in the post-impact transient): up to
-    # 3.02 times the loss-free worst pick, 2.12 times its mean (docs/faults.md, measured by
-    # bench/faults.py).
+    # Bounded: every pick's metrics within twice the loss-free run's worst pick (the
+    # requirement), except the settling time, the most sensitive (a lost state in the
+    # post-impact transient), which misses it. Its bounds, 3.1 times the loss-free worst pick
+    # and 2.2 times its mean, are a regression guard fitted to the measurement (3.02 and
+    # 2.12, bench/faults.py, bench/results/faults.md), not the requirement (docs/faults.md).
     for k in METRICS:
         worst = np.abs(getattr(mine, k)[10:]).max() / np.abs(getattr(theirs, k)[10:]).max()
         assert worst <= (3.1 if k == 'settling_time' else 2.0), (k, worst)
