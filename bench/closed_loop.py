@@ -1,4 +1,4 @@
-"""Closed loop against the feedforward-only baseline, 1000 picks at 300 and 600 ppm (issue 4).
+"""Closed loop against the feedforward-only baseline, 1000 picks at 300 and 600 ppm.
 
 Runs :func:`beatup_control.offline.run` (``LoomModel`` + ``BeatupController`` in lockstep,
 the one-period delay of docs/CONTRACT.md, default parameters) for each loom speed in each

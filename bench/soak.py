@@ -77,7 +77,7 @@ METRICS = {
     'period': ('pick duration', 'ms', 1e3),
 }
 #: A metric grows when its last/first window ratio or its trend's end/start ratio exceeds this
-#: (the growth bound of issue 4).
+#: (the growth goal of the README: ratio <= 1.05).
 GROWTH_LIMIT = 1.05
 #: "No memory growth beyond a few MB": the bound used here [MiB].
 MEMORY_LIMIT_MIB = 5.0
