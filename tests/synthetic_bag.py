@@ -87,8 +87,18 @@ def _impact(record):
 
 def write_synthetic_bag(path: Path, *, picks: int = 6, feedback: bool = True,
                         rate: float = 1000.0, ppm: float = 300.0,
-                        torque_limit: float = 40.0, namespace: str = '') -> Truth:
-    """Simulate ``picks`` picks and write the contract topics to a new bag at ``path``."""
+                        torque_limit: float = 40.0, namespace: str = '',
+                        first_state: int = 0, topic_start: dict[str, int] | None = None,
+                        topic_gaps: dict[str, tuple[int, int]] | None = None) -> Truth:
+    """Simulate ``picks`` picks and write the contract topics to a new bag at ``path``.
+
+    A partial recording of the same run: ``first_state`` > 0 leaves out everything before
+    that state (a recorder started mid-run); ``topic_start`` maps a topic (``'joint_commands'``,
+    ``'beater/reference'``, ``'beater/impact'``) to the first state from which its messages are
+    written (a publisher matched late; impacts from that state's stamp on); ``topic_gaps``
+    maps a topic (those, or ``'joint_states'``) to states ``[a, b)`` whose messages are left
+    out. The truth returned is the whole run.
+    """
     beater = BeaterParams(torque_limit=torque_limit)
     shaft = ShaftParams(picks_per_minute=ppm)
     dt = 1.0 / rate
@@ -120,11 +130,16 @@ def write_synthetic_bag(path: Path, *, picks: int = 6, feedback: bool = True,
                   feedforward=arr[:, 10], nominal_position=arr[:, 7] - 1e-4,
                   nominal_velocity=arr[:, 8], nominal_acceleration=arr[:, 9],
                   impacts=impacts, beater=beater)
-    _write(path, truth, namespace)
+    _write(path, truth, namespace, first_state, topic_start or {}, topic_gaps or {})
     return truth
 
 
-def _write(path: Path, truth: Truth, namespace: str) -> None:
+def _write(path: Path, truth: Truth, namespace: str, first_state: int,
+           topic_start: dict[str, int], topic_gaps: dict[str, tuple[int, int]]) -> None:
+    def written(topic: str, k: int) -> bool:
+        a, b = topic_gaps.get(topic, (0, 0))
+        return k >= max(first_state, topic_start.get(topic, 0)) and not a <= k < b
+
     ns_prefix = namespace.rstrip('/')
     qos = [bag_qos(QoSProfile(depth=10))]
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
@@ -138,28 +153,36 @@ def _write(path: Path, truth: Truth, namespace: str) -> None:
         c_imp = conn('beater/impact', 'std_msgs/msg/Float64MultiArray')
         c_diag = conn('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray')
         impacts = list(truth.impacts)
+        published = 0  # impacts the loom has published (its diagnostics count them)
         JointState = _T['sensor_msgs/msg/JointState']
         for k, ns in enumerate(truth.stamp_ns.tolist()):
             js = JointState(header=_header(ns), name=['beater_joint', 'main_shaft_joint'],
                             position=np.array([truth.theta[k], truth.shaft_angle[k]]),
                             velocity=np.array([truth.omega[k], truth.shaft_speed[k]]),
                             effort=np.array([truth.effort[k], 0.0]))
-            writer.write(c_js, ns, _cdr(js))
+            if written('joint_states', k):
+                writer.write(c_js, ns, _cdr(js))
             while impacts and impacts[0].time * 1e9 <= ns:
-                writer.write(c_imp, ns, _cdr(_impact(impacts.pop(0))))
+                record = impacts.pop(0)
+                published += 1
+                if written('beater/impact', k):
+                    writer.write(c_imp, ns, _cdr(_impact(record)))
             cmd = JointState(header=_header(ns), name=['beater_joint'], position=np.zeros(0),
                              velocity=np.zeros(0), effort=np.array([truth.torque[k]]))
-            writer.write(c_cmd, ns + 1000, _cdr(cmd))
+            if written('joint_commands', k):
+                writer.write(c_cmd, ns + 1000, _cdr(cmd))
             ref = _T['trajectory_msgs/msg/JointTrajectory'](
                 header=_header(ns), joint_names=['beater_joint'], points=[
                     _point(truth.ref_position[k], truth.ref_velocity[k],
                            truth.ref_acceleration[k], [truth.feedforward[k]]),
                     _point(truth.nominal_position[k], truth.nominal_velocity[k],
                            truth.nominal_acceleration[k], [])])
-            writer.write(c_ref, ns + 2000, _cdr(ref))
-            if k % 1000 == 0:
+            if written('beater/reference', k):
+                writer.write(c_ref, ns + 2000, _cdr(ref))
+            if k % 1000 == 0 and k >= first_state:
                 values = {'torque_limit': f'{truth.beater.torque_limit:g}',
-                          'pick': str(int(truth.shaft_angle[k] // TWO_PI))}
+                          'pick': str(int(truth.shaft_angle[k] // TWO_PI)),
+                          'impacts_published': str(published)}
                 status = _T['diagnostic_msgs/msg/DiagnosticStatus'](
                     level=0, name='/loom_sim', message='running', hardware_id='synthetic',
                     values=[_T['diagnostic_msgs/msg/KeyValue'](key=key, value=value)

@@ -23,10 +23,13 @@ its time):
 - **tracking RMS error**: RMS of ``θ - θ_nominal`` over the whole pick [rad];
 - **torque peak**: ``max |torque|`` in the pick [N·m].
 
-A pick without an impact has NaN in the impact columns. :func:`summarize` reduces a run to
-means, standard deviations, coefficients of variation, the growth ratio (mean peak error over
-the last 100 picks over that of picks 11 to 110) and the starting-mark deviation, and
-:func:`goals` checks them against the bounds of issue 4.
+A pick without an impact has NaN in the impact columns. Samples whose nominal reference or
+torque is NaN (missing) are left out of the pick's peak, RMS and torque peak (NaN if none is
+left). :func:`summarize` reduces a run to means, standard deviations, coefficients of
+variation, the growth ratio (mean peak error over the last 100 picks over that of picks 11 to
+110) and the starting-mark deviation, over the picks marked complete (all by default: a
+report leaves out the picks a partial bag does not hold whole), and :func:`goals` checks them
+against the bounds of issue 4; :func:`mask_picks` blanks the incomplete picks.
 
 This module imports nothing from ROS.
 """
@@ -41,8 +44,8 @@ from typing import Any, NamedTuple, Protocol
 import numpy as np
 from numpy.typing import ArrayLike
 
-__all__ = ['PickMetrics', 'Summary', 'ImpactLike', 'pick_metrics', 'summarize', 'goals',
-           'GOALS']
+__all__ = ['PickMetrics', 'Summary', 'ImpactLike', 'pick_metrics', 'mask_picks', 'summarize',
+           'goals', 'GOALS']
 
 TWO_PI = 2.0 * math.pi
 
@@ -146,8 +149,8 @@ def pick_metrics(t: ArrayLike, theta: ArrayLike, omega: ArrayLike,
     tpk = np.empty(n)
     for s in range(n):
         a, b = int(starts_idx[s]), int(ends_idx[s])
-        rms[s] = math.sqrt(float(np.mean(err_p[a:b] ** 2)))
-        tpk[s] = float(np.max(tq[a:b]))
+        rms[s] = _rms(err_p[a:b])
+        tpk[s] = _max(tq[a:b])
         i = first[s]
         if i is None:
             continue
@@ -159,8 +162,9 @@ def pick_metrics(t: ArrayLike, theta: ArrayLike, omega: ArrayLike,
         if after >= b:
             continue
         e = err_w[after:b]
-        peak[s] = float(np.max(e))
-        outside = np.flatnonzero(e > settle_fraction * abs(jump[s]))
+        peak[s] = _max(e)
+        with np.errstate(invalid='ignore'):
+            outside = np.flatnonzero(e > settle_fraction * abs(jump[s]))
         if outside.size == 0:
             settle[s] = 0.0
         elif outside[-1] == e.size - 1:
@@ -170,6 +174,18 @@ def pick_metrics(t: ArrayLike, theta: ArrayLike, omega: ArrayLike,
     secondary = np.maximum(count - 1, 0)
     return PickMetrics(pick, start, period, count, v_imp, jump, peak, settle, secondary, rms,
                        tpk)
+
+
+def _rms(x: np.ndarray) -> float:
+    """RMS of the finite values of ``x`` (NaN where the reference is missing), else NaN."""
+    x = x[np.isfinite(x)]
+    return math.sqrt(float(np.mean(x ** 2))) if x.size else math.nan
+
+
+def _max(x: np.ndarray) -> float:
+    """Largest finite value of ``x``, else NaN."""
+    x = x[np.isfinite(x)]
+    return float(np.max(x)) if x.size else math.nan
 
 
 def _stats(x: np.ndarray) -> tuple[float, float, float]:
@@ -227,47 +243,81 @@ class Summary:
         return dataclasses.asdict(self)
 
 
-def summarize(metrics: PickMetrics, skip: int = 10, window: int = 100) -> Summary:
+def mask_picks(metrics: PickMetrics, complete: ArrayLike) -> PickMetrics:
+    """Return ``metrics`` with the measured values of the picks not ``complete`` set to NaN.
+
+    ``pick``, ``start`` and ``period`` are kept, and so are the counts ``impacts`` and
+    ``secondary_impacts`` (integers: they hold what the bag holds; read them with
+    ``complete``).
+    """
+    keep = np.asarray(complete, dtype=bool)
+    if keep.shape != metrics.pick.shape:
+        raise ValueError(f'complete has shape {keep.shape}, the metrics {metrics.pick.shape}')
+    kept = ('pick', 'start', 'period', 'impacts', 'secondary_impacts')
+    # PickMetrics(*...) rather than _replace: its __len__ counts picks, not fields
+    return PickMetrics(*(getattr(metrics, name) if name in kept
+                         else np.where(keep, getattr(metrics, name), np.nan)
+                         for name in PickMetrics._fields))
+
+
+def summarize(metrics: PickMetrics, skip: int = 10, window: int = 100,
+              complete: ArrayLike | None = None) -> Summary:
     """Reduce per-pick metrics to a :class:`Summary`.
 
     ``skip`` picks are the start-up (issue 4: "after the first 10 picks"); the growth ratio
     compares the mean peak error of the last ``window`` picks with that of picks
     ``skip + 1`` to ``skip + window`` (1-based: 11 to 110); the steady-state impact velocity
     for the starting mark is the mean over the last ``window`` picks. With fewer picks the
-    windows shrink to what there is.
+    windows shrink to what there is. The windows count entries of ``metrics`` (pick 0 first,
+    for a run recorded from its start).
+
+    ``complete`` (one bool per pick, default all) leaves the other picks out of every figure:
+    they are not counted in ``picks``, and the windows keep their places (an incomplete pick
+    inside a window is left out of its mean).
     """
     n = len(metrics)
-    v = metrics.impact_velocity
+    keep = (np.ones(n, dtype=bool) if complete is None
+            else np.asarray(complete, dtype=bool))
+    if keep.shape != (n,):
+        raise ValueError(f'complete has shape {keep.shape} for {n} picks')
+    m = mask_picks(metrics, keep)
+    v = m.impact_velocity
     mean, std, cv = _stats(v)
     tail = v[max(0, n - window):]
     v_ss = float(np.nanmean(tail)) if np.any(np.isfinite(tail)) else math.nan
     finite = v[np.isfinite(v)]
     mark = float(np.max(np.abs(finite - v_ss)) / abs(v_ss)) if finite.size and v_ss else math.nan
-    peak = metrics.peak_error
+    peak = m.peak_error
     early = peak[skip:skip + window]
     late = peak[max(0, n - window):]
     growth = (float(np.nanmean(late)) / float(np.nanmean(early))
               if np.any(np.isfinite(early)) and np.any(np.isfinite(late)) else math.nan)
-    ratio = metrics.settling_time / metrics.period
+    ratio = m.settling_time / m.period
     with np.errstate(invalid='ignore'):
         settle_all = float(np.nanmax(ratio)) if np.any(~np.isnan(ratio)) else math.nan
         tail_ratio = ratio[skip:]
         settle_skip = (float(np.nanmax(tail_ratio)) if np.any(~np.isnan(tail_ratio))
                        else math.nan)
-    st = metrics.settling_time
+    st = m.settling_time
+    secondary = np.where(keep, m.secondary_impacts, 0)
     return Summary(
-        picks=n, picks_without_impact=int(np.sum(metrics.impacts == 0)),
+        picks=int(keep.sum()), picks_without_impact=int(np.sum((m.impacts == 0) & keep)),
         impact_velocity_mean=mean, impact_velocity_std=std, impact_velocity_cv=cv,
         starting_mark=mark,
-        secondary_impacts=int(np.sum(metrics.secondary_impacts)),
-        secondary_impacts_after_skip=int(np.sum(metrics.secondary_impacts[skip:])),
+        secondary_impacts=int(np.sum(secondary)),
+        secondary_impacts_after_skip=int(np.sum(secondary[skip:])),
         peak_error_mean=_stats(peak)[0],
         peak_error_max=float(np.nanmax(peak)) if np.any(np.isfinite(peak)) else math.nan,
         growth_ratio=growth, settling_max=settle_all, settling_max_after_skip=settle_skip,
         settling_mean=float(np.mean(st[np.isfinite(st)])) if np.any(np.isfinite(st))
         else math.nan,
-        tracking_rms_mean=float(np.mean(metrics.tracking_rms)) if n else math.nan,
-        torque_peak=float(np.max(metrics.torque_peak)) if n else math.nan, skip=skip)
+        tracking_rms_mean=_mean(m.tracking_rms), torque_peak=_max(m.torque_peak), skip=skip)
+
+
+def _mean(x: np.ndarray) -> float:
+    """Mean of the finite values of ``x``, else NaN."""
+    x = x[np.isfinite(x)]
+    return float(np.mean(x)) if x.size else math.nan
 
 
 #: The bounds of issue 4 (closed loop, 1000 picks, 300 and 600 ppm), as checked by :func:`goals`.
