@@ -16,7 +16,16 @@ against the feedforward-only baseline. Written to ``DIR``:
 - ``torque.png``: commanded and applied torque against the torque limit;
 - ``fig3.png``: Fig. 3 of the paper beside the measured velocity jumps, normalised as in
   docs/model.md: ``|Δθ'| / (β Ω) · |Φ|`` against ``τ``;
-- ``report.md``: the bags, the metrics table (one column per bag) and the plots inline.
+- ``report.md``: the bags, a "Partial recording" section if a bag misses part of its run,
+  the metrics table (one column per bag) and the plots inline.
+
+A bag recorded from mid-run, or whose topics start late or have gaps
+(:func:`beatup_control.tools.bagcheck.check_bag`), is reported as such: the section names the
+topic, where it starts and the picks concerned; every figure of the table is computed over
+the complete picks only (the per-pick plot leaves the others out), the "after pick 10" and
+growth windows keep counting picks from the run's start, and the starting-mark goal is not
+assessed (``n/a``) unless the run's first ``skip`` picks are whole in the bag. The same
+findings are printed as warnings (:attr:`ReportResult.warnings`).
 
 :func:`write_report` does all of it and returns a :class:`ReportResult` with the table as
 data, so that ``beatup_demo`` prints the very numbers of the report.
@@ -37,8 +46,17 @@ import sys
 
 import numpy as np
 
-from beatup_control.metrics import GOALS, PickMetrics, Summary, goals, pick_metrics, summarize
+from beatup_control.metrics import (
+    GOALS,
+    PickMetrics,
+    Summary,
+    goals,
+    mask_picks,
+    pick_metrics,
+    summarize,
+)
 from beatup_control.offline import ROWS, format_value
+from beatup_control.tools.bagcheck import TOLERANCE, Coverage, check_bag, matched, pick_ranges
 from beatup_control.tools.bagdata import BagData, read_bags
 from beatup_sim import paper
 from beatup_sim.model import BeaterParams
@@ -46,6 +64,7 @@ from beatup_sim.model import BeaterParams
 __all__ = [
     'MetricRow', 'MetricsTable', 'ReportResult', 'PhysicalValues', 'physical_values',
     'bag_metrics', 'format_value', 'metrics_table', 'normalised_jumps', 'write_report', 'main',
+    'STARTING_MARK_GOAL',
 ]
 
 #: The physical values the report needs, by their BeaterParams / KeyValue name.
@@ -116,16 +135,36 @@ def bag_metrics(data: BagData, settle_fraction: float = 0.05) -> PickMetrics:
 
 
 def _on(t: np.ndarray, t_src: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """``values`` (stamped ``t_src``) at the stamps ``t``: same stamp, else NaN."""
+    """``values`` (stamped ``t_src``) at the stamps ``t``: same stamp (within 1 µs), else NaN."""
     out = np.full(len(t), np.nan)
     if len(t_src) == 0 or len(t) == 0:
         return out
-    order = np.argsort(t_src, kind='stable')
-    ts, vs = t_src[order], values[order]
-    idx = np.clip(np.searchsorted(ts, t), 0, len(ts) - 1)
-    hit = np.abs(ts[idx] - t) <= 1e-9 * np.maximum(1.0, np.abs(t))
+    vs = np.asarray(values)[np.argsort(t_src, kind='stable')]
+    hit, idx = matched(t, t_src)
     out[hit] = vs[idx[hit]]
     return out
+
+
+#: The goal a bag without the run's first picks cannot be checked against.
+STARTING_MARK_GOAL = 'no starting mark (<= 2 %)'
+
+
+def _from_run_start(pm: PickMetrics, complete: np.ndarray) -> tuple[PickMetrics, np.ndarray]:
+    """Prepend picks ``0 .. pm.pick[0] - 1`` (not in the bag: NaN, incomplete).
+
+    :func:`~beatup_control.metrics.summarize` counts its windows ("after pick 10", picks
+    11-110) in entries from the first, so a bag recorded from mid-run is aligned on the run.
+    """
+    lead = int(pm.pick[0]) if len(pm) else 0
+    if lead <= 0:
+        return pm, complete
+    pad = {name: np.full(lead, np.nan) for name in PickMetrics._fields}
+    pad['pick'] = np.arange(lead, dtype=pm.pick.dtype)
+    pad['impacts'] = np.zeros(lead, dtype=pm.impacts.dtype)
+    pad['secondary_impacts'] = np.zeros(lead, dtype=pm.secondary_impacts.dtype)
+    aligned = PickMetrics(*(np.concatenate([pad[name], getattr(pm, name)])
+                            for name in PickMetrics._fields))
+    return aligned, np.concatenate([np.zeros(lead, dtype=bool), complete])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,8 +193,8 @@ class MetricsTable:
 
     labels: tuple[str, ...]
     rows: tuple[MetricRow, ...]
-    goals: tuple[tuple[str, tuple[bool, ...]], ...]
-    """``(goal, met per bag)`` for each goal."""
+    goals: tuple[tuple[str, tuple[bool | None, ...]], ...]
+    """``(goal, met per bag)`` for each goal; None: not assessed (a partial bag)."""
 
     def value(self, metric: str, label: str) -> float:
         """Return the value of row ``metric`` (its label) for the bag labelled ``label``."""
@@ -167,7 +206,8 @@ class MetricsTable:
 
     def _cells(self) -> list[list[str]]:
         cells = [[r.label, r.unit, *r.cells()] for r in self.rows]
-        cells += [[f'goal: {g}', '', *('yes' if ok else 'no' for ok in met)]
+        cells += [[f'goal: {g}', '',
+                   *('n/a' if ok is None else 'yes' if ok else 'no' for ok in met)]
                   for g, met in self.goals]
         return cells
 
@@ -193,12 +233,18 @@ class MetricsTable:
 
 
 def metrics_table(summaries: Sequence[Summary], labels: Sequence[str],
-                  torque_limits: Sequence[float]) -> MetricsTable:
-    """Build the table from one :class:`~beatup_control.metrics.Summary` per bag."""
+                  torque_limits: Sequence[float],
+                  unassessed: Sequence[Sequence[str]] | None = None) -> MetricsTable:
+    """Build the table from one :class:`~beatup_control.metrics.Summary` per bag.
+
+    ``unassessed`` names, per bag, the goals its bag cannot tell (shown ``n/a``).
+    """
     rows = tuple(MetricRow(label, unit, spec, tuple(get(s) for s in summaries))
                  for label, unit, get, spec in ROWS)
     checks = [goals(s, limit) for s, limit in zip(summaries, torque_limits)]
-    met = tuple((g, tuple(bool(c[g]) for c in checks)) for g in GOALS)
+    skipped = [set(u) for u in unassessed] if unassessed is not None else [set()] * len(checks)
+    met = tuple((g, tuple(None if g in skip else bool(c[g])
+                          for c, skip in zip(checks, skipped))) for g in GOALS)
     return MetricsTable(tuple(labels), rows, met)
 
 
@@ -422,11 +468,18 @@ class ReportResult:
     labels: tuple[str, ...]
     data: tuple[BagData, ...]
     per_pick: tuple[PickMetrics, ...]
-    """Per bag, the per-pick metrics (:func:`beatup_control.metrics.pick_metrics`)."""
+    """Per bag, the per-pick metrics (:func:`beatup_control.metrics.pick_metrics`), with the
+    picks a partial bag does not hold whole blanked (:func:`beatup_control.metrics.mask_picks`).
+    """
     summaries: tuple[Summary, ...]
-    """Per bag, their summary (:func:`beatup_control.metrics.summarize`)."""
+    """Per bag, their summary (:func:`beatup_control.metrics.summarize`) over the complete
+    picks."""
     values: tuple[PhysicalValues, ...]
     zoom_pick: int | None
+    coverage: tuple[Coverage, ...] = ()
+    """Per bag, what it misses of its run (:func:`beatup_control.tools.bagcheck.check_bag`)."""
+    warnings: tuple[str, ...] = ()
+    """One line per partial bag, as printed."""
 
 
 def write_report(bags: Sequence[Path | str | BagData], out_dir: Path | str,
@@ -434,7 +487,8 @@ def write_report(bags: Sequence[Path | str | BagData], out_dir: Path | str,
                  max_displacement: float | None = None, beater_length: float | None = None,
                  shed_angle: float | None = None, fell_position: float | None = None,
                  picks_shown: int = 3, zoom_pick: int | None = None, skip: int = 10,
-                 title: str = 'beatup report', jobs: int | None = None) -> ReportResult:
+                 title: str = 'beatup report', jobs: int | None = None,
+                 tolerance: float = TOLERANCE) -> ReportResult:
     """Read ``bags``, write the plots and ``report.md`` into ``out_dir``.
 
     Parameters
@@ -459,6 +513,9 @@ def write_report(bags: Sequence[Path | str | BagData], out_dir: Path | str,
     jobs : int, optional
         Processes reading the bags (:func:`beatup_control.tools.bagdata.read_bags`; default:
         parallel for large bags).
+    tolerance : float
+        Stretches of missing messages up to this long [s] are not a partial recording
+        (:func:`beatup_control.tools.bagcheck.check_bag`).
 
     Returns
     -------
@@ -482,9 +539,18 @@ def write_report(bags: Sequence[Path | str | BagData], out_dir: Path | str,
                  'beater_length': beater_length, 'shed_angle': shed_angle,
                  'fell_position': fell_position}
     values = tuple(physical_values(d, overrides) for d in datas)
-    per_pick = tuple(bag_metrics(d) for d in datas)
-    summaries = tuple(summarize(pm, skip=skip) for pm in per_pick)
-    table = metrics_table(summaries, labels, [v.torque_limit for v in values])
+    raw = tuple(bag_metrics(d) for d in datas)
+    coverage = tuple(check_bag(d, pm.pick, tolerance) for d, pm in zip(datas, raw))
+    per_pick = tuple(mask_picks(pm, c.complete) for pm, c in zip(raw, coverage))
+    summaries, unassessed = [], []
+    for pm, c in zip(raw, coverage):
+        aligned, complete = _from_run_start(pm, c.complete)
+        summaries.append(summarize(aligned, skip=skip, complete=complete))
+        start_whole = len(aligned) > 0 and bool(complete[:skip].all())
+        unassessed.append(() if start_whole else (STARTING_MARK_GOAL,))
+    summaries = tuple(summaries)
+    table = metrics_table(summaries, labels, [v.torque_limit for v in values], unassessed)
+    warnings = tuple(_warning(label, c) for label, c in zip(labels, coverage) if c.partial)
 
     plots = {name: out_dir / f'{name}.png' for name in PLOTS}
     _plot_tracking(datas, labels, values, picks_shown, plots['tracking'])
@@ -494,13 +560,55 @@ def write_report(bags: Sequence[Path | str | BagData], out_dir: Path | str,
     _plot_fig3(datas, labels, values, plots['fig3'])
 
     report = out_dir / 'report.md'
-    report.write_text(_markdown(title, datas, labels, values, table, plots, out_dir, chosen))
+    partial = _partial_section(datas, labels, coverage, unassessed, skip)
+    report.write_text(_markdown(title, datas, labels, values, table, plots, out_dir, chosen,
+                                partial))
     return ReportResult(out_dir=out_dir, report=report, plots=plots, table=table,
                         labels=labels, data=datas, per_pick=per_pick, summaries=summaries,
-                        values=values, zoom_pick=chosen)
+                        values=values, zoom_pick=chosen, coverage=coverage,
+                        warnings=warnings)
 
 
-def _markdown(title, datas, labels, values, table, plots, out_dir, zoom) -> str:
+def _warning(label: str, coverage: Coverage) -> str:
+    left = coverage.incomplete_picks
+    out = (f'WARNING: {label}: partial recording: ' + '; '.join(coverage.lines()))
+    if left:
+        out += f'. Picks {pick_ranges(left)} left out of the metrics'
+    return out + ' (report.md, "Partial recording")'
+
+
+def _partial_section(datas, labels, coverage, unassessed, skip) -> list[str]:
+    """Return the "Partial recording" section of report.md (no lines for complete bags)."""
+    if not any(c.partial for c in coverage):
+        return []
+    lines = ['## Partial recording', '',
+             'These bags miss part of their run (times from the bag\'s first state; stretches '
+             f'of missing messages up to {coverage[0].tolerance * 1e3:g} ms are not counted). '
+             'Every figure of the metrics table is computed over the complete picks only, the '
+             '"after pick 10" and growth windows counting picks from the run\'s start; the '
+             'per-pick plot leaves the other picks out.', '']
+    for data, label, c, skipped in zip(datas, labels, coverage, unassessed):
+        if not c.partial:
+            continue
+        lines.append(f'**{label}** (`{data.path}`):')
+        lines.append('')
+        lines += [f'- {line}.' for line in c.lines()]
+        left = c.incomplete_picks
+        kept = [int(p) for p in c.picks[c.complete]]
+        if left:
+            lines.append(f'- Left out of the metrics: {len(left)} of {len(c.picks)} picks '
+                         f'({pick_ranges(left)}); the figures are those of picks '
+                         f'{pick_ranges(kept) or "none"}.')
+        if skipped:
+            lines.append(f'- Starting mark: the run\'s first {skip} picks are not whole in the '
+                         'bag, so its starting mark cannot be told. The row gives the largest '
+                         'deviation over the complete picks only; the goal is not assessed '
+                         '(n/a).')
+        lines.append('')
+    return lines
+
+
+def _markdown(title, datas, labels, values, table, plots, out_dir, zoom, partial) -> str:
     lines = [f'# {title}', '', '## Bags', '',
              '| label | bag | namespace | duration [s] | picks | impacts | messages |',
              '|---|---|---|---:|---:|---:|---:|']
@@ -512,7 +620,8 @@ def _markdown(title, datas, labels, values, table, plots, out_dir, zoom) -> str:
         messages = sum(s.count for s in data.topics.values())
         lines.append(f'| {label} | `{data.path}` | `{data.namespace or "/"}` | '
                      f'{duration:.3f} | {n_picks} | {len(data.impacts)} | {messages} |')
-    lines += ['', '## Metrics', '', table.to_markdown(), '',
+    lines += ['', *partial] if partial else ['']
+    lines += ['## Metrics', '', table.to_markdown(), '',
               'Per-pick metrics from `beatup_control.metrics` (the definitions are in its '
               'docstring), against the nominal DRRD reference (`points[1]` of '
               '`beater/reference`), with the applied torque (`joint_states` effort).', '',
@@ -551,13 +660,18 @@ def main(argv: Sequence[str] | None = None) -> int:
                             metavar=unit.upper().replace('*', ''),
                             help=f'{key} [{unit}] (default: from /diagnostics, else the '
                                  f'BeaterParams default {getattr(BeaterParams(), key):g})')
+    parser.add_argument('--tolerance', type=float, default=TOLERANCE, metavar='S',
+                        help='longest stretch of missing messages [s] not reported as a '
+                             'partial recording (default %(default)g)')
     args, _ros_args = parser.parse_known_args(argv)
     for bag in args.bags:
         if not (bag / 'metadata.yaml').is_file():
             parser.error(f'{bag} is not a rosbag2 bag folder (no metadata.yaml)')
     result = write_report(
         args.bags, args.output, args.label, picks_shown=args.picks, zoom_pick=args.zoom_pick,
-        **{key: getattr(args, key) for key in PHYSICAL_KEYS})
+        tolerance=args.tolerance, **{key: getattr(args, key) for key in PHYSICAL_KEYS})
+    for line in result.warnings:
+        print(line, file=sys.stderr)
     print(result.table.to_text())
     print(f'Report written to {result.report}')
     return 0
