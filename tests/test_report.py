@@ -174,3 +174,99 @@ def test_cli_refuses_a_folder_that_is_not_a_bag(tmp_path):
 def test_labels_must_match_the_bags(bags, tmp_path):
     with pytest.raises(ValueError, match='labels'):
         write_report([bags['baseline'][0]], tmp_path, labels=['a', 'b'])
+
+
+# -- partial recordings ----------------------------------------------------------------
+
+PER_PICK = 200  # states a pick: 1 kHz at 300 ppm
+
+
+def test_complete_bags_are_not_reported_partial(report):
+    text = report.report.read_text()
+    assert 'Partial recording' not in text and report.warnings == ()
+    for c in report.coverage:
+        assert not c.partial and c.complete.all() and c.run_start_whole
+    assert all(ok is not None for _, met in report.table.goals for ok in met)
+
+
+def hand_starting_mark(velocities):
+    """Largest |v - v_ss| / |v_ss|, v_ss the mean (fewer than 100 picks: all of them)."""
+    v = np.asarray(velocities, dtype=float)
+    v = v[np.isfinite(v)]
+    v_ss = v.mean()
+    return float(np.max(np.abs(v - v_ss)) / abs(v_ss))
+
+
+@pytest.fixture(scope='module')
+def partial(tmp_path_factory):
+    """One run of the baseline (its impact velocity rings: a starting mark), three bags of it."""
+    root = tmp_path_factory.mktemp('partial')
+    kw = dict(picks=8, feedback=False)
+    truth = write_synthetic_bag(root / 'full', **kw)
+    write_synthetic_bag(root / 'mid_run', first_state=2 * PER_PICK + 100, **kw)
+    write_synthetic_bag(root / 'commands_late', topic_start={'joint_commands': 3 * PER_PICK},
+                        **kw)
+    out = tmp_path_factory.mktemp('partial_report')
+    result = write_report([root / 'full', root / 'mid_run', root / 'commands_late'], out)
+    pm, _ = truth_summary(truth)
+    return result, pm
+
+
+def test_bag_cut_mid_run_says_so_and_leaves_out_its_first_pick(partial):
+    result, truth_pm = partial
+    text = result.report.read_text()
+    assert '## Partial recording' in text and '**mid_run**' in text
+    assert 'starts mid-run: the first state is in pick 2, at least 0.500 s after' in text
+    cov = result.coverage[1]
+    assert cov.first_pick == 2 and not cov.run_start_whole
+    assert cov.incomplete_picks == (2,)  # half of pick 2 is not in the bag
+    pm = result.per_pick[1]
+    assert list(pm.pick) == [2, 3, 4, 5, 6]
+    assert math.isnan(pm.peak_error[0]) and math.isnan(pm.torque_peak[0])
+    np.testing.assert_allclose(pm.peak_error[1:], truth_pm.peak_error[3:], rtol=1e-12)
+    # the starting mark of the complete part (picks 3-6), against the full run's picks 3-6
+    mark = result.table.value('starting mark: max dev. from steady state', 'mid_run')
+    assert mark == pytest.approx(100 * hand_starting_mark(truth_pm.impact_velocity[3:]),
+                                 rel=1e-12)
+    full = result.table.value('starting mark: max dev. from steady state', 'full')
+    assert full == pytest.approx(100 * hand_starting_mark(truth_pm.impact_velocity), rel=1e-12)
+    assert full > mark + 5  # picks 0-2 hold the run's worst deviation
+    assert result.table.value('picks', 'mid_run') == 4
+    met = dict(result.table.goals)['no starting mark (<= 2 %)']
+    assert met[0] is False and met[1] is None  # full: measured and missed; mid_run: n/a
+    assert '| goal: no starting mark (<= 2 %) |  | no | n/a |' in text
+
+
+def test_commands_three_picks_late_leave_those_picks_out(partial):
+    result, truth_pm = partial
+    text = result.report.read_text()
+    assert ('`/joint_commands` starts late: 600 state(s) (0.600 s) without it from 0.000 s '
+            '(pick 0); incomplete pick(s): 0-2') in text
+    assert 'Left out of the metrics: 3 of 7 picks (0-2); the figures are those of picks 3-6' \
+        in text
+    cov = result.coverage[2]
+    assert [f.topic for f in cov.findings] == ['/joint_commands']
+    assert cov.findings[0].missing == 3 * PER_PICK and cov.first_pick == 0
+    pm = result.per_pick[2]
+    # the per-pick peaks and torque of the picks without commands are not reported
+    assert np.isnan(pm.peak_error[:3]).all() and np.isnan(pm.torque_peak[:3]).all()
+    assert np.isnan(pm.impact_velocity[:3]).all()
+    np.testing.assert_allclose(pm.peak_error[3:], truth_pm.peak_error[3:], rtol=1e-12)
+    np.testing.assert_allclose(pm.torque_peak[3:], truth_pm.torque_peak[3:], rtol=1e-12)
+    # every figure is that of picks 3-6 of the full run
+    want = summarize(truth_pm, complete=truth_pm.pick >= 3)
+    for label, _unit, get, _spec in ROWS:
+        got = result.table.value(label, 'commands_late')
+        if isinstance(get(want), float) and math.isnan(get(want)):
+            assert math.isnan(got), label
+        else:
+            assert got == pytest.approx(get(want), rel=1e-12), label
+    assert result.table.value('picks', 'commands_late') == 4
+    assert result.table.value('starting mark: max dev. from steady state', 'commands_late') == \
+        pytest.approx(100 * hand_starting_mark(truth_pm.impact_velocity[3:]), rel=1e-12)
+    assert result.table.value('peak post-impact velocity error, max', 'commands_late') == \
+        pytest.approx(np.max(truth_pm.peak_error[3:]), rel=1e-12)
+    assert dict(result.table.goals)['no starting mark (<= 2 %)'][2] is None
+    assert len(result.warnings) == 2
+    assert result.warnings[1].startswith('WARNING: commands_late: partial recording: '
+                                         '`/joint_commands` starts late')

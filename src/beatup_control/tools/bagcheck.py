@@ -17,9 +17,10 @@ bag tells, from itself alone:
   ``/diagnostics`` say it published by then (``impacts_published`` and ``pick``; without those
   KeyValues the impacts are not checked).
 
-A stretch of missing messages no longer than ``tolerance`` (default 10 ms, ten periods at
-1 kHz) is not a finding: a realtime loom's first state, published before the controller's
-first command, or a controller that answers a few states late. Each finding names the picks
+A stretch of missing messages no longer than ``tolerance`` (default 10 ms; counted in
+states, ``round(tolerance / T)``: ten at 1 kHz) is not a finding: a realtime loom's first
+state, published before the controller's first command, or a controller that answers a few
+states late. Each finding names the picks
 it leaves incomplete; :func:`check_bag` returns them with one ``complete`` flag per pick of
 the per-pick metrics, which the report uses to compute its figures over the complete picks
 only (docs/recording.md, "Partial recordings").
@@ -199,6 +200,8 @@ def check_bag(data: BagData, picks: Sequence[int] | np.ndarray,
     speed = js.shaft_speed[first_idx]
     pick_of = np.floor(angle / TWO_PI).astype(np.int64)
     period = float(np.median(np.diff(t))) if t.size > 1 else math.nan
+    # missing states allowed in a row (counted in states: epoch stamps carry float noise)
+    allowed = int(round(tolerance / period)) if math.isfinite(period) and period > 0 else 0
     ns = data.namespace
     findings: list[Finding] = []
 
@@ -220,7 +223,7 @@ def check_bag(data: BagData, picks: Sequence[int] | np.ndarray,
         step = 0.5 * (speed[:-1] + speed[1:]) * period
         with np.errstate(divide='ignore', invalid='ignore'):
             lost = np.where(step > 0, np.rint(np.diff(angle) / step) - 1, 0)
-        for i in np.flatnonzero(lost * period > tolerance).tolist():
+        for i in np.flatnonzero(lost > allowed).tolist():
             findings.append(Finding(
                 f'{ns}/{contract.JOINT_STATES}', 'gap', float(t[i]), float(t[i + 1]),
                 int(pick_of[i]), int(lost[i]), float(lost[i] * period), span(i, i + 1)))
@@ -234,7 +237,7 @@ def check_bag(data: BagData, picks: Sequence[int] | np.ndarray,
         for a, b in _stretches(~hit):
             count = b - a + 1
             seconds = count * period if math.isfinite(period) else 0.0
-            if seconds <= tolerance:
+            if count <= allowed:
                 continue
             kind = 'late start' if a == 0 else 'early end' if b == t.size - 1 else 'gap'
             findings.append(Finding(f'{ns}/{key}', kind, float(t[a]), float(t[b]),

@@ -262,6 +262,8 @@ def main(argv: list[str] | None = None) -> int:
                           title=f'beatup demo: {args.picks} picks at {args.ppm:g} ppm '
                           f'({clock})')
     print()
+    for line in result.warnings:
+        print(line)
     print(result.table.to_text())
     print(f'\nreport: {result.report}')
     for name, path in result.plots.items():
