@@ -126,3 +126,52 @@ def test_growth_ratio_windows():
 def test_empty_input():
     m = pick_metrics([], [], [], [], [], [], [], [])
     assert len(m) == 0
+
+
+def test_summary_over_the_complete_picks_only():
+    t, theta, omega, nom_p, nom_v, torque, shaft, impacts = synthetic()
+    m = pick_metrics(t, theta, omega, nom_p, nom_v, torque, shaft, impacts)
+    # pick 0 incomplete (e.g. a partial bag): only pick 1 (3.12 rad/s, torque 9, one
+    # secondary impact) and pick 2 (no impact) are counted
+    s = summarize(m, skip=0, window=2, complete=[False, True, True])
+    assert s.picks == 2 and s.picks_without_impact == 1
+    assert s.impact_velocity_mean == pytest.approx(3.12) and s.impact_velocity_std == 0.0
+    assert s.starting_mark == 0.0  # v_ss = 3.12 over the window, pick 0's 3.00 left out
+    assert s.secondary_impacts == 1 and s.torque_peak == 9.0
+    s = summarize(m, skip=0, window=2, complete=[True, False, True])
+    assert s.secondary_impacts == 0 and s.torque_peak == 7.0
+    assert s.impact_velocity_mean == pytest.approx(3.0)
+    # windows keep their places: skip=1 leaves pick 0 out of "after skip" whatever its flag
+    s = summarize(m, skip=1, window=1, complete=[False, True, True])
+    assert s.secondary_impacts_after_skip == 1
+    assert s.settling_max == pytest.approx(0.155)  # pick 1's 15.5 ms
+    with pytest.raises(ValueError, match='shape'):
+        summarize(m, complete=[True, False])
+
+
+def test_mask_picks_blanks_the_measured_values_and_keeps_the_counts():
+    from beatup_control.metrics import mask_picks
+
+    t, theta, omega, nom_p, nom_v, torque, shaft, impacts = synthetic()
+    m = pick_metrics(t, theta, omega, nom_p, nom_v, torque, shaft, impacts)
+    b = mask_picks(m, [True, False, True])
+    assert math.isnan(b.peak_error[1]) and math.isnan(b.torque_peak[1])
+    assert math.isnan(b.impact_velocity[1]) and math.isnan(b.tracking_rms[1])
+    assert b.peak_error[0] == m.peak_error[0] and b.torque_peak[0] == 7.0
+    np.testing.assert_array_equal(b.impacts, m.impacts)
+    np.testing.assert_array_equal(b.pick, m.pick)
+
+
+def test_missing_reference_samples_are_left_out_of_the_pick():
+    t, theta, omega, nom_p, nom_v, torque, shaft, impacts = synthetic()
+    nom_p = nom_p.copy()
+    nom_v = nom_v.copy()
+    nom_p[20:40] = np.nan  # pick 0: 20 of 100 references missing
+    nom_v[20:40] = np.nan
+    nom_p[100:200] = np.nan  # pick 1: none
+    nom_v[100:200] = np.nan
+    m = pick_metrics(t, theta, omega, nom_p, nom_v, torque, shaft, impacts)
+    assert m.tracking_rms[0] == pytest.approx(0.002)
+    assert m.peak_error[0] == pytest.approx(8 * math.exp(-0.1))
+    assert math.isnan(m.tracking_rms[1]) and math.isnan(m.peak_error[1])
+    assert m.torque_peak[1] == 9.0  # the torque is there
