@@ -143,6 +143,28 @@ def test_impacts_missing_from_the_loom_count(tmp_path):
     assert not check_bag(data, picks_of(data)).partial
 
 
+def test_two_runs_in_one_bag_leave_no_pick_complete(tmp_path):
+    one = array_bag(n=1000)
+    js = one.joint_states
+    # a second loom, 0.3 s further on, whose states arrive in between (another DDS domain's
+    # loom on the same topic)
+    order = np.argsort(np.concatenate([np.arange(1000), np.arange(1000) + 0.5]), kind='stable')
+    fields = ('t', 'theta', 'omega', 'effort', 'shaft_angle', 'shaft_speed')
+    other = {'t': js.t + 0.3, 'shaft_angle': js.shaft_angle + OMEGA * 0.3}
+    both = JointStates(*(np.concatenate([getattr(js, f), other.get(f, getattr(js, f))])[order]
+                         for f in fields))
+    data = BagData(Path('bag'), '', {}, both, one.commands, one.reference, [], [])
+    c = check_bag(data, picks_of(data))
+    (f,) = c.findings
+    assert f.kind == 'several runs' and f.missing == 999 and not c.complete.any()
+    assert 'goes back in time 999 time(s)' in f.describe(c.t0)
+    from beatup_control.tools.report import write_report
+    result = write_report([data], tmp_path)
+    assert result.table.value('picks', 'bag') == 0
+    assert all(met == (None,) for _, met in result.table.goals)
+    assert 'No complete pick: no goal is assessed' in result.report.read_text()
+
+
 def test_pick_ranges():
     assert pick_ranges([5, 0, 1, 2, 7, 8]) == '0-2, 5, 7-8'
     assert pick_ranges([]) == '' and TOLERANCE == 0.01

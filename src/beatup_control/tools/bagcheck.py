@@ -13,6 +13,8 @@ bag tells, from itself alone:
   skips periods after an overrun moves its stamps, not its shaft, and is not a gap);
 - **a topic that starts late, has gaps or ends early** (``joint_commands``,
   ``beater/reference``): states with no message of their stamp;
+- **several runs**: ``joint_states`` stamps that go back in the order of arrival (a bag
+  holding two runs, or two looms publishing on one topic): no pick is taken as complete;
 - **impacts missing** (``beater/impact``): fewer records up to a pick than the loom's
   ``/diagnostics`` say it published by then (``impacts_published`` and ``pick``; without those
   KeyValues the impacts are not checked).
@@ -88,8 +90,8 @@ class Finding:
     topic: str
     """Fully qualified topic name."""
     kind: str
-    """``'mid-run start'``, ``'late start'``, ``'gap'``, ``'early end'`` or
-    ``'impacts missing'``."""
+    """``'mid-run start'``, ``'late start'``, ``'gap'``, ``'early end'``,
+    ``'impacts missing'`` or ``'several runs'``."""
     start: float
     """Stamp of the first state concerned [s] (for a mid-run start: the bag's first state)."""
     end: float
@@ -113,6 +115,10 @@ class Finding:
                     if self.first_pick > 0 else
                     f'the recording starts mid-run: the first state is {self.seconds:.3f} s '
                     'into pick 0 (shaft angle not 0)')
+        elif self.kind == 'several runs':
+            text = (f'`{self.topic}` goes back in time {self.missing} time(s) (first from '
+                    f'{self.start - t0:.3f} s to {self.end - t0:.3f} s): the bag holds more '
+                    'than one run, or two looms on one topic; no pick is taken as complete')
         elif self.kind == 'impacts missing':
             text = (f'`{self.topic}`: at least {self.missing} impact(s) the loom published '
                     f'(its /diagnostics count them) are not in the bag, from pick '
@@ -194,6 +200,17 @@ def check_bag(data: BagData, picks: Sequence[int] | np.ndarray,
     t_all = np.asarray(js.t, dtype=float)
     if t_all.size == 0:
         return Coverage((), picks, np.ones(picks.size, dtype=bool), None, math.nan, tolerance)
+    back = np.flatnonzero(np.diff(t_all) < -STAMP_TOLERANCE)
+    if back.size:
+        # stamps that go back in the order of arrival: two runs in one bag, or two looms on
+        # one topic (another DDS domain's loom on the same domain): nothing is one run
+        i = int(back[0])
+        return Coverage((Finding(
+            f'{data.namespace}/{contract.JOINT_STATES}', 'several runs', float(t_all[i]),
+            float(t_all[i + 1]), int(np.floor(js.shaft_angle[i + 1] / TWO_PI)),
+            int(back.size), math.nan, tuple(int(p) for p in picks)),), picks,
+            np.zeros(picks.size, dtype=bool), int(np.floor(js.shaft_angle[0] / TWO_PI)),
+            float(t_all[0]), tolerance)
     # one entry per state (a waiting lockstep loom publishes a state again)
     t, first_idx = np.unique(t_all, return_index=True)
     angle = js.shaft_angle[first_idx]

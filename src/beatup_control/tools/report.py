@@ -547,7 +547,8 @@ def write_report(bags: Sequence[Path | str | BagData], out_dir: Path | str,
         aligned, complete = _from_run_start(pm, c.complete)
         summaries.append(summarize(aligned, skip=skip, complete=complete))
         start_whole = len(aligned) > 0 and bool(complete[:skip].all())
-        unassessed.append(() if start_whole else (STARTING_MARK_GOAL,))
+        unassessed.append(GOALS if not complete.any() and c.partial
+                          else () if start_whole else (STARTING_MARK_GOAL,))
     summaries = tuple(summaries)
     table = metrics_table(summaries, labels, [v.torque_limit for v in values], unassessed)
     warnings = tuple(_warning(label, c) for label, c in zip(labels, coverage) if c.partial)
@@ -599,7 +600,9 @@ def _partial_section(datas, labels, coverage, unassessed, skip) -> list[str]:
             lines.append(f'- Left out of the metrics: {len(left)} of {len(c.picks)} picks '
                          f'({pick_ranges(left)}); the figures are those of picks '
                          f'{pick_ranges(kept) or "none"}.')
-        if skipped:
+        if set(skipped) == set(GOALS):
+            lines.append('- No complete pick: no goal is assessed (n/a).')
+        elif skipped:
             lines.append(f'- Starting mark: the run\'s first {skip} picks are not whole in the '
                          'bag, so its starting mark cannot be told. The row gives the largest '
                          'deviation over the complete picks only; the goal is not assessed '
