@@ -10,6 +10,7 @@ import sys
 import pytest
 
 from beatup_control.metrics import summarize
+from beatup_control.tools.bagcheck import check_bag
 from beatup_control.tools.bagdata import read_bag
 from beatup_control.tools.report import bag_metrics, metrics_table, physical_values
 
@@ -68,3 +69,16 @@ def test_printed_table_equals_the_table_computed_from_the_bags(demo):
     assert closed.secondary_impacts == 0
     assert closed.settling_max <= 0.25
     assert closed.torque_peak <= limits[0]
+
+
+def test_the_demo_bags_are_whole_recordings(demo):
+    # every state, command, reference and impact recorded from the run's start: no false
+    # "partial recording" on a real lockstep bag
+    out, stdout, _ = demo
+    assert 'Partial recording' not in (out / 'report.md').read_text()
+    assert 'partial recording' not in stdout
+    for mode in ('closed_loop', 'feedforward_only'):
+        data = read_bag(out / mode)
+        coverage = check_bag(data, bag_metrics(data).pick)
+        assert not coverage.partial, coverage.lines()
+        assert coverage.first_pick == 0 and coverage.run_start_whole
