@@ -270,3 +270,18 @@ def test_commands_three_picks_late_leave_those_picks_out(partial):
     assert len(result.warnings) == 2
     assert result.warnings[1].startswith('WARNING: commands_late: partial recording: '
                                          '`/joint_commands` starts late')
+
+
+def test_cli_warns_on_stderr_of_a_partial_bag(partial, tmp_path, capsys):
+    result, _ = partial
+    bag = result.data[2].path
+    assert main([str(bag), '-o', str(tmp_path / 'cli')]) == 0
+    captured = capsys.readouterr()
+    assert captured.err.startswith('WARNING: commands_late: partial recording: '
+                                   '`/joint_commands` starts late')
+    assert 'Picks 0-2 left out of the metrics' in captured.err
+    assert 'WARNING' not in captured.out
+    # a tolerance longer than the hole: reported whole (the hole is 0.6 s)
+    assert main([str(bag), '-o', str(tmp_path / 'cli2'), '--tolerance', '0.7']) == 0
+    assert capsys.readouterr().err == ''
+    assert 'Partial recording' not in (tmp_path / 'cli2' / 'report.md').read_text()
