@@ -48,8 +48,9 @@ from beatup_sim.model import BeaterParams, ShaftParams, paper_velocity_jump, tra
 
 __all__ = [
     'IdentifyParams', 'Plant', 'Excitation', 'PlantFit', 'FellFit', 'LawFit', 'Result',
-    'segments', 'design_excitation', 'fit_plant', 'estimate_fell', 'fit_impact_law',
-    'Commissioning', 'simulate', 'parameter_yaml', 'transition_at', 'STAGES',
+    'segments', 'design_excitation', 'fit_plant', 'plant_refusals', 'estimate_fell',
+    'fit_impact_law', 'controller_notes', 'Commissioning', 'simulate', 'parameter_yaml',
+    'transition_at', 'STAGES',
 ]
 
 #: z for a two-sided 95 % interval.
@@ -353,7 +354,7 @@ class PlantFit:
     """The equation-error estimate the fit started from (None if it gave no plant)."""
 
     def relative_interval(self) -> Plant:
-        """The ± half-widths as fractions of the values."""
+        """Return the ± half-widths as fractions of the values."""
         return Plant(*(w / abs(v) if v else math.inf for w, v in zip(self.interval, self.plant)))
 
 
@@ -652,7 +653,9 @@ def parameter_yaml(result: Result, shaft: ShaftParams, node: str = 'beatup_contr
         'fell_position': f'identified, +- {fell.interval:.2g} (95 %, {fell.impacts} impacts)',
         'impact_model': 'identified: residual RMS ' + ', '.join(
             f'{k} {v:.3g} rad/s' for k, v in law.residual.items()),
-        'restitution': 'identified (least squares, Newton law)',
+        'restitution': ('identified (least squares, Newton law)' if law.model == 'newton'
+                        else f'the prior\'s (unused by the paper law; Newton fit '
+                             f'{law.restitution:.4g})'),
     }
     lines = [
         '# Commissioning result of beatup_identify: the controller\'s model of this loom.',
@@ -672,6 +675,29 @@ def parameter_yaml(result: Result, shaft: ShaftParams, node: str = 'beatup_contr
     emit(b)
     emit(shaft)
     return '\n'.join(lines) + '\n'
+
+
+def controller_notes(beater: BeaterParams, shaft: ShaftParams,
+                     profile: Any = None, feedback: Any = None) -> list[str]:
+    """Return why the controller would refuse ``beater`` (design or DRRD), if it would.
+
+    ``profile`` and ``feedback`` default to the controller's defaults. An identified loom
+    the controller refuses is still identified right: the reason says what to change.
+    """
+    from beatup_control.design import DesignRefused, design
+    from beatup_control.params import FeedbackParams, ProfileParams
+    from beatup_control.profile import InfeasibleProfile, nominal_drrd
+
+    out = []
+    try:
+        design(beater, feedback or FeedbackParams())
+    except DesignRefused as err:
+        out.append(f'the controller would refuse the feedback design: {err}')
+    try:
+        nominal_drrd(profile or ProfileParams(), beater, shaft.speed)
+    except InfeasibleProfile as err:
+        out.append(f'the controller would refuse the DRRD: {err}')
+    return out
 
 
 # -- the run as a state machine --------------------------------------------------------
@@ -695,6 +721,7 @@ class Commissioning:
     torque answering state k is applied from state k + 1 to k + 2 (the loom's one-period
     delay); the run reads the torque applied from the state's effort and uses a period only
     when it is the torque it commanded. When :attr:`done`, :attr:`result` holds the outcome.
+
     """
 
     def __init__(self, prior: BeaterParams, params: IdentifyParams, period: float) -> None:
@@ -724,22 +751,39 @@ class Commissioning:
         span = self.high - self.low
         self._guard = (self.low - 0.5 * span, min(self.high + 0.5 * span,
                                                   0.5 * (self.high + prior.fell_position)))
-        self._plan = self._excitation(self._model, p.pilot_scale, p.pilot_duration, p.seed)
         self._i = 0
+        self._abort: str | None = None
+        try:
+            self._plan = self._excitation(self._model, p.pilot_scale, p.pilot_duration, p.seed)
+        except ValueError as err:
+            self._plan = np.zeros(0)
+            self._abort = f'excitation too small: {err}'
         self._beatups_left = p.beatups
         self._velocities = list(np.linspace(p.beatup_velocity_min, p.beatup_velocity_max,
                                             p.beatups)) if p.beatups else []
-        self._abort: str | None = None
 
     @property
     def done(self) -> bool:
         """True once the run has ended (:attr:`result` is set)."""
         return self.result is not None
 
+    @property
+    def samples(self) -> int:
+        """States taken so far."""
+        return len(self._y)
+
     def _excitation(self, model: Plant, scale: float, duration: float, seed: int) -> np.ndarray:
         p = self.params
         high = self.low + scale * (self.high - self.low)
         torque = scale * p.torque_fraction * self.prior.torque_limit
+        # Holding the beater at the far end takes at most half the torque budget.
+        reach = 0.5 * torque / model.stiffness
+        if max(abs(self.low), abs(high)) > reach:
+            high = min(high, reach)
+            if not high > self.low + 1e-6:
+                raise ValueError(
+                    f'the torque budget {torque:.3g} N*m cannot move the beater away from '
+                    f'travel_min {self.low:g} rad (raise torque_fraction)')
         exc = design_excitation(model, self.low, high, torque, duration, self.h,
                                 v_max=p.max_velocity, j_max=p.max_jerk,
                                 max_move_time=p.max_move_time, max_rest_time=p.max_rest_time,
@@ -836,7 +880,12 @@ class Commissioning:
                 self.log.append('pilot: no usable fit; the excitation is designed from the '
                                 'prior')
             self.stage = 'excitation'
-            self._plan = self._excitation(self._model, 1.0, p.excitation_duration, p.seed + 1)
+            try:
+                self._plan = self._excitation(self._model, 1.0, p.excitation_duration,
+                                              p.seed + 1)
+            except ValueError as err:
+                self._finish([f'excitation too small: {err}'])
+                return False
             self._i = 0
             return True
         if self.stage == 'excitation':
@@ -925,10 +974,12 @@ class Commissioning:
                         f'no impact law fits: best ({law.model}) leaves '
                         f'{100 * law.relative[law.model]:.3g} % RMS of the velocity after '
                         f'impact > law_tolerance {100 * p.law_tolerance:g} %')
-                else:
+                elif law.model == 'newton':
                     beater = dataclasses.replace(
-                        beater, impact_model=law.model,
+                        beater, impact_model='newton',
                         restitution=min(max(law.restitution, 0.0), 1.0))
+                else:
+                    beater = dataclasses.replace(beater, impact_model='paper')
                     if law.model == 'paper' and abs(law.jump_ratio - 1.0) > 0.05:
                         notes.append(f'the measured jumps are {law.jump_ratio:.3g} x the paper '
                                      f'law for this geometry')
