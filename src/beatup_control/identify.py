@@ -146,7 +146,8 @@ def transition_at(plant: Plant, t: np.ndarray) -> tuple[np.ndarray, ...]:
     """Return ``Φ(t)`` and ``Γ(t)`` element-wise for an array of intervals ``t`` [s].
 
     The closed form of :func:`beatup_sim.model.transition`, vectorised, with the over-damped
-    case written in exponentials of ``(s ± w) t`` so that long intervals do not overflow.
+    case written in exponentials of ``(s ± w) t`` so that long intervals do not overflow
+    (and with ``expm1`` so that a nearly critical damping loses no digits).
     Returns ``(p11, p12, p21, p22, g1, g2)``.
     """
     J, c, K = plant
@@ -160,8 +161,11 @@ def transition_at(plant: Plant, t: np.ndarray) -> tuple[np.ndarray, ...]:
         ec, es = e * np.cos(w * t), e * np.sin(w * t) / w
     elif q2 > 0.0:
         w = math.sqrt(q2)
-        ep, em = np.exp((s + w) * t), np.exp((s - w) * t)
-        ec, es = 0.5 * (ep + em), 0.5 * (ep - em) / w
+        em, ep = np.exp((s - w) * t), np.exp((s + w) * t)
+        small = 2.0 * w * t < 1.0
+        d = np.expm1(2.0 * w * np.where(small, t, 0.0))  # e^{(s+w)t} = em (1 + d)
+        ec = 0.5 * (ep + em)
+        es = np.where(small, 0.5 * em * d, 0.5 * (ep - em)) / w
     else:
         e = np.exp(s * t)
         ec, es = e, e * t
@@ -253,6 +257,7 @@ def design_excitation(plant: Plant, low: float, high: float, torque: float, dura
     rng = np.random.default_rng(seed)
     n = max(1, round(duration / h))
     pieces: list[np.ndarray] = []
+    starts: list[np.ndarray] = []
     total = 0
     pos = low
     while total < n:
@@ -264,14 +269,14 @@ def design_excitation(plant: Plant, low: float, high: float, torque: float, dura
         rest = float(rng.uniform(0.0, max_rest_time))
         m = max(1, math.ceil((traj.duration + rest) / h))
         pieces.append(_sample(traj, (np.arange(m) + 0.5) * h))
+        starts.append(_sample(traj, np.arange(m) * h)[0])
         total += m
         pos = target
         if target == low and total > 0.8 * n:
             break
     ref = np.concatenate(pieces, axis=1)
     u = plant.feedforward(ref[0], ref[1], ref[2])
-    start = np.concatenate([[low], ref[0, :-1]])  # position at the sample that opens period k
-    return Excitation(u, start)
+    return Excitation(u, np.concatenate(starts))
 
 
 def _beatup(plant: Plant, start: tuple[float, float], low: float, cruise_from: float,
@@ -437,7 +442,12 @@ def fit_plant(segs: list[_Segment], h: float, prior: Plant) -> PlantFit:
         J, c, K = x * scale
         if J <= 0 or K <= 0:
             return np.full(n_rows, 1e3)
-        return _projected(Plant(J, c, K), segs, h)[0]
+        try:
+            with np.errstate(over='raise', invalid='raise'):
+                r = _projected(Plant(J, c, K), segs, h)[0]
+        except (OverflowError, FloatingPointError, np.linalg.LinAlgError):
+            return np.full(n_rows, 1e3)  # a step far off: a plant that explodes
+        return r if np.isfinite(r).all() else np.full(n_rows, 1e3)
 
     n_rows = sum(s.y.size for s in segs)
     best = None
@@ -633,6 +643,15 @@ class Result:
         return out
 
 
+def _yaml_float(value: float) -> str:
+    """Return ``value`` as YAML reads a float back (``1e-09`` would be a string)."""
+    text = repr(float(value))
+    mantissa, e, exponent = text.partition('e')
+    if e and '.' not in mantissa:
+        text = f'{mantissa}.0e{exponent}'
+    return text
+
+
 def parameter_yaml(result: Result, shaft: ShaftParams, node: str = 'beatup_controller') -> str:
     """Return the parameter file of an accepted result (every BeaterParams and ShaftParams).
 
@@ -667,7 +686,7 @@ def parameter_yaml(result: Result, shaft: ShaftParams, node: str = 'beatup_contr
     def emit(obj: Any) -> None:
         for spec in specs(obj):
             value = getattr(obj, spec.name)
-            text = (repr(float(value)) if isinstance(value, float) else
+            text = (_yaml_float(value) if isinstance(value, float) else
                     str(value).lower() if isinstance(value, bool) else str(value))
             note = how.get(spec.name, 'copied from the loom parameters (not identified)')
             lines.append(f'    {spec.name}: {text}  # {spec.unit or "-"}; {note}')
