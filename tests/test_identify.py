@@ -161,6 +161,21 @@ def test_fit_with_encoder_and_noise_is_within_two_percent_and_its_interval(name)
     assert not plant_refusals(fit, IdentifyParams())
 
 
+@pytest.mark.parametrize('seed', [0, 1, 2])
+def test_intervals_hold_with_a_coarse_encoder(seed):
+    # 4096 counts: the quantisation error is correlated while the beater creeps or rests,
+    # which white-noise intervals ignore (they came out up to 2.8 x too narrow); the
+    # Newey-West intervals must contain the error (with a 1.5 x allowance, three seeds).
+    run = simulate(PRIOR, PRIOR, IdentifyParams(seed=seed + 1, beatups=0),
+                   encoder_counts=4096, velocity_noise=NOISE, seed=seed)
+    fit = run.result.plant
+    err = np.abs(np.array(fit.plant) - np.array(Plant.of(PRIOR)))
+    assert (err <= 1.5 * np.array(fit.interval)).all(), (err, fit.interval)
+    # A residual at the encoder's own quantisation is no poor fit.
+    assert fit.quantum == pytest.approx(2 * math.pi / 4096, rel=1e-9)
+    assert not any(r.startswith('poor fit') for r in run.result.refusals)
+
+
 def test_a_tiny_excitation_is_refused_as_too_small():
     exc = design_excitation(Plant.of(PRIOR), 0.0, 0.0005, 0.05, 0.3, H, v_max=0.05, seed=2)
     y, u = record(PRIOR, exc.torque)

@@ -357,6 +357,13 @@ class PlantFit:
     segments: int
     arx: Plant | None
     """The equation-error estimate the fit started from (None if it gave no plant)."""
+    quantum: float = 0.0
+    """Smallest step between two readings [rad]: the encoder's count (tiny if analog)."""
+
+    @property
+    def quantisation_rms(self) -> float:
+        """RMS error of a reading from its quantisation alone, ``q/sqrt(12)`` [rad]."""
+        return self.quantum / math.sqrt(12.0)
 
     def relative_interval(self) -> Plant:
         """Return the ± half-widths as fractions of the values."""
@@ -464,18 +471,48 @@ def fit_plant(segs: list[_Segment], h: float, prior: Plant) -> PlantFit:
     plant = Plant(*(float(v) for v in best.x * scale))
     r, z = _projected(plant, segs, h)
     dof = max(1, r.size - 3 - (2 * len(segs) + 1))
-    sigma2 = float(r @ r) / dof
     jac = best.jac / scale  # d r / d (J, c, K)
     try:
-        cov = sigma2 * np.linalg.inv(jac.T @ jac)
-        half = Plant(*(float(Z95 * math.sqrt(max(v, 0.0))) for v in np.diag(cov)))
+        var = np.maximum(_variances(jac, r, dof), 0.0)
+        half = Plant(*(float(Z95 * math.sqrt(v)) for v in var))
     except np.linalg.LinAlgError:
         half = Plant(math.inf, math.inf, math.inf)
     y = np.concatenate([s.y for s in segs])
+    steps = np.diff(np.unique(y))
     return PlantFit(plant=plant, interval=half, offset=float(z[-1]),
                     residual_rms=float(math.sqrt(np.mean(r * r))),
                     signal_rms=float(np.std(y)), span=float(np.ptp(y)), samples=int(r.size),
-                    segments=len(segs), arx=arx)
+                    segments=len(segs), arx=arx,
+                    quantum=float(steps.min()) if steps.size else 0.0)
+
+
+#: Lags of the Newey-West covariance [periods]: the residual of an encoder is correlated
+#: while the beater creeps or rests (bench/results/identify.md: with 50 lags the errors of
+#: 4096- to 131072-count runs lie within their intervals; white-noise intervals are up to
+#: 2.8 times too narrow at 4096 counts).
+HAC_LAGS = 50
+
+
+def _variances(jac: np.ndarray, r: np.ndarray, dof: int) -> np.ndarray:
+    """Variances of (J, c, K): the larger of the white and the Newey-West estimates.
+
+    White: ``σ² (JᵀJ)⁻¹``. Newey-West (Bartlett weights, :data:`HAC_LAGS` lags):
+    ``(JᵀJ)⁻¹ S (JᵀJ)⁻¹`` with ``S = Σ_l w_l Σ_t g_t g_{t-l}ᵀ``, ``g_t = J_t r_t``, which
+    holds for correlated residuals too. The larger variance of each parameter is kept.
+    """
+    ainv = np.linalg.inv(jac.T @ jac)
+    white = ainv * float(r @ r) / dof
+    g = jac * r[:, None]
+    s = g.T @ g
+    for lag in range(1, min(HAC_LAGS, r.size - 1) + 1):
+        m = g[lag:].T @ g[:-lag]
+        s += (1.0 - lag / (HAC_LAGS + 1)) * (m + m.T)
+    robust = ainv @ s @ ainv * r.size / dof
+    return np.maximum(np.diag(robust), np.diag(white))
+
+
+#: A residual up to this many times the encoder's own quantisation error is no poor fit.
+QUANTISATION_MARGIN = 1.5
 
 
 def plant_refusals(fit: PlantFit, params: IdentifyParams) -> list[str]:
@@ -487,13 +524,19 @@ def plant_refusals(fit: PlantFit, params: IdentifyParams) -> list[str]:
     J, c, K = fit.plant
     if not (J > 0 and K > 0 and c >= 0):
         out.append(f'fit gives no physical plant: J {J:.4g}, c {c:.4g}, K {K:.4g}')
-    if fit.residual_rms > params.max_residual:
-        out.append(f'poor fit: RMS angle residual {fit.residual_rms:.3g} rad > max_residual '
-                   f'{params.max_residual:g} rad (the loom is not the linear model J, c, K)')
+    limit = max(params.max_residual, QUANTISATION_MARGIN * fit.quantisation_rms)
+    if fit.residual_rms > limit:
+        out.append(f'poor fit: RMS angle residual {fit.residual_rms:.3g} rad > '
+                   f'{limit:.3g} rad (max_residual, or {QUANTISATION_MARGIN:g} x the '
+                   f'{fit.quantisation_rms:.2g} rad of the encoder\'s quantisation): the loom '
+                   f'is not the linear model J, c, K (friction, backlash, a torque not '
+                   f'reported)')
     for name, rel in zip(('J', 'c', 'K'), fit.relative_interval()):
         if not rel <= params.max_interval:
             out.append(f'excitation too small: the 95 % interval of {name} is '
-                       f'+-{100 * rel:.3g} % > max_interval {100 * params.max_interval:g} %')
+                       f'+-{100 * rel:.3g} % > max_interval {100 * params.max_interval:g} % '
+                       f'(lengthen excitation_duration, raise torque_fraction, or use a '
+                       f'finer encoder)')
     return out
 
 
