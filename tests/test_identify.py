@@ -408,3 +408,11 @@ def test_identify_over_ros_then_the_controller_runs_on_the_file(tmp_path):
     assert len(v) == picks - 5
     assert v.mean() == pytest.approx(target, rel=0.01)
     assert np.abs(v / target - 1).max() < 0.05
+
+
+def test_the_user_doc_holds_the_rendered_parameter_table():
+    from beatup_common.schema import markdown_table
+    from beatup_control.tools.identify import IdentifyNodeParams
+
+    text = (ROOT / 'docs' / 'identification.md').read_text()
+    assert markdown_table(IdentifyParams(), IdentifyNodeParams()) in text

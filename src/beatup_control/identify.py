@@ -23,11 +23,11 @@ velocity noise never enters): for given (J, c, K) the initial state of every con
 segment and the offset b enter linearly and are solved for (variable projection); (J, c, K)
 minimise the residual by Gauss-Newton (:func:`scipy.optimize.least_squares`) from the
 equation-error (ARX) estimate of the same discrete model, mapped back to J, c, K. The 95 %
-intervals are ``1.96 σ sqrt(diag((JᵀJ)⁻¹))`` with σ from the residual: they hold for white
-residuals (the encoder's quantisation error is close to white while the beater moves many
-counts a period). :class:`Commissioning` is the whole run as a state machine fed one state
-at a time (the ``beatup_identify`` node and :func:`simulate` drive it). Nothing here imports
-ROS; time is an argument.
+intervals are ``1.96 sqrt(var)`` with, per parameter, the larger of the white-noise variance
+``σ² (JᵀJ)⁻¹`` and the Newey-West one (the encoder's quantisation error is correlated while
+the beater creeps or rests). :class:`Commissioning` is the whole run as a state machine fed
+one state at a time (the ``beatup_identify`` node and :func:`simulate` drive it). Nothing
+here imports ROS; time is an argument.
 """
 
 from __future__ import annotations
