@@ -290,6 +290,14 @@ def test_commissioning_of_far_plants(name):
                            for f in dataclasses.fields(BeaterParams)}) == b
 
 
+def test_a_drive_without_effort_feedback_is_identified_from_the_commands():
+    plant = FAR_PLANTS['K x1.6']
+    run = simulate(plant, PRIOR, IdentifyParams(beatups=3), encoder_counts=COUNTS,
+                   velocity_noise=NOISE, report_effort=False)
+    assert run.result.accepted, run.result.summary()
+    assert run.result.beater.shaft_stiffness == pytest.approx(48.0, rel=0.02)
+
+
 def test_an_impact_during_the_impact_free_stage_is_refused():
     # The fell sits at 0.1 rad but the prior says 0.34: the excitation reaches it.
     plant = far(fell_position=0.1)

@@ -905,6 +905,8 @@ class Commissioning:
         sent = np.array(self._sent + [math.nan] * (n - len(self._sent)))
         expected = np.full(n, math.nan)
         expected[1:] = sent[:-1]  # torque over period k: the answer to state k - 1
+        # A drive that reports no effort (NaN): trust that it applied what it was sent.
+        u = np.where(np.isnan(u), expected, u)
         valid = np.isclose(u, expected, rtol=1e-12, atol=1e-12)
         valid[-1] = False
         gaps = np.diff(stamps) != self._period_ns
@@ -1054,12 +1056,14 @@ class Commissioning:
 def simulate(plant: BeaterParams, prior: BeaterParams, params: IdentifyParams,
              shaft: ShaftParams | None = None, *, state_rate: float = 1000.0,
              substeps: int = 2, encoder_counts: int = 0, velocity_noise: float = 0.0,
-             seed: int = 0, max_periods: int = 10**6) -> Commissioning:
+             seed: int = 0, report_effort: bool = True,
+             max_periods: int = 10**6) -> Commissioning:
     """Run a commissioning against the model of ``plant``, as a lockstep loom would.
 
     Same timing as ``loom_sim`` in lockstep: state k is sensed (:class:`beatup_sim.sensor.
     Sensor`), answered, and the loom steps k -> k + 1 with the answer to state k - 1
-    (``substeps`` model steps a period). Returns the finished run.
+    (``substeps`` model steps a period); ``report_effort=False`` reports the effort as NaN,
+    as a drive without torque feedback does. Returns the finished run.
     """
     from beatup_sim.model import LoomModel
     from beatup_sim.sensor import Sensor
@@ -1072,7 +1076,8 @@ def simulate(plant: BeaterParams, prior: BeaterParams, params: IdentifyParams,
     held = 0.0
     for k in range(max_periods):
         torque = run.update(k * round(h * 1e9), sensor.position(model.theta),
-                            sensor.velocity(model.omega), model.applied_torque,
+                            sensor.velocity(model.omega),
+                            model.applied_torque if report_effort else math.nan,
                             model.shaft.speed)
         if run.done:
             break
