@@ -111,7 +111,7 @@ def sensitivity(seeds: int) -> list[dict]:
     for name in ('defaults', 'c x10'):
         plant = dataclasses.replace(PRIOR, **PLANTS[name])
         for counts, noise in SENSORS:
-            errs, halfs, verdicts = [], [], []
+            errs, halfs, verdicts, kept = [], [], [], []
             for seed in range(seeds):
                 r = simulate(plant, PRIOR, IdentifyParams(seed=seed + 1),
                              encoder_counts=counts, velocity_noise=noise, seed=seed).result
@@ -121,12 +121,16 @@ def sensitivity(seeds: int) -> list[dict]:
                 truth = np.array([plant.inertia, plant.damping, plant.shaft_stiffness])
                 errs.append(100 * (np.array(r.plant.plant) / truth - 1))
                 halfs.append(100 * np.array(r.plant.relative_interval()))
+                kept.append(r.accepted)
             e = np.abs(errs).max(axis=0) if errs else [math.nan] * 3
+            ea = (np.abs(np.array(errs)[np.array(kept)]).max(axis=0) if any(kept)
+                  else [math.nan] * 3)
             w = np.mean(halfs, axis=0) if halfs else [math.nan] * 3
             rows.append(dict(plant=name, counts=counts, noise=noise,
                              accepted=verdicts.count('accepted'), runs=seeds,
                              refusals=sorted({v for v in verdicts if v != 'accepted'}),
                              max_abs_error_pct=dict(zip('JcK', map(float, e))),
+                             max_abs_error_accepted_pct=dict(zip('JcK', map(float, ea))),
                              mean_interval_pct=dict(zip('JcK', map(float, w)))))
             print(f'sensor {name} {counts} {noise}: {rows[-1]["max_abs_error_pct"]}',
                   file=sys.stderr, flush=True)
@@ -277,15 +281,19 @@ def render(off: list[dict], sens: list[dict], ros: list[dict], command: str) -> 
             'The same run with coarser encoders and more velocity noise; the fit reads the '
             'encoder only, so the velocity noise does not enter J, c, K.', '',
             '| plant | counts/rev | velocity noise [rad/s] | accepted | max abs error J / c / K '
-            '[%] | mean 95 % interval J / c / K [+-%] | refusal |',
-            '|---|---|---|---|---|---|---|',
+            '[%], all runs | the same, accepted runs | mean 95 % interval J / c / K [+-%] | '
+            'refusals |',
+            '|---|---|---|---|---|---|---|---|',
         ]
         for r in sens:
             e, w = r['max_abs_error_pct'], r['mean_interval_pct']
+            ea = r['max_abs_error_accepted_pct']
+            why = '; '.join(x.split(':')[0] + ': ' + x.split(':')[1].split(' > ')[0].strip()
+                            for x in r['refusals'])
             lines.append(
                 f'| {r["plant"]} | {r["counts"]} | {r["noise"]:g} | {r["accepted"]}/{r["runs"]} '
-                f'| {e["J"]:.3f} / {e["c"]:.3f} / {e["K"]:.3f} | {w["J"]:.3f} / {w["c"]:.3f} / '
-                f'{w["K"]:.3f} | {"; ".join(r["refusals"])} |')
+                f'| {e["J"]:.3f} / {e["c"]:.3f} / {e["K"]:.3f} | {ea["J"]:.3f} / {ea["c"]:.3f} / '
+                f'{ea["K"]:.3f} | {w["J"]:.3f} / {w["c"]:.3f} / {w["K"]:.3f} | {why} |')
     if ros:
         lines += [
             '', '## Over ROS (loom_sim lockstep + beatup_identify, then beatup_controller)',

@@ -217,12 +217,18 @@ class _Mover:
 
 
 def _sample(traj: Trajectory, t: np.ndarray) -> np.ndarray:
-    """Return (p, v, a) of ``traj`` at times ``t`` (held at the end), shape (3, n)."""
+    """Return (p, v, a) of ``traj`` at times ``t``, shape (3, n).
+
+    After its end the trajectory goes on at its final velocity (rest, for a move to rest).
+    """
     out = np.empty((3, t.size))
     dur = traj.duration
     for i, ti in enumerate(t):
         p, v, a = traj.at_time(min(max(ti, 0.0), dur))
-        out[:, i] = (p[0], v[0] if ti <= dur else v[0], a[0] if ti <= dur else 0.0)
+        if ti <= dur:
+            out[:, i] = (p[0], v[0], a[0])
+        else:
+            out[:, i] = (p[0] + v[0] * (ti - dur), v[0], 0.0)
     return out
 
 
