@@ -164,8 +164,8 @@ def test_fit_with_encoder_and_noise_is_within_two_percent_and_its_interval(name)
 @pytest.mark.parametrize('seed', [0, 1, 2])
 def test_intervals_hold_with_a_coarse_encoder(seed):
     # 4096 counts: the quantisation error is correlated while the beater creeps or rests,
-    # which white-noise intervals ignore (they came out up to 2.8 x too narrow); the
-    # Newey-West intervals must contain the error (with a 1.5 x allowance, three seeds).
+    # which white-noise intervals ignore; the Newey-West intervals must contain the error
+    # (with a 1.5 x allowance, three seeds).
     run = simulate(PRIOR, PRIOR, IdentifyParams(seed=seed + 1, beatups=0),
                    encoder_counts=4096, velocity_noise=NOISE, seed=seed)
     fit = run.result.plant

@@ -493,9 +493,8 @@ def fit_plant(segs: list[_Segment], h: float, prior: Plant) -> PlantFit:
 
 
 #: Lags of the Newey-West covariance [periods]: the residual of an encoder is correlated
-#: while the beater creeps or rests (bench/results/identify.md: with 50 lags the errors of
-#: 4096- to 131072-count runs lie within their intervals; white-noise intervals are up to
-#: 2.8 times too narrow at 4096 counts).
+#: while the beater creeps or rests, and white-noise intervals are then too narrow
+#: (tests/test_identify.py::test_intervals_hold_with_a_coarse_encoder, 4096 counts).
 HAC_LAGS = 50
 
 
