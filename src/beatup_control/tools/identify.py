@@ -43,6 +43,7 @@ from beatup_common.interfaces import (
 )
 from beatup_common.ros.executors import make_executor
 from beatup_common.ros.messages import (
+    STALE,
     Rejection,
     RejectionCounter,
     decode_state,
@@ -143,8 +144,12 @@ class IdentifyNode(Node):
             return
         stamp = state.stamp_ns
         if self._last_ns is not None and stamp <= self._last_ns:
-            # The loom resent the state it waits on (lockstep): the same answer again.
-            self._publish(msg, self._last_torque if stamp == self._last_ns else 0.0)
+            if stamp == self._last_ns:
+                # The loom resent the state it waits on (lockstep): the same answer again.
+                self._publish(msg, self._last_torque)
+            else:
+                self.rejections.add(Rejection(STALE, f'stamp {stamp} ns before the last '
+                                              f'state {self._last_ns} ns (out of order)'))
             return
         self._last_ns = stamp
         run = self.run
