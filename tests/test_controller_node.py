@@ -792,3 +792,25 @@ def test_a_live_feedback_retune_designs_once(monkeypatch):
         node.destroy_node()
     finally:
         rclpy.try_shutdown(context=ctx)
+
+
+def test_integers_for_float_parameters_are_taken_from_yaml_and_at_run_time(tmp_path):
+    """An integer where a float is declared: the float, the parameter stays DOUBLE."""
+    params = tmp_path / 'controller.yaml'
+    params.write_text('beatup_controller:\n  ros__parameters:\n    max_velocity: 30\n'
+                      '    picks_per_minute: 450\n')
+    with rosutil.ros_session(['--ros-args', '--params-file', str(params)]) as ros:
+        ctl = ros.add(BeatupControllerNode(context=ros.context))
+        assert ctl.lifecycle_state == 'active'
+        for name, value in (('max_velocity', 30.0), ('picks_per_minute', 450.0)):
+            param = ctl.get_parameter(name)
+            assert (param.type_, param.value) == (Parameter.Type.DOUBLE, value), name
+        assert ctl.controller.profile.max_velocity == 30.0
+        assert ctl.parameters['shaft'].picks_per_minute == 450.0
+        (result,) = ctl.set_parameters([Parameter('beat_up_velocity', value=2)])
+        assert result.successful, result.reason
+        param = ctl.get_parameter('beat_up_velocity')
+        assert (param.type_, param.value) == (Parameter.Type.DOUBLE, 2.0)
+        assert ctl.controller.profile.beat_up_velocity == 2.0
+        (result,) = ctl.set_parameters([Parameter('beat_up_velocity', value=True)])
+        assert not result.successful and 'Wrong parameter type' in result.reason

@@ -1063,7 +1063,10 @@ def rclpy_refusal(spec: ParamSpec, value: Any) -> str | None:
     """What rclpy refuses of a declared parameter before our callback runs."""
     if not spec.live:
         return 'read-only'
-    if Parameter.Type.from_parameter_value(value) != TYPES[spec.kind]:
+    kind = Parameter.Type.from_parameter_value(value)
+    if spec.kind is float and kind == Parameter.Type.INTEGER:
+        value = float(value)  # ros_params converts an integer for a float (not a bool)
+    elif kind != TYPES[spec.kind]:
         return 'type'
     if spec.kind is float:
         lo, hi, tol = float(spec.low), float(spec.high), rclpy.node.Node.PARAM_REL_TOL
@@ -1221,7 +1224,10 @@ LOOM_PARAMETER_CASES = [
     ('api', [('fell_position', 0.4)]),  # beyond max_displacement (the dataclass)
     ('service', [('safe_torque', 100.0)]),  # beyond torque_limit (across groups)
     ('service', [('velocity_noise', nan), ('encoder_counts', -1)]),
-    ('service', [('picks_per_minute', 'fast'), ('picks_per_minute', 450)]),  # wrong types
+    # a wrong type; an integer for a float, taken as the float; a bool, refused
+    ('service', [('picks_per_minute', 'fast'), ('picks_per_minute', 450),
+                 ('picks_per_minute', True)]),
+    ('atomic', [('fell_position', 0), ('picks_per_minute', 2**63 - 1)]),  # converted: range
     ('atomic', [('sim_rate', 4000.0)]),  # read-only
     ('api', [('mode', 'realtime')]),
     ('service', [('no_such_parameter', 1.0)]),

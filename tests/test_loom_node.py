@@ -19,6 +19,9 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
+from rcl_interfaces.msg import Parameter as ParameterMsg
+from rcl_interfaces.msg import ParameterType, ParameterValue
+from rcl_interfaces.srv import GetParameters, SetParameters
 import rclpy
 from rclpy.context import Context
 from rclpy.parameter import Parameter
@@ -45,7 +48,7 @@ from beatup_common.interfaces import (
 )
 from beatup_common.ros import messages as ros_io
 from beatup_common.ros.messages import LoomState
-from beatup_common.schema import specs
+from beatup_common.schema import ParameterError, specs
 from beatup_sim.model import TWO_PI, BeaterParams, LoomModel, ShaftParams
 from beatup_sim.ros.node import LoomSimNode
 from beatup_sim.ros.node_params import LoomNodeParams
@@ -415,6 +418,82 @@ def test_out_of_range_parameters_are_refused_and_live_ones_wait_for_the_next_pic
     assert all(s.shaft_velocity == shaft.speed for s in expected[:boundary])
     assert expected[boundary + 1].shaft_velocity == ShaftParams(
         picks_per_minute=3000.0).speed
+
+
+def call_service(ros, client, request):
+    assert client.wait_for_service(timeout_sec=10.0)
+    future = client.call_async(request)
+    assert ros.spin_until(future.done, 10.0)
+    return future.result()
+
+
+def test_an_integer_for_a_float_parameter_is_taken_as_a_float_through_the_service(ros):
+    """``ros2 param set /loom_sim picks_per_minute 450``: an INTEGER, set as DOUBLE 450.0."""
+    sim = ros.sim(mode='lockstep', lockstep_resend=0.05, picks_per_minute=1500.0)
+    probe = ros.probe(lambda s: 0.5 if len(probe.states) <= 60 else None)
+    client_node = ros.add(rclpy.create_node('param_client', context=ros.context))
+    set_client = client_node.create_client(SetParameters, '/loom_sim/set_parameters')
+    get_client = client_node.create_client(GetParameters, '/loom_sim/get_parameters')
+
+    def integer(name: str, value: int) -> ParameterMsg:
+        return ParameterMsg(name=name, value=ParameterValue(
+            type=ParameterType.PARAMETER_INTEGER, integer_value=value))
+
+    def boolean(name: str, value: bool) -> ParameterMsg:
+        return ParameterMsg(name=name, value=ParameterValue(
+            type=ParameterType.PARAMETER_BOOL, bool_value=value))
+
+    assert ros.spin_until(lambda: sim.step_index == 10)
+    results = call_service(ros, set_client, SetParameters.Request(parameters=[
+        integer('picks_per_minute', 0),  # out of range: refused with the float range
+        boolean('picks_per_minute', True),  # a bool is not a number here
+        integer('safe_torque', 100),  # converted, then refused across groups
+        ParameterMsg(name='encoder_counts', value=ParameterValue(
+            type=ParameterType.PARAMETER_DOUBLE, double_value=3.0)),  # no float for an int
+        integer('picks_per_minute', 450),
+        integer('encoder_counts', 3),
+    ])).results
+    reasons = [(r.successful, r.reason) for r in results]
+    assert not reasons[0][0] and 'Min: 1.0' in reasons[0][1], reasons[0]
+    assert not reasons[1][0] and 'Wrong parameter type' in reasons[1][1], reasons[1]
+    assert reasons[2] == (False, 'safe_torque: 100.0 N*m exceeds torque_limit 40.0 N*m; '
+                                 'allowed [-torque_limit, torque_limit] N*m')
+    assert not reasons[3][0] and 'Wrong parameter type' in reasons[3][1], reasons[3]
+    assert reasons[4:] == [(True, ''), (True, '')]
+    values = call_service(ros, get_client, GetParameters.Request(
+        names=['picks_per_minute', 'encoder_counts'])).values
+    assert [(v.type, v.double_value, v.integer_value) for v in values] == [
+        (ParameterType.PARAMETER_DOUBLE, 450.0, 0), (ParameterType.PARAMETER_INTEGER, 0.0, 3)]
+    assert sim.parameters['shaft'].picks_per_minute == 450.0
+    assert isinstance(sim.parameters['shaft'].picks_per_minute, float)
+    # In force from the next pick (40 periods at 1500 ppm): the shaft turns at 450 ppm.
+    assert ros.spin_until(lambda: len(probe.states) == 61)
+    assert sim.model.shaft.params.picks_per_minute == 450.0
+    assert probe.states[-1].shaft_velocity == 450.0 / 60.0 * TWO_PI
+
+
+def test_integers_in_a_yaml_file_are_taken_for_float_parameters(tmp_path):
+    params = tmp_path / 'loom.yaml'
+    params.write_text('loom_sim:\n  ros__parameters:\n    picks_per_minute: 450\n'
+                      '    safe_damping: 5\n    encoder_counts: 4096\n')
+    with ros_session(['--ros-args', '--params-file', str(params)]) as session:
+        sim = session.add(LoomSimNode(context=session.context))
+        got = {n: sim.get_parameter(n) for n in ('picks_per_minute', 'safe_damping',
+                                                 'encoder_counts')}
+        assert {n: (p.type_, p.value) for n, p in got.items()} == {
+            'picks_per_minute': (Parameter.Type.DOUBLE, 450.0),
+            'safe_damping': (Parameter.Type.DOUBLE, 5.0),
+            'encoder_counts': (Parameter.Type.INTEGER, 4096)}
+        assert sim.model.shaft.speed == 450.0 / 60.0 * TWO_PI
+        assert type(sim.parameters['node'].safe_damping) is float
+    # Out of range or a bool: refused at start, the range or the type named.
+    for line, reason in (('picks_per_minute: 0', 'Min: 1.0'),
+                         ('picks_per_minute: true', "expecting type 'DOUBLE'")):
+        params.write_text(f'loom_sim:\n  ros__parameters:\n    {line}\n')
+        with ros_session(['--ros-args', '--params-file', str(params)]) as session:
+            with pytest.raises(ParameterError, match='picks_per_minute') as err:
+                LoomSimNode(context=session.context)
+            assert reason in str(err.value), err.value
 
 
 def groups_value(groups, name):

@@ -10,6 +10,18 @@ the post-set callback, so a refused change leaves everything as it was. Every re
 the parameters of the call and says why; a check that raises anything but
 :class:`~beatup_common.schema.ParameterError` refuses the change (and logs the traceback) rather
 than take the node down.
+
+An integer given for a floating-point parameter (``picks_per_minute: 450`` in a YAML file,
+``-p picks_per_minute:=450``, ``ros2 param set /loom_sim picks_per_minute 450``) is taken as
+that number, converted to a float: the parameter stays of type DOUBLE (what ``get_parameters``
+returns and the descriptor says), and the converted value meets the range check like any
+other. rclpy itself refuses an INTEGER for a DOUBLE parameter (at declaration it raises
+``InvalidParameterTypeException``, on a set it checks the type against the descriptor before
+any on-set callback runs), so the conversion happens before rclpy looks: at declaration the
+override is read and declared as its float, and on a set a pre-set callback
+(:meth:`rclpy.node.Node.add_pre_set_parameters_callback`) hands rclpy a DOUBLE parameter in
+place of the INTEGER one. Nothing else is converted: a bool stays a bool (refused for a
+float), and an integer parameter takes integers only.
 """
 
 from __future__ import annotations
@@ -86,23 +98,36 @@ class ParameterBinding:
         self._validator = validator
         self._on_change = on_change
         self._owner: dict[str, str] = {}
+        self._floats: set[str] = set()  # the float parameters: an INTEGER is converted
         values: dict[str, dict[str, Any]] = {g: {} for g in groups}
         for group, default in groups.items():
             for spec in specs(default):
                 if spec.name in self._owner:
                     raise ParameterError(spec.name, 'declared in two parameter groups')
                 self._owner[spec.name] = group
+                if spec.kind is float:
+                    self._floats.add(spec.name)
                 values[group][spec.name] = self._declare(spec, getattr(default, spec.name))
         self.groups = {g: replace(groups[g], **values[g]) for g in groups}
         if validator is not None:
             validator(self.groups)
         self._pending: dict[str, Any] | None = None
+        node.add_pre_set_parameters_callback(self._pre_set)
         node.add_on_set_parameters_callback(self._on_set)
         node.add_post_set_parameters_callback(self._post_set)
 
     def _declare(self, spec: ParamSpec, default: Any) -> Any:
+        # rclpy has no public accessor for the overrides (YAML files, -p, parameter_overrides):
+        # read its table to declare an integer override of a float parameter as the float.
+        override = getattr(self._node, '_parameter_overrides', {}).get(spec.name)
+        ignore_override = False
+        if spec.kind is float and override is not None:
+            converted = _as_double(override)
+            if converted is not override:
+                default, ignore_override = converted.value, True
         try:
-            value = self._node.declare_parameter(spec.name, default, descriptor(spec)).value
+            value = self._node.declare_parameter(
+                spec.name, default, descriptor(spec), ignore_override=ignore_override).value
         except (ParameterException, TypeError, ValueError) as err:
             raise ParameterError(spec.name, f'{err}; allowed {spec.allowed()}') from None
         return spec.check(value)
@@ -125,6 +150,11 @@ class ParameterBinding:
         if self._validator is not None:
             self._validator(new)
         return new
+
+    def _pre_set(self, params: list[Parameter]) -> list[Parameter]:
+        """Hand rclpy an INTEGER set on one of our float parameters as a DOUBLE."""
+        return [_as_double(p) if isinstance(p, Parameter) and p.name in self._floats else p
+                for p in params]
 
     def _on_set(self, params: list[Parameter]) -> SetParametersResult:
         self._pending = None
@@ -165,6 +195,13 @@ class ParameterBinding:
         changed = {g for g in new if not _same(old[g], new[g])}
         if changed and self._on_change is not None:
             self._on_change(old, new)
+
+
+def _as_double(param: Parameter) -> Parameter:
+    """Return ``param`` as a DOUBLE if it is an INTEGER (a bool is not), else ``param``."""
+    if param.type_ is not Parameter.Type.INTEGER:
+        return param
+    return Parameter(param.name, Parameter.Type.DOUBLE, float(param.value))
 
 
 def _same(a: Any, b: Any) -> bool:
