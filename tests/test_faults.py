@@ -21,7 +21,10 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
+from rcl_interfaces.msg import Log
 import rclpy
+from rclpy.lifecycle import TransitionCallbackReturn
+from rclpy.logging import LoggingSeverity
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
@@ -55,6 +58,9 @@ PARAMS_FILES = ['--ros-args', '--params-file', str(ROOT / 'config' / 'controller
                 '--params-file', str(ROOT / 'config' / 'loom.yaml')]
 BIN = Path(sys.executable).parent
 T = 1e-3  # control period [s]
+ROSOUT = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                    reliability=ReliabilityPolicy.RELIABLE,
+                    durability=DurabilityPolicy.TRANSIENT_LOCAL)
 DEEP = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100_000,
                   reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 METRICS = ('impact_velocity', 'peak_error', 'settling_time', 'tracking_rms', 'torque_peak')
@@ -202,6 +208,37 @@ def test_controller_restart_takes_up_a_new_time_line_at_the_next_pick():
         args = (k * T, ref.theta[k], ref.omega[k], ref.shaft_angle[k], ref.shaft_speed[k])
         assert ctrl.update(*args) == fresh.update(*args)
     assert ctrl.state == 'running'
+
+
+def test_restart_rearms_only_a_controller_that_runs_the_drrd():
+    """What the node's log of a new time line rests on: restart() says if the DRRD resumes."""
+    ref = offline_run(picks=1)
+
+    def controller(*calls: tuple[str, int]) -> BeatupController:
+        """A controller after each (method, updates after it) of ``calls``."""
+        ctrl = BeatupController(BeaterParams(), ProfileParams(), FeedbackParams())
+        k0 = 0
+        for method, updates in calls:
+            getattr(ctrl, method)()
+            for k in range(k0, k0 + updates):
+                ctrl.update(k * T, ref.theta[k], ref.omega[k], ref.shaft_angle[k],
+                            ref.shaft_speed[k])
+            k0 += updates
+        return ctrl
+
+    for calls, state, rearmed in (
+            ((), 'idle', False),  # configured, never activated
+            ((('start', 0),), 'idle', True),  # activated, no state yet: the start is pending
+            ((('start', 50),), 'running', True),
+            ((('start', 50), ('stop', 0)), 'running', False),  # deactivated, not yet taken up
+            ((('start', 50), ('stop', 10)), 'stopping', False),
+            ((('start', 50), ('stop', 150)), 'stopped', False)):
+        ctrl = controller(*calls)
+        assert ctrl.state == state, calls
+        assert ctrl.restart() is rearmed, calls
+        assert ctrl.state == 'idle' and ctrl.counters['restarts'] == 1
+        ctrl.update(0.0, ref.theta[0], ref.omega[0], ref.shaft_angle[0], ref.shaft_speed[0])
+        assert ctrl.state == ('running' if rearmed else 'idle'), calls
 
 
 # -- ROS helpers ---------------------------------------------------------------------------
@@ -514,3 +551,72 @@ def test_clock_jump_forward_restarts_a_gap_is_bridged_and_backwards_is_refused()
         assert answered == [fresh.update(i * T, ref.theta[k], ref.omega[k], ref.shaft_angle[k],
                                          ref.shaft_speed[k]).torque
                             for i, k in enumerate(taken)]
+
+
+def test_a_new_time_line_announces_a_drrd_restart_only_when_the_controller_is_active():
+    with session() as ros:
+        ctl = ros.add(BeatupControllerNode(context=ros.context, parameter_overrides=[
+            Parameter('use_sim_time', value=True), Parameter('state_timeout', value=1.0),
+            Parameter('autostart', value=False)]))
+        assert ctl.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        ctl.get_logger().set_level(LoggingSeverity.DEBUG)  # the debug line reaches /rosout
+        feeder = ros.add(rclpy.create_node('feeder', context=ros.context))
+        clock_pub = feeder.create_publisher(Clock, '/clock', 10)
+        state_pub = feeder.create_publisher(JointState, JOINT_STATES, DEEP)
+        logs: list[tuple[int, str]] = []
+        rosout = feeder.create_subscription(
+            Log, '/rosout', lambda m: logs.append((m.level, m.msg))
+            if m.name.endswith('beatup_controller') else None, ROSOUT)
+        ref = offline_run(picks=1)
+
+        def send(k: int, offset_ns: int) -> None:
+            stamp = k * 1_000_000 + offset_ns
+            clock = Clock()
+            ros_io.ns_to_stamp(stamp, clock.clock)
+            clock_pub.publish(clock)
+            assert ros.spin_until(lambda: ctl.get_clock().now().nanoseconds == stamp, 5.0)
+            msg = JointState(name=[BEATER_JOINT, SHAFT_JOINT],
+                             position=[ref.theta[k], ref.shaft_angle[k]],
+                             velocity=[ref.omega[k], ref.shaft_speed[k]])
+            ros_io.ns_to_stamp(stamp, msg.header.stamp)
+            taken = ctl.controller.counters['updates'], ctl.resent_states
+            state_pub.publish(msg)
+            assert ros.spin_until(lambda: (ctl.controller.counters['updates'],
+                                           ctl.resent_states) != taken, 5.0)
+
+        def time_line(offset_ns: int) -> list[tuple[int, str]]:
+            """Five states on a time line ``offset_ns`` on (10 s after the last one); the log
+            of the jump."""
+            before, n = ctl.resyncs, len(logs)
+            for k in range(5):
+                send(k, offset_ns)
+            assert ctl.resyncs == before + 1
+            assert ros.spin_until(lambda: any('new time line' in m for _, m in logs[n:]), 5.0)
+            ros.spin_for(0.1)
+            return [(level, m) for level, m in logs[n:] if 'new time line' in m]
+
+        deadline = time.monotonic() + 10
+        while (state_pub.get_subscription_count() < 1 or clock_pub.get_subscription_count() < 1
+               or rosout.get_publisher_count() < 2):
+            assert time.monotonic() < deadline
+            ros.spin_for(0.02)
+        ros.spin_for(0.2)  # the transient-local /rosout history of the start-up
+        for k in range(5):
+            send(k, 0)
+        # Configured, never activated: the jump is logged at debug level, no restart claimed.
+        (jump,) = time_line(10 * 10**9)
+        assert jump[0] == LoggingSeverity.DEBUG and 'controller restarted' not in jump[1]
+        assert jump[1].endswith('new time base (inactive, no DRRD)'), jump
+        assert ctl.controller.state == 'idle'
+        # Active: the DRRD restarts with the next pick, and the warning says so.
+        assert ctl.trigger_activate() == TransitionCallbackReturn.SUCCESS
+        (jump,) = time_line(20 * 10**9)
+        assert jump[0] == LoggingSeverity.WARN
+        assert jump[1].endswith('controller restarted, DRRD from the next pick'), jump
+        assert ctl.controller.state == 'running'
+        # Deactivated (stopping to rest): inactive again, no DRRD restarted.
+        assert ctl.trigger_deactivate() == TransitionCallbackReturn.SUCCESS
+        (jump,) = time_line(30 * 10**9)
+        assert jump[0] == LoggingSeverity.DEBUG and 'controller restarted' not in jump[1]
+        assert ctl.controller.state == 'idle'
+        assert ctl.controller.counters['restarts'] == 3

@@ -29,7 +29,8 @@ API
 ``restart()``
     Forget the time line (a loom restarted, a clock jump): estimate, integral, pending
     impacts and schedule; a controller that was running starts again as after
-    :meth:`start`, synchronised to the next pick of the new time line.
+    :meth:`start`, synchronised to the next pick of the new time line (returns True); one
+    that was idle, stopping or stopped stays idle at zero torque (returns False).
 ``on_impact(record)``
     An impact record (``beatup_sim.model.ImpactRecord`` or anything with ``time`` in the
     stamps' time base): the first update whose stamp is at or after ``record.time`` restarts
@@ -327,9 +328,15 @@ class BeatupController:
             self._law.coast(periods)
             self.counters['skipped'] += periods
 
-    def restart(self) -> None:
-        """Forget the time line; restart at the next update if running (module docstring)."""
-        running = self._state in ('running', 'stopping') or self._start_requested
+    def restart(self) -> bool:
+        """Forget the time line; restart at the next update if running (module docstring).
+
+        Returns whether the DRRD starts again with the next pick: True when the controller
+        was running (and no stop was asked) or a start was pending; False when it was idle,
+        stopping or stopped, which it then stays (idle, zero torque) until :meth:`start`.
+        """
+        running = ((self._state == 'running' and not self._stop_requested)
+                   or self._start_requested)
         law = ControlLaw(self._design, self._beater.torque_limit,
                          self._feedback.integral_limit, 'off')
         self._law = law
@@ -342,6 +349,7 @@ class BeatupController:
         self._stop_requested = False
         self._start_requested = running
         self.counters['restarts'] += 1
+        return running
 
     def on_impact(self, record: ImpactLike) -> None:
         """Take an impact record into account at the next update (see the module docstring)."""

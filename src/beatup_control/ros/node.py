@@ -36,7 +36,9 @@ Faults (README "Faults"):
   jump forwards, a restarted realtime loom), or stamped before it once the state has been
   stale (a restarted lockstep loom, sim time jumping backwards), restarts the controller
   (:meth:`BeatupController.restart`): new time base, fresh estimate, the DRRD from the next
-  pick; counted as ``resyncs``. An earlier stamp while the state is fresh is refused as
+  pick; counted as ``resyncs``. Only an active controller restarts the DRRD and logs so (a
+  warning); an inactive one (configured, or deactivated and stopping) gets the new time base
+  and stays at zero torque, and says so at debug level only. An earlier stamp while the state is fresh is refused as
   ``stale`` (out of order), so an old message never rewinds the loop.
 
 Time: the controller's clock is ``(stamp - first stamp) / 1e9`` seconds, the correctly rounded
@@ -384,10 +386,12 @@ class BeatupControllerNode(LifecycleNode):
         """Restart the controller on a new time line, with a new time base."""
         assert self.controller is not None
         self.resyncs += 1
-        self.get_logger().warning(
-            f'new time line: state stamped {stamp_ns * 1e-9:.6f} s after '
-            f'{last_ns * 1e-9:.6f} s; controller restarted, DRRD from the next pick')
-        self.controller.restart()
+        jump = f'new time line: state stamped {stamp_ns * 1e-9:.6f} s after {last_ns * 1e-9:.6f} s'
+        if self.controller.restart():
+            self.get_logger().warning(f'{jump}; controller restarted, DRRD from the next pick')
+        else:
+            # Not active (or stopping): nothing restarts; the time base is all that changes.
+            self.get_logger().debug(f'{jump}; new time base ({self.lifecycle_state}, no DRRD)')
         self._t0_ns = None
         self._log = PickLog()
 
