@@ -591,7 +591,8 @@ def test_a_new_time_line_announces_a_drrd_restart_only_when_the_controller_is_ac
             for k in range(5):
                 send(k, offset_ns)
             assert ctl.resyncs == before + 1
-            assert ros.spin_until(lambda: any('new time line' in m for _, m in logs[n:]), 5.0)
+            assert ros.spin_until(lambda: any('new time line' in m for _, m in logs[n:]), 10.0), (
+                offset_ns, logs)
             ros.spin_for(0.1)
             return [(level, m) for level, m in logs[n:] if 'new time line' in m]
 

@@ -38,8 +38,9 @@ Faults (README "Faults"):
   (:meth:`BeatupController.restart`): new time base, fresh estimate, the DRRD from the next
   pick; counted as ``resyncs``. Only an active controller restarts the DRRD and logs so (a
   warning); an inactive one (configured, or deactivated and stopping) gets the new time base
-  and stays at zero torque, and says so at debug level only. An earlier stamp while the state is fresh is refused as
-  ``stale`` (out of order), so an old message never rewinds the loop.
+  and stays at zero torque, and says so at debug level only. An earlier stamp while the
+  state is fresh is refused as ``stale`` (out of order), so an old message never rewinds the
+  loop.
 
 Time: the controller's clock is ``(stamp - first stamp) / 1e9`` seconds, the correctly rounded
 value of the integer-nanosecond stamps, and impact times are put on the same base.
