@@ -3,7 +3,9 @@
 In-process: a publisher node and the recorder share one context and one executor; the bag
 reads back with rosbags with every message, byte for byte, under the contract's types and
 the QoS the publishers offered. As a process: the CLI is stopped with SIGINT and with SIGTERM
-right after a burst of messages, and every message published must be in the closed bag; it
+right after a burst of messages, and every message published must be in the closed bag;
+stopped while the publisher goes on, it must exit promptly with every message published
+before the signal and none published (or stamped) later than a margin after it; it
 is killed with SIGKILL mid-run, and ``reindex`` must recover every message published more
 than the chunk interval (plus a slack) before the kill, each equal to the one published.
 ``beatup_control.tools.bagrepair`` alone: bags written with rosbags and cut at many places give
@@ -290,6 +292,80 @@ def test_cli_closes_the_bag_on_signal_with_every_published_message(context, tmp_
                      rf'Count: {len(recorded)} ', out), out
     assert re.search(rf'Topic: /loom7/beater/impact +\| .* Count: {len(sent_impacts)} ', out), out
     assert sorted(p.name for p in bag.iterdir()) == ['bag.mcap', 'metadata.yaml']
+
+
+#: Regression guards of a stop while the publisher goes on (measured on this 2-core machine:
+#: the recorder exits 0.2 to 0.5 s after the signal at a load of 2 to 14, and holds nothing
+#: published later than 1 ms after it, nothing stamped later than 0.15 s after it); before
+#: the bounded stop it took 3 s and recorded all along.
+STOP_EXIT_BOUND = 1.5  # [s] from the signal to the recorder's exit
+STOP_MARGIN = 0.25  # [s] after the signal: nothing published or stamped later is in the bag
+
+
+@pytest.mark.parametrize('signum', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
+def test_cli_stops_at_the_signal_while_the_publisher_goes_on(context, tmp_path, signum):
+    rate = 1000.0  # [Hz], the loom's
+    bag = tmp_path / 'bag'
+    node = rclpy.create_node('fake_loom', namespace='/loom8', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    states = node.create_publisher(JointState, 'joint_states', QoSProfile(depth=1000))
+    proc = recorder_process(bag, '/loom8')
+    sent, published = [], []  # the messages, and time.time_ns() once each was published
+    try:
+        assert proc.stdout.readline().startswith(f'Recording to {bag}')
+        assert spin_until(executor, lambda: states.get_subscription_count() > 0, 15.0)
+        # One second at the loom's pace, the signal, and on at that pace until the recorder
+        # has exited (5 s at most).
+        t0 = time.monotonic()
+        signal_ns = signal_at = exited_at = None
+        k = 0
+        while exited_at is None and (signal_at is None or time.monotonic() < signal_at + 5.0):
+            delay = t0 + k / rate - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            sent.append(joint_state(k))
+            states.publish(sent[-1])
+            published.append(time.time_ns())
+            k += 1
+            if k == round(rate) and signal_at is None:
+                signal_ns, signal_at = time.time_ns(), time.monotonic()
+                proc.send_signal(signum)
+            if signal_at is not None and proc.poll() is not None:
+                exited_at = time.monotonic()
+        out, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        executor.shutdown()
+        node.destroy_node()
+    assert proc.returncode == 0, err
+    assert exited_at is not None and exited_at - signal_at < STOP_EXIT_BOUND, (
+        exited_at and exited_at - signal_at)
+    recorded, stamps = [], []
+    with Reader(bag) as reader:
+        for _, stamp, raw in reader.messages():
+            recorded.append(deserialize_message(bytes(raw), JointState))
+            stamps.append(stamp)
+    before = sum(t <= signal_ns for t in published)  # published before the signal was sent
+    # Every message published before the signal, in order, and nothing published after the
+    # margin (the publisher went on: messages after the signal exist).
+    assert len(sent) > len(recorded) >= before >= round(rate)
+    assert recorded == sent[:len(recorded)]
+    late = [t for t in published[:len(recorded)] if t > signal_ns + STOP_MARGIN * 1e9]
+    assert not late, (len(late), (late[0] - signal_ns) * 1e-9)
+    assert max(stamps) <= signal_ns + STOP_MARGIN * 1e9, (max(stamps) - signal_ns) * 1e-9
+    assert stamps == sorted(stamps)
+    m = re.search(r'Stopping: (\d+) messages published before the signal taken after it, '
+                  r'(\d+) published later left out', out)
+    assert m, out
+    assert re.search(rf'Topic: /loom8/joint_states +\| .* Count: {len(recorded)} ', out), out
+    last_published = (published[len(recorded) - 1] - signal_ns) * 1e-6
+    print(f'\nexit {exited_at - signal_at:.3f} s after the signal; {len(recorded) - before} '
+          f'messages after it, the last published {last_published:.1f} ms and stamped '
+          f'{(max(stamps) - signal_ns) * 1e-6:.1f} ms after it; {m.group(1)} taken by the '
+          f'stop, {m.group(2)} left out')
 
 
 def test_cli_help_and_refuses_an_existing_folder(tmp_path):

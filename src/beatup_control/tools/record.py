@@ -31,9 +31,13 @@ ten seconds at 1 kHz), so nothing is lost while the executor is busy; a topic wh
 publishers are all best-effort (a reliable reader would not match them) is read best-effort,
 one whose publishers are all transient-local is read transient-local.
 
-On SIGINT or SIGTERM the CLI stops spinning, takes every message still queued in the
-subscriptions (:meth:`BagRecorder.drain`), closes the bag (MCAP summary and
-``metadata.yaml``) and prints the message count of each topic.
+On SIGINT or SIGTERM the CLI stops spinning and takes no new message: it notes the time of
+the signal, takes from the subscriptions what was published up to it (what is queued, and
+what is still on the wire: :meth:`BagRecorder.stop`), leaves out what was published later,
+closes the bag (MCAP summary and ``metadata.yaml``) and prints the message count of each
+topic, within a fraction of a second even while the loom keeps publishing. The messages
+taken after the signal are stamped with their DDS reception time (never before the stamp of
+the message written before them, so that the bag keeps the order of arrival).
 
 SIGKILL cannot be caught: the bag is left without ``metadata.yaml`` and its MCAP file without
 summary and footer, which the rosbags reader refuses. What reached the file is kept:
@@ -51,6 +55,7 @@ import argparse
 from collections.abc import Iterable, Sequence
 import dataclasses
 import datetime
+import gc
 import importlib
 from pathlib import Path
 import signal
@@ -85,8 +90,8 @@ from beatup_common.ros.executors import make_executor
 from beatup_control.tools.bagrepair import BagRepairError, ReindexResult, lock_recording, reindex
 
 __all__ = [
-    'BagRecorder', 'CHUNK_INTERVAL', 'CONTRACT_TYPES', 'DEFAULT_TOPICS', 'SUBSCRIPTION_DEPTH',
-    'bag_qos', 'format_counts', 'main',
+    'BagRecorder', 'CHUNK_INTERVAL', 'CONTRACT_TYPES', 'DEFAULT_TOPICS', 'STOP_QUIET',
+    'STOP_TIMEOUT', 'SUBSCRIPTION_DEPTH', 'bag_qos', 'format_counts', 'main',
 ]
 
 #: Topics recorded when none are given (relative names resolve in the node's namespace).
@@ -113,6 +118,13 @@ DISCOVERY_PERIOD = 0.5
 #: Longest a taken message stays in the open MCAP chunk, in memory, before the chunk is
 #: written to the file [s] (steady clock); what a SIGKILL can lose.
 CHUNK_INTERVAL = 1.0
+#: After a stop, the messages published before the signal still to come (queued in the
+#: publisher, on the wire, a reliable resend) are waited for until none came for this long
+#: [s] (and as many 20 ms polls: a descheduled process would take its own absence for
+#: silence), ...
+STOP_QUIET = 0.2
+#: ... but never longer than this after the signal [s]: the bound of a stop.
+STOP_TIMEOUT = 1.0
 
 _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
@@ -262,7 +274,9 @@ class BagRecorder:
         self._timer: Timer | None = None
         self._chunk_timer: Timer | None = None
         self._started = False
+        self._stopped = False
         self._closed = False
+        self._last_stamp = 0  # of the message written last [ns]
 
     # -- public API ------------------------------------------------------------------
 
@@ -343,6 +357,58 @@ class BagRecorder:
             else:
                 empty += 1
         return taken
+
+    def stop(self, signal_ns: int | None = None, *, quiet: float = STOP_QUIET,
+             timeout: float = STOP_TIMEOUT) -> tuple[int, int]:
+        """Take what was published up to ``signal_ns``, leave out the rest; spin no more.
+
+        For the end of a recording while the publishers go on (a signal): from now on no
+        callback writes, and the subscriptions are read directly (rcl's take, which gives
+        each message's source and reception timestamps; no executor is spun, so call it
+        after the last ``spin_once`` and before :meth:`close`). A message is written if it
+        was published (source timestamp, the publisher's system clock) at or before
+        ``signal_ns`` (``time.time_ns()`` by default), stamped with its reception time (or the
+        stamp written last, if later: the order of arrival is kept); later ones are taken and
+        dropped. It keeps taking until no message published before the signal came for
+        ``quiet`` seconds (and as many polls of 20 ms), ``timeout`` seconds after
+        ``signal_ns`` at the most. Returns ``(written, left_out)``.
+        """
+        cut = time.time_ns() if signal_ns is None else int(signal_ns)
+        with self._lock:
+            self._stopped = True  # a callback of an executor spun after this writes nothing
+        # The signal time on the monotonic clock (the deadline), from the system-clock stamp.
+        deadline = time.monotonic() - (time.time_ns() - cut) * 1e-9 + timeout
+        period = min(0.02, quiet)
+        polls = max(1, round(quiet / period))
+        written = left_out = empty = 0
+        last_kept = time.monotonic()
+        subs = [(rec, rec.subscription) for rec in self._topics.values()
+                if rec.subscription is not None]
+        while True:
+            kept = 0
+            for rec, sub in subs:
+                while True:
+                    with sub.handle:
+                        taken = sub.handle.take_message(sub.msg_type, True)
+                    if taken is None:
+                        break
+                    data, info = taken
+                    received = info.get('received_timestamp') or time.time_ns()
+                    sent = info.get('source_timestamp') or received
+                    if sent > cut:
+                        left_out += 1
+                        continue
+                    self._write(rec, received, data)
+                    kept += 1
+            written += kept
+            now = time.monotonic()
+            if kept:
+                last_kept, empty = now, 0
+            else:
+                empty += 1
+            if now >= deadline or (empty >= polls and now - last_kept >= quiet):
+                return written, left_out
+            time.sleep(period)
 
     def close(self) -> dict[str, int]:
         """Stop the subscriptions and close the bag; return the count per topic.
@@ -464,16 +530,34 @@ class BagRecorder:
         def on_message(data: bytes) -> None:
             stamp = time.time_ns()
             with lock:
-                if self._closed:
+                if self._closed or self._stopped:
                     return
                 if rec.connection is None:
                     rec.connection = self._add_connection(rec)
+                self._last_stamp = stamp
                 writer.write(rec.connection, stamp, data)
                 rec.count += 1
                 if flusher is not None:
                     flusher.after_write()
 
         return on_message
+
+    def _write(self, rec: _Topic, received: int, data: bytes) -> None:
+        """Write one message taken by :meth:`stop`, stamped with its reception time.
+
+        Never before the stamp written last (a callback's, taken later than the message was
+        received): the bag, read in stamp order, keeps the order the messages arrived in.
+        """
+        with self._lock:
+            if self._closed:
+                return
+            if rec.connection is None:
+                rec.connection = self._add_connection(rec)
+            stamp = self._last_stamp = max(received, self._last_stamp)
+            self._writer.write(rec.connection, stamp, data)
+            rec.count += 1
+            if self._flusher is not None:
+                self._flusher.after_write()
 
 
 def format_counts(recorder: BagRecorder) -> str:
@@ -567,8 +651,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
 
     stop = threading.Event()
+    signalled: list[int] = []  # time.time_ns() of the first signal
 
     def on_signal(_signum, _frame) -> None:
+        if not signalled:
+            signalled.append(time.time_ns())
         stop.set()  # further signals change nothing: the bag is being closed
 
     # rclpy's own handlers would shut the context down at once, before the queued messages
@@ -584,13 +671,20 @@ def main(argv: Sequence[str] | None = None) -> int:
                            chunk_interval=args.chunk_interval)
     try:
         recorder.start()
+        # The set-up (rclpy, rosbags and its typestore: some 10^5 objects) out of the
+        # collector's generations: collections while recording, and the final one at exit
+        # (a quarter of a second, measured), scan only what the recording makes.
+        gc.freeze()
         print(f'Recording to {output}: {" ".join(recorder.topics)}', flush=True)
+        # A short timeout: the signal handler runs once spin_once returns, and notes the
+        # time of the signal then (what was published until then counts as before it).
         while not stop.is_set() and context.ok():
-            executor.spin_once(timeout_sec=0.1)
+            executor.spin_once(timeout_sec=0.01)
         t0 = time.monotonic()
-        drained = recorder.drain(executor)
-        print(f'Stopping: {drained} queued messages taken after the signal in '
-              f'{time.monotonic() - t0:.2f} s', flush=True)
+        written, left_out = recorder.stop(signalled[0] if signalled else None)
+        print(f'Stopping: {written} messages published before the signal taken after it, '
+              f'{left_out} published later left out, in {time.monotonic() - t0:.2f} s',
+              flush=True)
     finally:
         recorder.close()
         executor.shutdown()
