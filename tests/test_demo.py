@@ -14,22 +14,72 @@ from beatup_control.tools.bagdata import read_bag
 from beatup_control.tools.report import bag_metrics, metrics_table, physical_values
 
 PICKS = 12
+MODES = ('closed_loop', 'feedforward_only')
+#: A line of a ROS log as the console writes it: ``[INFO] [1797457915.682087439] [loom_sim]: ``.
+NODE_LOG = re.compile(r'^\[(DEBUG|INFO|WARN|ERROR|FATAL)\] \[\d+\.\d+\] \[\w+\]: ', re.M)
 
 
-@pytest.fixture(scope='module')
-def demo(tmp_path_factory):
-    out = tmp_path_factory.mktemp('demo') / 'run'
+def run_demo(out: Path, picks: int, *args: str) -> tuple[Path, str, str]:
     exe = shutil.which('beatup_demo', path=str(Path(sys.executable).parent))
     assert exe, 'beatup_demo is a console script of the package'
-    run = subprocess.run([exe, '--picks', str(PICKS), '-o', str(out)], capture_output=True,
-                         text=True, timeout=300, env=os.environ.copy())
+    run = subprocess.run([exe, '--picks', str(picks), '-o', str(out), *args],
+                         capture_output=True, text=True, timeout=300, env=os.environ.copy())
     assert run.returncode == 0, run.stdout + run.stderr
     return out, run.stdout, run.stderr
 
 
+@pytest.fixture(scope='module')
+def demo(tmp_path_factory):
+    return run_demo(tmp_path_factory.mktemp('demo') / 'run', PICKS)
+
+
+def node_log(out: Path, stdout: str, name: str) -> str:
+    """The text of the one log file ``<name>_<pid>_<ms>.log``, whose path the demo printed."""
+    (path,) = [p for p in (out / 'logs').glob(f'{name}_*.log')
+               if re.fullmatch(rf'{name}_\d+_\d+\.log', p.name)]
+    assert f'node log: {path}' in stdout
+    return path.read_text()
+
+
+def test_node_logs_go_to_a_file_of_each_run_not_to_the_terminal(demo):
+    out, stdout, stderr = demo
+    assert not NODE_LOG.search(stdout) and not NODE_LOG.search(stderr), stderr
+    for mode in MODES:
+        text = node_log(out, stdout, mode)
+        assert len(NODE_LOG.findall(text)) >= 8, text
+        assert '[loom_sim]: lockstep: state 1000 Hz' in text
+        assert '[beatup_controller]: feedback designed: design accepted True' in text
+        assert "[beatup_demo_record]: Subscribed to topic '/joint_states'" in text
+
+
+def test_verbose_shows_the_node_logs_on_the_terminal_too(tmp_path):
+    out, stdout, stderr = run_demo(tmp_path / 'run', 2, '--verbose')
+    shown = NODE_LOG.findall(stderr)
+    assert len(re.findall(r'\[loom_sim\]: lockstep: state 1000 Hz', stderr)) == 2, stderr
+    assert len(re.findall(r'\[beatup_controller\]: feedback designed', stderr)) == 2
+    assert f'2/2  feedforward_only [{"#" * 20}]    2/2' in stderr  # and the progress
+    for mode in MODES:
+        assert '[beatup_controller]: feedback designed' in node_log(out, stdout, mode)
+    assert len(shown) >= 16
+
+
+def test_processes_log_each_node_to_its_own_file(tmp_path):
+    out, stdout, stderr = run_demo(tmp_path / 'run', 2, '--processes')
+    assert not NODE_LOG.search(stdout) and not NODE_LOG.search(stderr), stderr
+    for mode in MODES:
+        assert "Subscribed to topic '/joint_states'" in node_log(out, stdout, mode)
+        loom = node_log(out, stdout, f'{mode}_loom_sim')
+        assert '[loom_sim]: lockstep: state 1000 Hz' in loom
+        controller = node_log(out, stdout, f'{mode}_beatup_controller')
+        assert '[beatup_controller]: feedback designed: design accepted True' in controller
+    # A node process's stderr is kept only if it wrote anything outside its ROS log.
+    for path in (out / 'logs').glob('*.stderr'):
+        assert path.stat().st_size > 0 and f'node log: {path}' in stdout
+
+
 def test_demo_writes_both_bags_the_report_and_the_plots(demo):
     out, stdout, stderr = demo
-    for mode in ('closed_loop', 'feedforward_only'):
+    for mode in MODES:
         assert (out / mode / 'metadata.yaml').is_file()
         assert list((out / mode).glob('*.mcap'))
     report = (out / 'report.md').read_text()

@@ -10,6 +10,14 @@ By default the loom runs in ``lockstep`` (reproducible numbers, as fast as the l
 every node in one process and one executor; ``--realtime`` runs on the wall clock at 1 kHz,
 ``--processes`` runs each node as its own process over DDS, as a deployment would.
 
+The terminal shows the progress and the results only. What the nodes log goes to files in
+``<output>/logs/`` (their paths are printed at the end), through ROS's own file logging:
+each run's process has ``ROS_LOG_DIR`` pointed there and is started with
+``--ros-args --log-file-name <run> --disable-stdout-logs``, so rcl writes
+``<run>_<pid>_<ms>.log``; with ``--processes`` each node process does the same under
+``<run>_<node>`` and its stderr (anything not logged through ROS, a traceback) goes to
+``<run>_<node>.stderr``. ``--verbose`` keeps the node logs on the terminal as well.
+
 Usage: ``ros2 run beatup beatup_demo [--picks N] [--ppm PPM] [--seed S] [-o DIR] ...``
 """
 
@@ -114,17 +122,31 @@ def _overrides(args: argparse.Namespace, control_mode: str) -> tuple[dict, dict]
     return loom, controller
 
 
+def log_args(name: str, verbose: bool) -> list[str]:
+    """Return the ROS arguments that make a process log to ``<ROS_LOG_DIR>/<name>_*.log``.
+
+    rcl names the file ``<name>_<pid>_<ms>.log``. Without ``verbose`` the console copy
+    (stderr) of the logs is turned off. rcl configures the logging of a process once, at its
+    first ``rclpy.init``: these must be the arguments of that one.
+    """
+    quiet = [] if verbose else ['--disable-stdout-logs']
+    return ['--ros-args', '--log-file-name', name, *quiet]
+
+
 def run_scenario(args: argparse.Namespace, control_mode: str, bag: Path,
                  progress: Callable[[int], None] = lambda done: None) -> dict[str, Any]:
     """Run one scenario until ``args.picks`` picks are complete.
 
     ``progress(picks_done)`` is called as the run goes. Returns ``{'counts': messages per
     topic in the bag, 'impacts': impacts the loom counted (None with --processes, where the
-    loom's count is only on its /diagnostics)}``.
+    loom's count is only on its /diagnostics)}``. The nodes log as :func:`log_args` says
+    (``args.verbose``), named after ``control_mode``, under ``ROS_LOG_DIR`` (set by
+    :func:`run_all` to the output's ``logs`` folder).
     """
     loom_p, ctl_p = _overrides(args, control_mode)
+    verbose = getattr(args, 'verbose', True)
     ctx = Context()
-    rclpy.init(context=ctx, args=[])
+    rclpy.init(context=ctx, args=log_args(control_mode, verbose))
     executor = make_executor(ctx)
     procs: list[subprocess.Popen] = []
     nodes: list[Any] = []
@@ -143,10 +165,10 @@ def run_scenario(args: argparse.Namespace, control_mode: str, bag: Path,
             # messages in about one run in four. The controller's first commands can still
             # reach the loom before the recorder has matched them (DDS discovery across
             # processes gives no order): the demo warns when a bag is short.
-            procs.append(_spawn('loom_sim', loom_p))
+            procs.append(_spawn('loom_sim', loom_p, control_mode, verbose))
             _spin_until(executor, lambda: heard(JOINT_STATES) > 0 and heard(IMPACT) > 0,
                         30.0, 'the loom')
-            procs.append(_spawn('beatup_controller', ctl_p))
+            procs.append(_spawn('beatup_controller', ctl_p, control_mode, verbose))
         else:
             sim = LoomSimNode(context=ctx, cli_args=_params_files(),
                               parameter_overrides=_parameters(loom_p))
@@ -190,13 +212,25 @@ def _parameters(values: dict[str, Any]) -> list[Parameter]:
     return [Parameter(name, value=value) for name, value in values.items()]
 
 
-def _spawn(executable: str, params: dict[str, Any]) -> subprocess.Popen:
+def _spawn(executable: str, params: dict[str, Any], run: str,
+           verbose: bool) -> subprocess.Popen:
+    """Start a node process that logs as :func:`log_args` says.
+
+    Unless ``verbose``, its stderr goes to ``<ROS_LOG_DIR>/<run>_<executable>.stderr``.
+    """
     module = {'loom_sim': 'beatup_sim.ros.node', 'beatup_controller': 'beatup_control.ros.node'}
-    cmd = [sys.executable, '-m', module[executable], *_params_files()]
-    for name, value in params.items():
+    name = f'{run}_{executable}'
+    cmd = [sys.executable, '-m', module[executable], *log_args(name, verbose),
+           *_params_files()]
+    for key, value in params.items():
         text = str(value).lower() if isinstance(value, bool) else str(value)
-        cmd += ['-p', f'{name}:={text}']
-    return subprocess.Popen(cmd, env=os.environ.copy(), stdout=subprocess.DEVNULL)
+        cmd += ['-p', f'{key}:={text}']
+    log_dir = os.environ.get('ROS_LOG_DIR')
+    if verbose or not log_dir:
+        return subprocess.Popen(cmd, env=os.environ.copy(), stdout=subprocess.DEVNULL)
+    with open(Path(log_dir) / f'{name}.stderr', 'w') as err:
+        return subprocess.Popen(cmd, env=os.environ.copy(), stdout=subprocess.DEVNULL,
+                                stderr=err)
 
 
 def _stop(proc: subprocess.Popen) -> None:
@@ -238,6 +272,9 @@ def parser() -> argparse.ArgumentParser:
                    help='run loom_sim and beatup_controller as separate processes over DDS')
     p.add_argument('--timeout', type=float, default=600.0,
                    help='give up a run after this many seconds (default: %(default)s)')
+    p.add_argument('-v', '--verbose', action='store_true',
+                   help='show what the nodes log on the terminal too (it always goes to '
+                   'the files in <output>/logs)')
     return p
 
 
@@ -266,14 +303,25 @@ def main(argv: list[str] | None = None) -> int:
     print(f'\nreport: {result.report}')
     for name, path in result.plots.items():
         print(f'plot {name}: {path}')
+    for path in sorted(log_folder(out).iterdir()):
+        if path.suffix == '.stderr' and not path.stat().st_size:
+            path.unlink()  # a node process that wrote nothing outside its log
+        else:
+            print(f'node log: {path}')
     print(f'done in {time.monotonic() - t0:.1f} s')
     return 0
+
+
+def log_folder(out: Path) -> Path:
+    """Return the folder of the node logs of a demo writing to ``out``."""
+    return out / 'logs'
 
 
 def _worker(args: argparse.Namespace, mode: str, bag: Path, domain: int, done: Any,
             results: Any) -> None:
     """Run one scenario in its own process and DDS domain (``/clock`` is global)."""
     os.environ['ROS_DOMAIN_ID'] = str(domain)
+    os.environ['ROS_LOG_DIR'] = str(log_folder(bag.parent))  # before the first rclpy.init
     try:
         run = run_scenario(args, mode, bag, lambda n: setattr(done, 'value', n))
         results.put((mode, run, None))
@@ -289,6 +337,8 @@ def run_all(args: argparse.Namespace, bags: list[Path]) -> list[dict[str, Any]]:
     """
     mp = multiprocessing.get_context('spawn')
     base = int(os.environ.get('ROS_DOMAIN_ID', '0'))
+    for bag in bags:
+        log_folder(bag.parent).mkdir(parents=True, exist_ok=True)
     dones = [mp.Value('i', 0) for _ in MODES]
     results = mp.Queue()
     workers = [mp.Process(target=_worker, args=(args, mode, bag, 1 + (base + i) % 200, d,
