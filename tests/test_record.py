@@ -294,10 +294,11 @@ def test_cli_closes_the_bag_on_signal_with_every_published_message(context, tmp_
     assert sorted(p.name for p in bag.iterdir()) == ['bag.mcap', 'metadata.yaml']
 
 
-#: Regression guards of a stop while the publisher goes on (measured on this 2-core machine:
-#: the recorder exits 0.2 to 0.5 s after the signal at a load of 2 to 14, and holds nothing
-#: published later than 1 ms after it, nothing stamped later than 0.15 s after it); before
-#: the bounded stop it took 3 s and recorded all along.
+#: Regression guards of a stop while the publisher goes on. Measured on this 2-core machine at
+#: a load of 9 to 13 (10 runs, ``pytest -s tests/test_record.py -k stops_at_the``, which
+#: prints them): the recorder exits 0.35 to 0.57 s after the signal; it holds nothing
+#: published later than 1 ms after it, nothing stamped later than 3 ms after it. Before the
+#: bounded stop it took 3 s and recorded all along.
 STOP_EXIT_BOUND = 1.5  # [s] from the signal to the recorder's exit
 STOP_MARGIN = 0.25  # [s] after the signal: nothing published or stamped later is in the bag
 
