@@ -131,7 +131,8 @@ def loop_metrics(bag: Path, picks: int, namespace: str | None = None) -> PickMet
 
 
 def offline_metrics(ppm: float, picks: int) -> PickMetrics:
-    return offline_run(shaft=ShaftParams(picks_per_minute=ppm), picks=picks).metrics()
+    m = offline_run(shaft=ShaftParams(picks_per_minute=ppm), picks=picks).metrics()
+    return m._replace(demand_peak=np.full(len(m), np.nan))  # a bag holds no demand
 
 
 def assert_same_metrics(mine: PickMetrics, theirs: PickMetrics) -> float:

@@ -6,7 +6,7 @@ from typing import NamedTuple
 import numpy as np
 import pytest
 
-from beatup_control.metrics import GOALS, goals, pick_metrics, summarize
+from beatup_control.metrics import GOALS, PickMetrics, goals, pick_metrics, summarize
 
 T = 1e-3
 PICK = 0.1  # s: 600 ppm
@@ -82,45 +82,87 @@ def test_not_settled_by_the_end_of_the_pick_is_inf():
 
 def test_summary_hand_worked():
     t, theta, omega, nom_p, nom_v, torque, shaft, impacts = synthetic()
-    m = pick_metrics(t, theta, omega, nom_p, nom_v, torque, shaft, impacts)
+    m = pick_metrics(t, theta, omega, nom_p, nom_v, torque, shaft, impacts, torque_limit=8.0)
     s = summarize(m, skip=1, window=1)
     # impact velocities 3.00 and 3.12: mean 3.06, std 0.06, CV 0.06 / 3.06 = 1.96 %
     assert s.impact_velocity_mean == pytest.approx(3.06)
     assert s.impact_velocity_std == pytest.approx(0.06)
     assert s.impact_velocity_cv == pytest.approx(0.06 / 3.06)
-    # steady state = mean of the last 1 pick with an impact... the last pick has none, so
-    # the window holds no impact: nan
+    # no set velocity given: no starting mark can be measured
     assert math.isnan(s.starting_mark)
-    s2 = summarize(m, skip=0, window=2)
-    # steady state = 3.12 (last two picks: 3.12 and none), worst deviation |3 - 3.12| / 3.12
-    assert s2.starting_mark == pytest.approx(0.12 / 3.12)
-    assert s2.growth_ratio == pytest.approx(1.0)  # same peaks in both windows
+    s2 = summarize(m, skip=0, window=2, set_velocity=3.0, from_rest=True)
+    # against the set velocity 3.0: worst deviation |3.12 - 3| / 3
+    assert s2.starting_mark == pytest.approx(0.12 / 3.0)
+    assert s2.growth_ratio == pytest.approx(1.0)  # same peaks in both windows (descriptive)
     assert s.picks == 3 and s.picks_without_impact == 1
     assert s.secondary_impacts == 1 and s.secondary_impacts_after_skip == 1
     assert s.settling_max == pytest.approx(0.155)  # 15.5 ms of a 100 ms pick
     assert s.torque_peak == 9.0
+    # one sample of 300 at |torque| >= 8: the -9 N*m of pick 1
+    np.testing.assert_array_equal(m.saturated_periods, [0, 1, 0])
+    assert s.saturated_share == pytest.approx(1 / 300)
+    assert math.isnan(s.demand_peak)  # no demand given
     assert s.tracking_rms_mean == pytest.approx(0.002)
     ok = goals(s2, torque_limit=8.0)
     assert set(ok) == set(GOALS)
     assert ok['settled within 1/4 pick']
-    assert not ok['torque within its limit']
+    assert not ok['torque within its limit (no saturated period)']
     assert not ok['impact velocity CV <= 1 %']
-    assert not ok['no starting mark (<= 2 %)']
+    assert not ok['no starting mark (<= 2 % of the set velocity, from rest)']
     assert not ok['no secondary impacts after pick 10']
 
 
-def test_growth_ratio_windows():
-    # 300 picks whose peak error grows linearly: picks 11..110 vs the last 100
-    n = 300
-    peaks = 1.0 + 0.01 * np.arange(n)
-    from beatup_control.metrics import PickMetrics
+def _velocities(v):
+    """Per-pick metrics with impact velocities ``v`` (everything else harmless)."""
+    n = len(v)
     z = np.zeros(n)
-    m = PickMetrics(np.arange(n), z, z + 0.1, z + 1, z + 3.0, z - 8.0, peaks, z + 0.01, z, z, z)
+    return PickMetrics(np.arange(n), z, z + 0.1, z + 1, np.asarray(v, float), z - 8.0,
+                       z + 1.0, z + 0.01, z, z, z, z.astype(int), z + np.nan,
+                       (z + 100).astype(int))
+
+
+def test_growth_factor_is_the_pick_to_pick_decay():
+    n = 300
+    d = 0.1 * 0.5 ** np.arange(n)  # a perturbation halved every pick
+    assert summarize(_velocities(3.0 + d)).growth_factor == pytest.approx(0.5, abs=1e-6)
+    # a pick-to-pick oscillation that grows 2 % a pick: factor -1.02, the goal fails
+    grow = 3.0 + 1e-6 * (-1.02) ** np.arange(n)
+    s = summarize(_velocities(grow), set_velocity=3.0, from_rest=True)
+    assert s.growth_factor == pytest.approx(-1.02, rel=1e-3)
+    assert not goals(s, 40.0)['no growth (pick-to-pick factor <= 0.95)']
+    # a perturbation that decays slowly (3 % a pick) is not counted as decaying
+    slow = summarize(_velocities(3.0 + 0.1 * 0.97 ** np.arange(n)))
+    assert not goals(slow, 40.0)['no growth (pick-to-pick factor <= 0.95)']
+    # no deviation at all: nothing to grow
+    assert summarize(_velocities(np.full(n, 3.0))).growth_factor == 0.0
+
+
+def test_starting_mark_needs_a_start_from_rest():
+    v = np.full(50, 3.0)
+    v[0] = 3.03  # 1 % off the set velocity in the first pick
+    at_speed = summarize(_velocities(v), set_velocity=3.0, from_rest=False)
+    assert at_speed.starting_mark == pytest.approx(0.01)
+    goal = 'no starting mark (<= 2 % of the set velocity, from rest)'
+    assert not goals(at_speed, 40.0)[goal]  # no start from rest shown
+    assert goals(summarize(_velocities(v), set_velocity=3.0, from_rest=True), 40.0)[goal]
+    # a run at a steady 3 % offset has a mark although its own mean has none
+    off = summarize(_velocities(np.full(50, 3.09)), set_velocity=3.0, from_rest=True)
+    assert off.starting_mark == pytest.approx(0.03)
+    assert not goals(off, 40.0)[goal]
+
+
+def test_demand_above_the_limit_fails_the_torque_goal():
+    t, theta, omega, nom_p, nom_v, torque, shaft, impacts = synthetic()
+    demand = torque.copy()
+    demand[150] = 12.0  # asked for more than the limit of 10, never applied
+    m = pick_metrics(t, theta, omega, nom_p, nom_v, torque, shaft, impacts, torque_limit=10.0,
+                     demand=demand)
     s = summarize(m)
-    early = peaks[10:110].mean()
-    late = peaks[200:300].mean()
-    assert s.growth_ratio == pytest.approx(late / early)
-    assert s.growth_ratio == pytest.approx((1 + 0.01 * 249.5) / (1 + 0.01 * 59.5))
+    assert s.saturated_share == 0.0 and s.demand_peak == 12.0
+    assert not goals(s, 10.0)['torque within its limit (no saturated period)']
+    m = pick_metrics(t, theta, omega, nom_p, nom_v, torque, shaft, impacts, torque_limit=10.0,
+                     demand=torque)
+    assert goals(summarize(m), 10.0)['torque within its limit (no saturated period)']
 
 
 def test_empty_input():

@@ -28,8 +28,10 @@ def test_closed_loop_meets_the_bounds(closed):
     assert s.secondary_impacts_after_skip == 0
     assert s.settling_max <= 0.25  # of the pick period, every pick
     assert s.impact_velocity_cv <= 0.01
-    assert s.growth_ratio <= 1.05
-    assert s.torque_peak <= BEATER.torque_limit
+    assert abs(s.growth_factor) <= 0.95
+    assert s.torque_peak <= BEATER.torque_limit and s.saturated_share == 0.0
+    assert s.demand_peak <= BEATER.torque_limit
+    assert s.from_rest
     assert s.starting_mark <= 0.02  # every pick from the first, during the run-up too
     assert all(goals(s, BEATER.torque_limit).values())
     # the beat-up velocity is the one asked for (within 1 %)
@@ -51,7 +53,7 @@ def test_lockstep_delay_of_one_period(closed):
 
 def test_impact_seen_in_the_state_before_its_record():
     """Record after the post-impact state (other message order): inferred, same bounds."""
-    shaft = ShaftParams(picks_per_minute=600.0)
+    shaft = ShaftParams(picks_per_minute=600.0, run_up_time=1.0)
     r = run(BEATER, shaft, picks=40, impacts_first=False)
     s = r.summary()
     assert r.counters['detected'] == len(r.impacts)
@@ -88,7 +90,9 @@ def test_table_and_cli(capsys):
     runs = {'600 ppm': {'closed_loop': run(BEATER, shaft, picks=12)}}
     table = markdown_table(runs, BEATER.torque_limit)
     assert table.startswith('| metric | unit | 600 ppm closed_loop |')
-    assert '| goal: no growth (ratio <= 1.05) | | yes |' in table
+    assert '| goal: no growth (pick-to-pick factor <= 0.95) | | yes |' in table
+    # at speed from the first state: no start from rest, so no starting mark shown
+    assert '| goal: no starting mark (<= 2 % of the set velocity, from rest) | | **no** |' in table
     assert main(['--ppm', '600', '--picks', '6', '--quiet']) == 0
     out = capsys.readouterr().out
     assert '600 ppm closed_loop' in out and '600 ppm feedforward_only' in out

@@ -46,8 +46,10 @@ def report(bags, tmp_path_factory):
 
 def truth_summary(truth, skip=10):
     pm = pick_metrics(truth.t, truth.theta, truth.omega, truth.nominal_position,
-                      truth.nominal_velocity, truth.effort, truth.shaft_angle, truth.impacts)
-    return pm, summarize(pm, skip=skip)
+                      truth.nominal_velocity, truth.effort, truth.shaft_angle, truth.impacts,
+                      torque_limit=40.0)
+    return pm, summarize(pm, skip=skip, set_velocity=3.0,
+                         from_rest=bool(truth.shaft_speed[0] == 0.0))
 
 
 def test_bag_reads_back_into_the_arrays_it_was_written_from(bags):

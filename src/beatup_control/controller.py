@@ -238,6 +238,11 @@ class BeatupController:
         return self._design
 
     @property
+    def demand(self) -> float:
+        """The last command before saturation [N·m] (what the law asked of the drive)."""
+        return self._law.demand
+
+    @property
     def generator(self) -> DrrdGenerator:
         """The DRRD generator (stage, pick, counters)."""
         return self._generator

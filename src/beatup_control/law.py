@@ -79,7 +79,7 @@ class ControlLaw:
         '_design', '_pending', '_limit', '_int_limit', '_mode', '_p11', '_p12', '_p21', '_p22',
         '_g1', '_g2', '_kt', '_kw', '_ku', '_kq', '_m11', '_m12', '_m21', '_m22', '_period',
         'theta_hat', 'omega_hat', 'prior_theta', 'prior_omega', 'integral', 'feedback_prev',
-        'applied', 'saturated', 'clamped', 'innovation', '_old', '_started')
+        'applied', 'saturated', 'clamped', 'innovation', '_old', '_started', 'demand')
 
     def __init__(self, design: Design, torque_limit: float, integral_limit: float,
                  mode: str = 'closed_loop') -> None:
@@ -103,6 +103,8 @@ class ControlLaw:
         """Torque applied during the current period (the previous command) [N·m]."""
         self.saturated = False
         """True when the last command was clipped to the torque limit."""
+        self.demand = 0.0
+        """The last command before saturation [N·m]."""
         self.clamped = False
         """True when the last integration was stopped by the anti-windup."""
         self.innovation = 0.0
@@ -263,6 +265,7 @@ class ControlLaw:
             self._old = None
             raw = u = 0.0
         self.saturated = raw != u
+        self.demand = raw
         self.feedback_prev = u - feedforward
         # Prior for the next period: the torque applied now is the previous command.
         th, om, a = self.theta_hat, self.omega_hat, self.applied

@@ -21,12 +21,27 @@ its time):
   of the pick is still outside);
 - **secondary impacts**: impacts in the pick after the first;
 - **tracking RMS error**: RMS of ``θ - θ_nominal`` over the whole pick [rad];
-- **torque peak**: ``max |torque|`` in the pick [N·m].
+- **torque peak**: ``max |torque|`` in the pick [N·m];
+- **saturated periods**: samples of the pick whose torque is at the limit (``|torque| >=
+  torque_limit``: the drive gave less than was asked), 0 without a limit;
+- **demand peak**: ``max |demand|`` of the unsaturated command in the pick [N·m] (NaN when
+  the demand is not known, as in a bag: the drive only sees the saturated command).
 
 A pick without an impact has NaN in the impact columns. :func:`summarize` reduces a run to
-means, standard deviations, coefficients of variation, the growth ratio (mean peak error over
-the last 100 picks over that of picks 11 to 110) and the starting-mark deviation, and
-:func:`goals` checks them against the bounds of issue 4.
+means, standard deviations, coefficients of variation, the pick-to-pick growth factor, the
+saturated share and the starting mark, and :func:`goals` checks them against the goals
+(:data:`GOALS`). Each goal can fail:
+
+- the **starting mark** is the largest deviation of the impact velocity from the *set*
+  beat-up velocity (not from the run's own mean) over every pick from the first, and counts
+  only for a run that starts from rest (a run already at speed shows no start);
+- **growth** is the least-squares pick-to-pick factor ρ of the impact-velocity deviation
+  ``d[n] = v[n] - v_ss`` (``d[n+1] ≈ ρ d[n]``, v_ss the mean of the last ``window`` picks):
+  a perturbation of the pick-to-pick state (the start from rest is the largest) decays by
+  ``|ρ|`` a pick; ``|ρ| >= 1`` is growth. The goal asks ``|ρ| <= 0.95``;
+- **torque within its limit**: no saturated period and, when the demand is known, its peak
+  within the limit: the applied torque is saturated by construction, so its peak alone says
+  nothing.
 
 This module imports nothing from ROS.
 """
@@ -80,6 +95,12 @@ class PickMetrics(NamedTuple):
     """RMS of ``θ - θ_nominal`` over the pick [rad]."""
     torque_peak: np.ndarray
     """Largest |torque| in the pick [N·m]."""
+    saturated_periods: np.ndarray
+    """Samples of the pick with the torque at its limit."""
+    demand_peak: np.ndarray
+    """Largest |unsaturated command| in the pick [N·m] (NaN: not known)."""
+    samples: np.ndarray
+    """Samples in the pick."""
 
     def __len__(self) -> int:  # noqa: D105
         return int(self.pick.size)
@@ -88,7 +109,8 @@ class PickMetrics(NamedTuple):
 def pick_metrics(t: ArrayLike, theta: ArrayLike, omega: ArrayLike,
                  nominal_position: ArrayLike, nominal_velocity: ArrayLike, torque: ArrayLike,
                  shaft_angle: ArrayLike, impacts: Iterable[ImpactLike],
-                 settle_fraction: float = 0.05) -> PickMetrics:
+                 settle_fraction: float = 0.05, torque_limit: float = math.inf,
+                 demand: ArrayLike | None = None) -> PickMetrics:
     """Return the metrics of every complete pick in the samples.
 
     Parameters
@@ -107,6 +129,10 @@ def pick_metrics(t: ArrayLike, theta: ArrayLike, omega: ArrayLike,
         Impact records with ``time``, ``velocity_before``, ``velocity_after``.
     settle_fraction : float
         Settling band as a fraction of the jump.
+    torque_limit : float
+        The drive's limit [N·m]: a sample with ``|torque| >= torque_limit`` is saturated.
+    demand : array_like, optional
+        The unsaturated command at the samples [N·m].
 
     """
     t = np.asarray(t, dtype=float)
@@ -116,7 +142,7 @@ def pick_metrics(t: ArrayLike, theta: ArrayLike, omega: ArrayLike,
     picks_of = np.floor(np.asarray(shaft_angle, dtype=float) / TWO_PI).astype(np.int64)
     if t.size == 0:
         empty = np.zeros(0)
-        return PickMetrics(*(empty,) * 11)
+        return PickMetrics(*(empty,) * 14)
     changes = np.flatnonzero(np.diff(picks_of)) + 1
     bounds = np.concatenate([[0], changes, [t.size]])
     # complete picks: every segment but the last
@@ -144,10 +170,17 @@ def pick_metrics(t: ArrayLike, theta: ArrayLike, omega: ArrayLike,
     settle = np.full(n, np.nan)
     rms = np.empty(n)
     tpk = np.empty(n)
+    nsat = np.zeros(n, dtype=np.int64)
+    dpk = np.full(n, np.nan)
+    at_limit = tq >= torque_limit
+    dem = None if demand is None else np.abs(np.asarray(demand, dtype=float))
     for s in range(n):
         a, b = int(starts_idx[s]), int(ends_idx[s])
         rms[s] = math.sqrt(float(np.mean(err_p[a:b] ** 2)))
         tpk[s] = float(np.max(tq[a:b]))
+        nsat[s] = int(np.count_nonzero(at_limit[a:b]))
+        if dem is not None:
+            dpk[s] = float(np.max(dem[a:b]))
         i = first[s]
         if i is None:
             continue
@@ -169,7 +202,7 @@ def pick_metrics(t: ArrayLike, theta: ArrayLike, omega: ArrayLike,
             settle[s] = float(t[after + outside[-1] + 1] - rec.time)
     secondary = np.maximum(count - 1, 0)
     return PickMetrics(pick, start, period, count, v_imp, jump, peak, settle, secondary, rms,
-                       tpk)
+                       tpk, nsat, dpk, (ends_idx - starts_idx).astype(np.int64))
 
 
 def _stats(x: np.ndarray) -> tuple[float, float, float]:
@@ -196,8 +229,15 @@ class Summary:
     impact_velocity_cv: float
     """Coefficient of variation std/|mean| of the impact velocity, all picks."""
     starting_mark: float
-    """Largest |v - v_ss| / |v_ss| over all picks from the first, v_ss the mean impact velocity
-    of the last 100 picks."""
+    """Largest |v - v_set| / v_set over all picks from the first, v_set the set beat-up
+    velocity (NaN when it is not given)."""
+    set_velocity: float
+    """The set beat-up velocity v_set [rad/s] (NaN: not given)."""
+    from_rest: bool
+    """The run started from rest (the loom ran up): only then does the starting mark count."""
+    growth_factor: float
+    """Least-squares pick-to-pick factor ρ of the impact-velocity deviation from the last
+    ``window`` picks' mean (``d[n+1] ≈ ρ d[n]``); 0 when there is no deviation at all."""
     secondary_impacts: int
     """Secondary impacts, all picks."""
     secondary_impacts_after_skip: int
@@ -207,7 +247,8 @@ class Summary:
     peak_error_max: float
     """Largest peak post-impact velocity error [rad/s]."""
     growth_ratio: float
-    """Mean peak error over the last 100 picks / mean over picks 11 to 110."""
+    """Mean peak error over the last 100 picks / mean over picks 11 to 110 (descriptive, not a
+    goal: with the paper's law the post-impact peak is the impact's own jump)."""
     settling_max: float
     """Largest settling time as a fraction of its pick's period, all picks (inf: one never
     settled in its pick)."""
@@ -219,6 +260,10 @@ class Summary:
     """Mean per-pick tracking RMS error [rad]."""
     torque_peak: float
     """Largest |torque| of the run [N·m]."""
+    saturated_share: float
+    """Share of the samples with the torque at its limit."""
+    demand_peak: float
+    """Largest |unsaturated command| of the run [N·m] (NaN: not known)."""
     skip: int
     """Picks counted as the start-up for the "after skip" figures."""
 
@@ -227,22 +272,43 @@ class Summary:
         return dataclasses.asdict(self)
 
 
-def summarize(metrics: PickMetrics, skip: int = 10, window: int = 100) -> Summary:
+def growth_factor(v: np.ndarray, window: int = 100) -> float:
+    """Return the least-squares pick-to-pick factor ρ of ``v`` about its tail mean.
+
+    ``d[n] = v[n] - mean(v[-window:])`` and ``ρ = Σ d[n+1] d[n] / Σ d[n]²`` over the
+    consecutive pairs with both values finite (NaN: no pair; 0: no deviation at all).
+    """
+    v = np.asarray(v, dtype=float)
+    tail = v[max(0, v.size - window):]
+    if v.size < 2 or not np.any(np.isfinite(tail)):
+        return math.nan
+    d = v - float(np.nanmean(tail))
+    d0, d1 = d[:-1], d[1:]
+    ok = np.isfinite(d0) & np.isfinite(d1)
+    if not np.any(ok):
+        return math.nan
+    den = float(np.sum(d0[ok] ** 2))
+    return float(np.sum(d1[ok] * d0[ok])) / den if den > 0.0 else 0.0
+
+
+def summarize(metrics: PickMetrics, skip: int = 10, window: int = 100,
+              set_velocity: float | None = None, from_rest: bool = False) -> Summary:
     """Reduce per-pick metrics to a :class:`Summary`.
 
     ``skip`` picks are the start-up (issue 4: "after the first 10 picks"); the growth ratio
     compares the mean peak error of the last ``window`` picks with that of picks
-    ``skip + 1`` to ``skip + window`` (1-based: 11 to 110); the steady-state impact velocity
-    for the starting mark is the mean over the last ``window`` picks. With fewer picks the
-    windows shrink to what there is.
+    ``skip + 1`` to ``skip + window`` (1-based: 11 to 110); the growth factor takes the
+    deviation from the mean impact velocity of the last ``window`` picks. With fewer picks
+    the windows shrink to what there is. ``set_velocity`` is the set beat-up velocity the
+    starting mark is measured against; ``from_rest`` says the run started from rest.
     """
     n = len(metrics)
     v = metrics.impact_velocity
     mean, std, cv = _stats(v)
-    tail = v[max(0, n - window):]
-    v_ss = float(np.nanmean(tail)) if np.any(np.isfinite(tail)) else math.nan
     finite = v[np.isfinite(v)]
-    mark = float(np.max(np.abs(finite - v_ss)) / abs(v_ss)) if finite.size and v_ss else math.nan
+    v_set = math.nan if set_velocity is None else abs(float(set_velocity))
+    mark = (float(np.max(np.abs(finite - v_set)) / v_set) if finite.size and v_set > 0.0
+            else math.nan)
     peak = metrics.peak_error
     early = peak[skip:skip + window]
     late = peak[max(0, n - window):]
@@ -255,10 +321,12 @@ def summarize(metrics: PickMetrics, skip: int = 10, window: int = 100) -> Summar
         settle_skip = (float(np.nanmax(tail_ratio)) if np.any(~np.isnan(tail_ratio))
                        else math.nan)
     st = metrics.settling_time
+    dpk = metrics.demand_peak
     return Summary(
         picks=n, picks_without_impact=int(np.sum(metrics.impacts == 0)),
         impact_velocity_mean=mean, impact_velocity_std=std, impact_velocity_cv=cv,
-        starting_mark=mark,
+        starting_mark=mark, set_velocity=v_set, from_rest=bool(from_rest),
+        growth_factor=growth_factor(v, window),
         secondary_impacts=int(np.sum(metrics.secondary_impacts)),
         secondary_impacts_after_skip=int(np.sum(metrics.secondary_impacts[skip:])),
         peak_error_mean=_stats(peak)[0],
@@ -267,28 +335,37 @@ def summarize(metrics: PickMetrics, skip: int = 10, window: int = 100) -> Summar
         settling_mean=float(np.mean(st[np.isfinite(st)])) if np.any(np.isfinite(st))
         else math.nan,
         tracking_rms_mean=float(np.mean(metrics.tracking_rms)) if n else math.nan,
-        torque_peak=float(np.max(metrics.torque_peak)) if n else math.nan, skip=skip)
+        torque_peak=float(np.max(metrics.torque_peak)) if n else math.nan,
+        saturated_share=(float(np.sum(metrics.saturated_periods)) / float(np.sum(metrics.samples))
+                         if n else math.nan),
+        demand_peak=float(np.nanmax(dpk)) if np.any(np.isfinite(dpk)) else math.nan,
+        skip=skip)
 
 
-#: The bounds of issue 4 (closed loop, 1000 picks, 300 and 600 ppm), as checked by :func:`goals`.
+#: The goals (closed loop, 1000 picks, 300 and 600 ppm), as checked by :func:`goals`.
 GOALS = (
     'no secondary impacts after pick 10',
     'settled within 1/4 pick',
     'impact velocity CV <= 1 %',
-    'no growth (ratio <= 1.05)',
-    'torque within its limit',
-    'no starting mark (<= 2 %)',
+    'no growth (pick-to-pick factor <= 0.95)',
+    'torque within its limit (no saturated period)',
+    'no starting mark (<= 2 % of the set velocity, from rest)',
 )
 
 
 def goals(summary: Summary, torque_limit: float) -> dict[str, bool]:
-    """Return, for each bound of :data:`GOALS`, whether ``summary`` meets it."""
+    """Return, for each goal of :data:`GOALS`, whether ``summary`` meets it.
+
+    A NaN fails its goal (no starting mark without a set velocity or a start from rest).
+    """
     s = summary
+    demand_ok = math.isnan(s.demand_peak) or s.demand_peak <= torque_limit * (1.0 + 1e-12)
     return dict(zip(GOALS, (
         s.secondary_impacts_after_skip == 0,
         bool(s.settling_max <= 0.25),
         bool(s.impact_velocity_cv <= 0.01),
-        bool(s.growth_ratio <= 1.05),
-        bool(s.torque_peak <= torque_limit * (1.0 + 1e-12)),
-        bool(s.starting_mark <= 0.02) and s.picks_without_impact == 0,
+        bool(abs(s.growth_factor) <= 0.95),
+        bool(s.saturated_share == 0.0 and demand_ok
+             and s.torque_peak <= torque_limit * (1.0 + 1e-12)),
+        bool(s.starting_mark <= 0.02) and s.from_rest and s.picks_without_impact == 0,
     )))

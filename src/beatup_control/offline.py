@@ -76,26 +76,40 @@ class Run:
     """Main-shaft speed [rad/s]."""
     flags: np.ndarray
     """:class:`beatup_control.controller.Flags` of each command."""
+    demand: np.ndarray
+    """Command k before saturation [N·m] (what the law asked for)."""
     impacts: list[ImpactRecord]
     """Every impact of the run."""
     update_time: np.ndarray | None
     """Time each controller update took [s] (``time_updates=True``), else None."""
     beater: BeaterParams
+    """The loom's truth (the model stepped)."""
     shaft: ShaftParams
     profile: ProfileParams
     feedback: FeedbackParams
     counters: dict[str, int]
     """The controller's counters at the end."""
+    controller_beater: BeaterParams | None = None
+    """What the controller was told of the beater (None: the truth)."""
+    learning: dict[str, Any] | None = None
+    """The controller's learning state at the end (:attr:`BeatupController.learning`)."""
 
     def metrics(self, settle_fraction: float = 0.05) -> PickMetrics:
-        """Return the per-pick metrics (:func:`beatup_control.metrics.pick_metrics`)."""
+        """Return the per-pick metrics (:func:`beatup_control.metrics.pick_metrics`).
+
+        The torque of each period is the one applied; it is saturated at the loom's limit,
+        and the demand is the unsaturated command of the period (command k-1).
+        """
+        demand = np.concatenate([[0.0], self.demand[:-1]])
         return pick_metrics(self.t, self.theta, self.omega, self.nominal_position,
                             self.nominal_velocity, self.torque, self.shaft_angle, self.impacts,
-                            settle_fraction)
+                            settle_fraction, torque_limit=self.beater.torque_limit,
+                            demand=demand)
 
     def summary(self, skip: int = 10) -> Summary:
         """Return the run's :class:`~beatup_control.metrics.Summary`."""
-        return summarize(self.metrics(), skip=skip)
+        return summarize(self.metrics(), skip=skip, set_velocity=self.profile.beat_up_velocity,
+                         from_rest=bool(self.shaft_speed.size and self.shaft_speed[0] == 0.0))
 
 
 def model_substeps(sim_rate: float, feedback: FeedbackParams) -> int:
@@ -114,7 +128,8 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
         impacts_first: bool = True, time_updates: bool = False,
         update_clock: Callable[[], float] = time.perf_counter,
         progress: Callable[[int, int], None] | None = None,
-        drop: Callable[[], bool] | None = None) -> Run:
+        drop: Callable[[], bool] | None = None,
+        controller_beater: BeaterParams | None = None) -> Run:
     """Run the loop until the shaft has completed ``picks`` picks.
 
     The last sample recorded is the first state of pick ``picks``, so the metrics see
@@ -157,7 +172,7 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
     T = feedback.period
     substeps = model_substeps(sim_rate, feedback)
     model = LoomModel(beater, shaft, T / substeps)
-    ctrl = BeatupController(beater, profile, feedback, shaft_speed=shaft.speed)
+    ctrl = BeatupController(controller_beater or beater, profile, feedback, shaft_speed=shaft.speed)
     ctrl.start()
     # One row a period (t, θ, θ', reference p/v, nominal p/v, torque, command, shaft angle
     # and speed, flags): one append instead of one per column; columns split at the end.
@@ -190,6 +205,7 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
             # the periods before wait for the next state that gets through.
             lost += 1
             torque, flags = held, 0
+            demand = held
             ref, nom = ctrl.generator.tracked(stamp), ctrl.nominal(stamp)
         else:
             if lost:
@@ -209,8 +225,9 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
                     on_impact(record)
             pending = []
             torque, ref, nom, flags = cmd
+            demand = ctrl.demand
         row_((stamp, true_theta, true_omega, ref[0], ref[1], nom[0], nom[1], held, torque,
-              angle, speed, flags))
+              angle, speed, flags, demand))
         if shaft_.angle // TWO_PI >= picks:  # shaft_.pick, inlined
             break  # this first sample of pick `picks` completes the last pick
         for _ in steps:
@@ -225,8 +242,9 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
             progress(shown, picks)
     a = np.array(rows, dtype=float).T.copy()
     return Run(a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10],
-               a[11].astype(np.int64), impacts, np.asarray(ut) if time_updates else None,
-               beater, shaft, profile, feedback, dict(ctrl.counters))
+               a[11].astype(np.int64), a[12], impacts,
+               np.asarray(ut) if time_updates else None, beater, shaft, profile, feedback,
+               dict(ctrl.counters), controller_beater)
 
 
 def compare(picks_per_minute: float, picks: int, run_up_time: float = 0.0,
@@ -259,17 +277,21 @@ ROWS: tuple[tuple[str, str, Callable[[Summary], Any], str], ...] = (
     ('picks without impact', '', lambda s: s.picks_without_impact, 'd'),
     ('impact velocity mean', 'rad/s', lambda s: s.impact_velocity_mean, '.4f'),
     ('impact velocity CV', '%', lambda s: 100 * s.impact_velocity_cv, '.3f'),
-    ('starting mark: max dev. from steady state', '%', lambda s: 100 * s.starting_mark, '.3f'),
+    ('starting mark: max dev. from the set velocity', '%', lambda s: 100 * s.starting_mark,
+     '.3f'),
+    ('started from rest (1: yes)', '', lambda s: int(s.from_rest), 'd'),
     ('secondary impacts (all picks)', '', lambda s: s.secondary_impacts, 'd'),
     ('secondary impacts after pick 10', '', lambda s: s.secondary_impacts_after_skip, 'd'),
     ('peak post-impact velocity error, mean', 'rad/s', lambda s: s.peak_error_mean, '.3f'),
     ('peak post-impact velocity error, max', 'rad/s', lambda s: s.peak_error_max, '.3f'),
-    ('growth ratio (last 100 / picks 11-110)', '', lambda s: s.growth_ratio, '.4f'),
+    ('pick-to-pick growth factor', '', lambda s: s.growth_factor, '.3f'),
     ('settling to 5 % of the jump, max', 'pick', lambda s: s.settling_max, '.3f'),
     ('settling, mean', 'ms', lambda s: 1e3 * s.settling_mean, '.2f'),
     ('tracking RMS error vs nominal, mean', 'mrad', lambda s: 1e3 * s.tracking_rms_mean,
      '.3f'),
     ('torque peak', 'N*m', lambda s: s.torque_peak, '.2f'),
+    ('demand peak (unsaturated command)', 'N*m', lambda s: s.demand_peak, '.2f'),
+    ('saturated periods', '%', lambda s: 100 * s.saturated_share, '.3f'),
 )
 
 
@@ -299,8 +321,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--ppm', type=float, nargs='+', default=[300.0, 600.0],
                         help='loom speeds [picks/min] (default: 300 600)')
     parser.add_argument('--picks', type=int, default=1000, help='picks per run (1000)')
-    parser.add_argument('--run-up', type=float, default=0.0,
-                        help='run-up time of the loom from rest [s] (default 0)')
+    parser.add_argument('--run-up', type=float, default=1.0,
+                        help='run-up time of the loom from rest [s]; 0 starts at speed (no '
+                        'start from rest: the starting-mark goal is not met) (default 1)')
     parser.add_argument('--quiet', action='store_true', help='no progress on stderr')
     args = parser.parse_args(argv)
 

@@ -471,6 +471,7 @@ class BeatupControllerNode(LifecycleNode):
         if ctl is not None:
             values['state'] = ctl.state
             values['mode'] = ctl.feedback.mode
+            values['beat_up_velocity [rad/s]'] = ctl.profile.beat_up_velocity
             values.update(ctl.report.summary())
             values.update({f'count_{k}': v for k, v in ctl.counters.items()})
         m = self._log.completed()

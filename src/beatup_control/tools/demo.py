@@ -228,8 +228,10 @@ def parser() -> argparse.ArgumentParser:
                    help='loom speed in picks per minute (default: %(default)s)')
     p.add_argument('--seed', type=int, default=0,
                    help='seed of the loom\'s sensor noise (default: %(default)s)')
-    p.add_argument('--run-up-time', type=float, default=0.0, metavar='S',
-                   help='the loom runs up from rest over S seconds (default: starts at speed)')
+    p.add_argument('--run-up-time', type=float, default=1.0, metavar='S',
+                   help='the loom runs up from rest over S seconds; 0 starts at speed (no '
+                   'start from rest: the starting-mark goal is then not met) (default: '
+                   '%(default)s)')
     p.add_argument('-o', '--output', type=Path, default=None,
                    help='output folder (default: runs/<timestamp>)')
     p.add_argument('--realtime', action='store_true',

@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 import dataclasses
+import math
 from pathlib import Path
 import sys
 
@@ -40,12 +41,13 @@ import numpy as np
 from beatup_control.metrics import GOALS, PickMetrics, Summary, goals, pick_metrics, summarize
 from beatup_control.offline import ROWS, format_value
 from beatup_control.tools.bagdata import BagData, read_bags
+from beatup_control.params import ProfileParams
 from beatup_sim import paper
 from beatup_sim.model import BeaterParams
 
 __all__ = [
     'MetricRow', 'MetricsTable', 'ReportResult', 'PhysicalValues', 'physical_values',
-    'bag_metrics', 'format_value', 'metrics_table', 'normalised_jumps', 'write_report', 'main',
+    'bag_metrics', 'bag_summary', 'format_value', 'metrics_table', 'normalised_jumps', 'write_report', 'main',
 ]
 
 #: The physical values the report needs, by their BeaterParams / KeyValue name.
@@ -100,19 +102,33 @@ def physical_values(data: BagData, overrides: dict[str, float] | None = None
 # -- metrics ---------------------------------------------------------------------------
 
 
-def bag_metrics(data: BagData, settle_fraction: float = 0.05) -> PickMetrics:
+def bag_metrics(data: BagData, settle_fraction: float = 0.05,
+                torque_limit: float = math.inf) -> PickMetrics:
     """Per-pick metrics of one bag (:func:`beatup_control.metrics.pick_metrics`).
 
     The inputs are those of the offline loop (:class:`beatup_control.offline.Run`), so a
     lockstep bag and the offline run give the same numbers: the ``joint_states`` samples,
     the nominal reference (``points[1]`` of ``beater/reference``, matched to the state it
     answers by stamp), the torque *applied* over each period (``joint_states`` effort), the
-    shaft angle and the impact records.
+    shaft angle and the impact records. A period whose applied torque is at ``torque_limit``
+    is saturated; the unsaturated demand is not in a bag.
     """
     js, ref = data.joint_states, data.reference
     return pick_metrics(js.t, js.theta, js.omega, _on(js.t, ref.t, ref.nominal_position),
                         _on(js.t, ref.t, ref.nominal_velocity), js.effort, js.shaft_angle,
-                        data.impacts, settle_fraction)
+                        data.impacts, settle_fraction, torque_limit=torque_limit)
+
+
+def bag_summary(data: BagData, metrics: PickMetrics, skip: int = 10) -> Summary:
+    """The :class:`Summary` of one bag: the set velocity is the controller's
+    ``beat_up_velocity`` on /diagnostics (else the default), from rest when the first
+    state's shaft speed is zero."""
+    v_set = data.diagnostic_float('beat_up_velocity [rad/s]')
+    if v_set is None:
+        v_set = ProfileParams().beat_up_velocity
+    speed = data.joint_states.shaft_speed
+    return summarize(metrics, skip=skip, set_velocity=v_set,
+                     from_rest=bool(speed.size and speed[0] == 0.0))
 
 
 def _on(t: np.ndarray, t_src: np.ndarray, values: np.ndarray) -> np.ndarray:
@@ -482,8 +498,8 @@ def write_report(bags: Sequence[Path | str | BagData], out_dir: Path | str,
                  'beater_length': beater_length, 'shed_angle': shed_angle,
                  'fell_position': fell_position}
     values = tuple(physical_values(d, overrides) for d in datas)
-    per_pick = tuple(bag_metrics(d) for d in datas)
-    summaries = tuple(summarize(pm, skip=skip) for pm in per_pick)
+    per_pick = tuple(bag_metrics(d, torque_limit=v.torque_limit) for d, v in zip(datas, values))
+    summaries = tuple(bag_summary(d, pm, skip) for d, pm in zip(datas, per_pick))
     table = metrics_table(summaries, labels, [v.torque_limit for v in values])
 
     plots = {name: out_dir / f'{name}.png' for name in PLOTS}
