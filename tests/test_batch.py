@@ -5,11 +5,13 @@ import pytest
 
 from beatup_control.batch import PieceTable, run_batch, segment_pieces
 from beatup_control.offline import run
-from beatup_control.params import FeedbackParams, ProfileParams
+from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_control.profile import RefPoint, nominal_drrd, plan
 from beatup_sim.model import BeaterParams, ShaftParams
 
 PICKS = 12
+#: The batch reproduces the loop with learning off (its scope): so is the offline run here.
+OFF = LearningParams(learning=False)
 
 
 def test_pieces_evaluate_as_the_segment():
@@ -34,7 +36,7 @@ def test_pieces_evaluate_as_the_segment():
 def test_one_loom_of_a_batch_is_the_offline_run(ppm):
     """Bit for bit: state, command, applied torque, reference and every impact."""
     beater, shaft = BeaterParams(), ShaftParams(picks_per_minute=ppm)
-    expected = run(beater, shaft, picks=PICKS)
+    expected = run(beater, shaft, picks=PICKS, learning=OFF)
     # the loom of interest among others with other parameters, which must not disturb it
     beaters = [BeaterParams(fell_position=0.25), beater, BeaterParams(damping=0.1)]
     shafts = [ShaftParams(picks_per_minute=450.0), shaft, shaft]
@@ -51,7 +53,7 @@ def test_one_loom_of_a_batch_is_the_offline_run(ppm):
     assert len(got.impacts[1]) >= PICKS
     # and each other loom is its own offline run too
     for i in (0, 2):
-        other = run(beaters[i], shafts[i], feedback=feedbacks[i], picks=PICKS)
+        other = run(beaters[i], shafts[i], feedback=feedbacks[i], picks=PICKS, learning=OFF)
         m = other.t.size
         assert got.periods[i] == m
         np.testing.assert_array_equal(got.command[i, :m], other.command)

@@ -126,15 +126,17 @@ def test_growth_factor_is_the_pick_to_pick_decay():
     d = 0.1 * 0.5 ** np.arange(n)  # a perturbation halved every pick
     assert summarize(_velocities(3.0 + d)).growth_factor == pytest.approx(0.5, abs=1e-6)
     # a pick-to-pick oscillation that grows 2 % a pick: factor -1.02, the goal fails
-    grow = 3.0 + 1e-6 * (-1.02) ** np.arange(n)
+    grow = 3.0 + 1e-3 * (-1.02) ** np.arange(n)
     s = summarize(_velocities(grow), set_velocity=3.0, from_rest=True)
     assert s.growth_factor == pytest.approx(-1.02, rel=1e-3)
     assert not goals(s, 40.0)['no growth (pick-to-pick factor <= 0.95)']
     # a perturbation that decays slowly (3 % a pick) is not counted as decaying
     slow = summarize(_velocities(3.0 + 0.1 * 0.97 ** np.arange(n)))
     assert not goals(slow, 40.0)['no growth (pick-to-pick factor <= 0.95)']
-    # no deviation at all: nothing to grow
+    # no deviation at all, or none above 0.1 % of the velocity: nothing to grow
     assert summarize(_velocities(np.full(n, 3.0))).growth_factor == 0.0
+    drift = 3.0 + 1e-5 * 0.999 ** np.arange(n)
+    assert summarize(_velocities(drift)).growth_factor == 0.0
 
 
 def test_starting_mark_needs_a_start_from_rest():

@@ -26,8 +26,10 @@ What happens only at events stays per loom and is the project's own code: each l
 the end of a window, when an override ends, and after an impact (:meth:`DrrdGenerator.
 replan` from the state the law predicts); its piece table is rebuilt then.
 
-Scope: the controller in ``closed_loop`` mode, started at the first period, a loom at
-constant speed (``run_up_time = 0``), no sensor model, no live parameter changes. One loom of
+Scope: the controller in ``closed_loop`` mode with learning off (the model as given, as
+:func:`beatup_control.offline.run` with ``learning=LearningParams(learning=False)``), started
+at the first period, a loom at constant speed (``run_up_time = 0``), no sensor model, no
+live parameter changes. One loom of
 a batch reproduces :func:`beatup_control.offline.run` to rounding (tests/test_batch.py; the
 Ruckig phases are evaluated here with numpy in Ruckig's own order of operations, so the two
 agree to the last bits, and the closed loop keeps it that way).
@@ -49,7 +51,7 @@ from beatup_control import controller as _controller
 from beatup_control.controller import BeatupController
 from beatup_control.law import held_feedforward, zoh_predict
 from beatup_control.offline import model_substeps
-from beatup_control.params import FeedbackParams, ProfileParams
+from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_control.profile import DrrdGenerator, RefPoint, Segment
 from beatup_sim.model import BeaterParams, ImpactRecord, LoomModel, ShaftParams
 
@@ -59,6 +61,10 @@ __all__ = ['BatchRun', 'run_batch', 'segment_pieces', 'PieceTable']
 _T, _ORIGIN, _OFFSET, _OFFSET2, _P, _V, _A, _J, _SCALE = range(9)
 _NCOL = 9
 _INF = math.inf
+
+
+#: The batch reproduces the loop without learning (its model is the one given).
+_NO_LEARNING = LearningParams(learning=False)
 
 
 def _piece(t_lo: float, origin: float, offset: float, p: float, v: float, a: float,
@@ -275,7 +281,7 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
     t_build = time.perf_counter()
     models = [LoomModel(b, s, dt) for b, s in zip(beaters, shafts)]
     with _shared_designs():
-        ctrls = [BeatupController(b, p, f, shaft_speed=s.speed)
+        ctrls = [BeatupController(b, p, f, shaft_speed=s.speed, learning=_NO_LEARNING)
                  for b, p, f, s in zip(beaters, profiles, feedbacks, shafts)]
     gens = [c.generator for c in ctrls]
     laws = [c._law for c in ctrls]

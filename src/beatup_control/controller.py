@@ -81,9 +81,10 @@ from typing import NamedTuple, Protocol
 from beatup_common.schema import ParameterError
 from beatup_control.design import Design, DesignReport, design
 from beatup_control.law import ControlLaw, held_feedforward
-from beatup_control.params import FeedbackParams, ProfileParams
+from beatup_control.learning import ModelLearner
+from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_control.profile import DrrdGenerator, NominalDrrd, RefPoint, nominal_drrd
-from beatup_sim.model import BeaterParams
+from beatup_sim.model import TWO_PI, BeaterParams, transition
 
 __all__ = ['BeatupController', 'Command', 'ReferencePoint', 'Flags', 'ImpactLike']
 
@@ -177,8 +178,10 @@ class BeatupController:
     """
 
     def __init__(self, beater: BeaterParams, profile: ProfileParams, feedback: FeedbackParams,
-                 shaft_speed: float | None = None) -> None:
+                 shaft_speed: float | None = None, learning: LearningParams | None = None
+                 ) -> None:
         self._beater = beater
+        self._learning = learning if learning is not None else LearningParams()
         self._feedback = feedback
         self._design: Design = design(beater, feedback)
         if shaft_speed is not None:
@@ -189,6 +192,8 @@ class BeatupController:
         self._law = ControlLaw(self._design, beater.torque_limit, feedback.integral_limit,
                                'off')
         self._set_model(beater)
+        self._learner: ModelLearner | None = None
+        self._new_learner()
         self._state = 'idle'
         self._start_requested = False
         self._stop_requested = False
@@ -199,16 +204,64 @@ class BeatupController:
             -1, math.nan, RefPoint(0.0, 0.0, 0.0), math.nan, RefPoint(0.0, 0.0, 0.0))
         self.counters = {'impacts': 0, 'replans': 0, 'detected': 0, 'duplicates': 0,
                          'late': 0, 'saturated': 0, 'updates': 0, 'skipped': 0,
-                         'restarts': 0}
+                         'restarts': 0, 'learned': 0}
         """Counts since construction: impact records, re-plans after impacts, impacts
         inferred from the state, records already handled by detection, late segments,
-        saturated commands, updates, periods skipped (lost states), restarts."""
+        saturated commands, updates, periods skipped (lost states), restarts, picks whose
+        learned model was taken up."""
 
     def _set_model(self, beater: BeaterParams) -> None:
         self._J = beater.inertia
         self._c = beater.damping
         self._K = beater.shaft_stiffness
         self._fell = beater.fell_position
+
+    def _new_learner(self) -> None:
+        """Learning on: a learner starting from the given model; off: none, given model."""
+        b = self._beater
+        self._J, self._c, self._K = b.inertia, b.damping, b.shaft_stiffness
+        self._law.set_model(None)
+        self._learner = (ModelLearner(b.inertia, b.damping, b.shaft_stiffness, self._period,
+                                      self._learning) if self._learning.learning else None)
+        self._fell_guard = self._fell - self._learning.learning_fell_margin
+
+    def _use_estimate(self) -> None:
+        """Feedforward, observer and predictions from the learned (J, c, K) from now on."""
+        assert self._learner is not None
+        J, c, K = self._learner.estimate
+        self._J, self._c, self._K = J, c, K
+        self._law.set_model(tuple(transition(J, c, K, self._period)))  # type: ignore[arg-type]
+        self.counters['learned'] += 1
+
+    @property
+    def learning(self) -> LearningParams:
+        """Learning parameters in force."""
+        return self._learning
+
+    @property
+    def learner(self) -> ModelLearner | None:
+        """The model learner (None with learning off)."""
+        return self._learner
+
+    @property
+    def model(self) -> tuple[float, float, float]:
+        """(J, c, K) the feedforward and the observer use now (learned or given)."""
+        return self._J, self._c, self._K
+
+    def set_learning(self, learning: LearningParams) -> None:
+        """Take new learning parameters.
+
+        Switching learning on or off starts from the given model (bumpless: the gains stay,
+        only the model the feedforward and the observer use moves).
+        """
+        switched = learning.learning != self._learning.learning
+        self._learning = learning
+        if switched:
+            self._new_learner()
+        else:
+            self._fell_guard = self._fell - learning.learning_fell_margin
+            if self._learner is not None:
+                self._learner.params = learning
 
     # -- parameters -------------------------------------------------------------------
 
@@ -302,6 +355,7 @@ class BeatupController:
         self._set_model(beater)
         self._generator.set_beater(beater)
         self._install(new, self._feedback)
+        self._new_learner()
         return new.report
 
     # -- lifecycle --------------------------------------------------------------------
@@ -331,6 +385,8 @@ class BeatupController:
         if periods > 0:
             self._law.coast(periods)
             self.counters['skipped'] += periods
+            if self._learner is not None:
+                self._learner.lost()
 
     def restart(self) -> None:
         """Forget the time line; restart at the next update if running (module docstring)."""
@@ -338,6 +394,7 @@ class BeatupController:
         law = ControlLaw(self._design, self._beater.torque_limit,
                          self._feedback.integral_limit, 'off')
         self._law = law
+        self._new_learner()
         self._generator = DrrdGenerator(self._profile, self._beater, self._period)
         self._impacts.clear()
         self._last_replan = -math.inf
@@ -381,6 +438,10 @@ class BeatupController:
         T = self._period
         counters = self.counters
         counters['updates'] += 1
+        learner = self._learner
+        if learner is not None and learner.pick(int(shaft_angle // TWO_PI), shaft_speed,
+                                                self._state == 'running'):
+            self._use_estimate()
         th, om = law.observe(theta, omega)
         # Impact records due at this state (taken in every state and mode: none piles up).
         impacts = self._impacts
@@ -456,6 +517,11 @@ class BeatupController:
                 ref = c_r1 if same and abs(c_t1 - stamp) < tol else tracked(stamp)
             nom = ref if gen._override is None and not replanned else gen.nominal(stamp)
         rp, rv, ra = ref
+        if learner is not None:
+            # The period that ended at this state was free motion: running, no impact taken,
+            # away from the fell. law.applied is the torque held over the next period.
+            learner.sample(theta, omega, law.applied, state == 'running' and not (
+                flags & _IMPACT) and theta < self._fell_guard)
         torque = law.command(rp, rv, ff)
         if law.saturated:
             flags |= _SATURATED

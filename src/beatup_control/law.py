@@ -79,13 +79,14 @@ class ControlLaw:
         '_design', '_pending', '_limit', '_int_limit', '_mode', '_p11', '_p12', '_p21', '_p22',
         '_g1', '_g2', '_kt', '_kw', '_ku', '_kq', '_m11', '_m12', '_m21', '_m22', '_period',
         'theta_hat', 'omega_hat', 'prior_theta', 'prior_omega', 'integral', 'feedback_prev',
-        'applied', 'saturated', 'clamped', 'innovation', '_old', '_started', 'demand')
+        'applied', 'saturated', 'clamped', 'innovation', '_old', '_started', 'demand', '_model')
 
     def __init__(self, design: Design, torque_limit: float, integral_limit: float,
                  mode: str = 'closed_loop') -> None:
         self._limit = float(torque_limit)
         self._int_limit = float(integral_limit)
         self._pending: Design | None = None
+        self._model: tuple[float, float, float, float, float, float] | None = None
         self._old: tuple[float, float, float, float, float, float] | None = None
         self.mode = mode
         self._load(design)
@@ -116,8 +117,25 @@ class ControlLaw:
         self._period = design.period
         self._p11, self._p12, self._p21, self._p22 = design.phi
         self._g1, self._g2 = design.gamma
+        if self._model is not None:
+            self._p11, self._p12, self._p21, self._p22, self._g1, self._g2 = self._model
         self._kt, self._kw, self._ku, self._kq = design.gain
         self._m11, self._m12, self._m21, self._m22 = design.observer_gain
+
+    def set_model(self, model: tuple[float, float, float, float, float, float] | None
+                  ) -> None:
+        """Use the ZOH model ``(Φ11, Φ12, Φ21, Φ22, Γ1, Γ2)`` from now on.
+
+        It replaces that of the design for the observer and the predictions (None: the
+        design's again); the gains stay. A learned model (:mod:`beatup_control.learning`)
+        comes in this way.
+        """
+        self._model = model
+        if model is None:
+            self._p11, self._p12, self._p21, self._p22 = self._design.phi
+            self._g1, self._g2 = self._design.gamma
+        else:
+            self._p11, self._p12, self._p21, self._p22, self._g1, self._g2 = model
 
     @property
     def design(self) -> Design:

@@ -36,7 +36,8 @@ saturated share and the starting mark, and :func:`goals` checks them against the
   beat-up velocity (not from the run's own mean) over every pick from the first, and counts
   only for a run that starts from rest (a run already at speed shows no start);
 - **growth** is the least-squares pick-to-pick factor ρ of the impact-velocity deviation
-  ``d[n] = v[n] - v_ss`` (``d[n+1] ≈ ρ d[n]``, v_ss the mean of the last ``window`` picks):
+  ``d[n] = v[n] - v_ss`` (``d[n+1] ≈ ρ d[n]``, v_ss the mean of the last ``window`` picks,
+  over the picks whose deviation exceeds :data:`GROWTH_FLOOR` of v_ss):
   a perturbation of the pick-to-pick state (the start from rest is the largest) decays by
   ``|ρ|`` a pick; ``|ρ| >= 1`` is growth. The goal asks ``|ρ| <= 0.95``;
 - **torque within its limit**: no saturated period and, when the demand is known, its peak
@@ -272,21 +273,31 @@ class Summary:
         return dataclasses.asdict(self)
 
 
-def growth_factor(v: np.ndarray, window: int = 100) -> float:
+#: Deviations of the impact velocity below this fraction of it are no perturbation: they
+#: are left out of the growth factor (a drift of 1e-5 rad/s converging over hundreds of picks
+#: would otherwise read as a factor near 1).
+GROWTH_FLOOR = 1e-3
+
+
+def growth_factor(v: np.ndarray, window: int = 100, floor: float = GROWTH_FLOOR) -> float:
     """Return the least-squares pick-to-pick factor ρ of ``v`` about its tail mean.
 
     ``d[n] = v[n] - mean(v[-window:])`` and ``ρ = Σ d[n+1] d[n] / Σ d[n]²`` over the
-    consecutive pairs with both values finite (NaN: no pair; 0: no deviation at all).
+    consecutive pairs with both values finite and ``|d[n]| >= floor |mean|`` (NaN: no finite
+    pair; 0: no perturbation above the floor, nothing to grow).
     """
     v = np.asarray(v, dtype=float)
     tail = v[max(0, v.size - window):]
     if v.size < 2 or not np.any(np.isfinite(tail)):
         return math.nan
-    d = v - float(np.nanmean(tail))
+    v_ss = float(np.nanmean(tail))
+    d = v - v_ss
     d0, d1 = d[:-1], d[1:]
     ok = np.isfinite(d0) & np.isfinite(d1)
     if not np.any(ok):
         return math.nan
+    with np.errstate(invalid='ignore'):
+        ok &= np.abs(d0) >= floor * abs(v_ss)
     den = float(np.sum(d0[ok] ** 2))
     return float(np.sum(d1[ok] * d0[ok])) / den if den > 0.0 else 0.0
 

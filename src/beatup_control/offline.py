@@ -33,7 +33,7 @@ import numpy as np
 from beatup_common.schema import replace
 from beatup_control.controller import BeatupController
 from beatup_control.metrics import GOALS, PickMetrics, Summary, goals, pick_metrics, summarize
-from beatup_control.params import FeedbackParams, ProfileParams
+from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_sim.model import TWO_PI, BeaterParams, ImpactRecord, LoomModel, ShaftParams
 
 __all__ = ['Run', 'run', 'model_substeps', 'compare', 'markdown_table', 'main', 'SensorLike',
@@ -129,7 +129,8 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
         update_clock: Callable[[], float] = time.perf_counter,
         progress: Callable[[int, int], None] | None = None,
         drop: Callable[[], bool] | None = None,
-        controller_beater: BeaterParams | None = None) -> Run:
+        controller_beater: BeaterParams | None = None, learning: LearningParams | None = None,
+        hook: Callable[[int, BeatupController, LoomModel], None] | None = None) -> Run:
     """Run the loop until the shaft has completed ``picks`` picks.
 
     The last sample recorded is the first state of pick ``picks``, so the metrics see
@@ -138,8 +139,8 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
     Parameters
     ----------
     beater, shaft, profile, feedback
-        Parameter sets (defaults when None). ``shaft.run_up_time > 0`` runs the loom up from
-        rest.
+        Parameter sets (defaults when None). ``beater`` is the loom's truth, the model
+        stepped. ``shaft.run_up_time > 0`` runs the loom up from rest.
     picks : int
         Complete picks to run.
     sim_rate : float
@@ -163,6 +164,14 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
         it: no update, the command held for one more period, and the next state that gets
         through is preceded by :meth:`BeatupController.skip`, as the controller node does.
         The row of a lost state holds the references at its stamp and the held command.
+    controller_beater : BeaterParams, optional
+        What the controller is told of the beater (its own model parameters); default the
+        truth, ``beater``.
+    learning : LearningParams, optional
+        The controller's learning parameters (default: :class:`LearningParams`, on).
+    hook : callable, optional
+        Called as ``hook(k, controller, model)`` before each state k is read: a scenario's
+        events (a stop, a restart, a speed change) act on the controller and the loom here.
 
     """
     beater = beater or BeaterParams()
@@ -172,7 +181,8 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
     T = feedback.period
     substeps = model_substeps(sim_rate, feedback)
     model = LoomModel(beater, shaft, T / substeps)
-    ctrl = BeatupController(controller_beater or beater, profile, feedback, shaft_speed=shaft.speed)
+    ctrl = BeatupController(controller_beater or beater, profile, feedback,
+                            shaft_speed=shaft.speed, learning=learning)
     ctrl.start()
     # One row a period (t, θ, θ', reference p/v, nominal p/v, torque, command, shaft angle
     # and speed, flags): one append instead of one per column; columns split at the end.
@@ -194,6 +204,8 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
     rate = feedback.control_rate
     clock = update_clock
     while True:
+        if hook is not None:
+            hook(k, ctrl, model)
         stamp = k / rate  # as the ROS stamp k * period_ns / 1e9
         theta = true_theta = model.theta
         omega = true_omega = model.omega
@@ -244,7 +256,16 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
     return Run(a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10],
                a[11].astype(np.int64), a[12], impacts,
                np.asarray(ut) if time_updates else None, beater, shaft, profile, feedback,
-               dict(ctrl.counters), controller_beater)
+               dict(ctrl.counters), controller_beater, _learning_state(ctrl))
+
+
+def _learning_state(ctrl: BeatupController) -> dict[str, Any]:
+    learner = ctrl.learner
+    out: dict[str, Any] = {'learning': ctrl.learning.learning, 'model': list(ctrl.model)}
+    if learner is not None:
+        out.update(picks_learned=learner.picks_learned, picks_frozen=learner.picks_frozen,
+                   last_fit=list(learner.last_fit))
+    return out
 
 
 def compare(picks_per_minute: float, picks: int, run_up_time: float = 0.0,

@@ -22,7 +22,7 @@ import dataclasses
 
 from beatup_common.schema import ParameterError, param, validate
 
-__all__ = ['ProfileParams', 'FeedbackParams', 'MODES', 'OBSERVERS']
+__all__ = ['ProfileParams', 'FeedbackParams', 'LearningParams', 'MODES', 'OBSERVERS']
 
 #: Control modes: full control, the open-loop baseline, zero torque.
 MODES = ('closed_loop', 'feedforward_only', 'off')
@@ -184,3 +184,36 @@ class FeedbackParams:
     def period(self) -> float:
         """Control period T = 1/control_rate [s]."""
         return 1.0 / self.control_rate
+
+
+@dataclasses.dataclass(frozen=True)
+class LearningParams:
+    """Pick-to-pick learning of the beater model (J, c, K) from the measured free motion.
+
+    See :mod:`beatup_control.learning` and docs/control.md ("Learning the loom").
+    """
+
+    learning: bool = param(
+        True, '', 'Learn J, c and K of the loom pick by pick from the measured free motion '
+        '(least squares between impacts) and use them in the feedforward and the observer; '
+        'false: the model parameters as given', live=True)
+    learning_gain: float = param(
+        0.5, '', 'Fraction of the way from the estimate to the last pick\'s least-squares fit '
+        'taken each pick (lambda; the estimate error shrinks by 1 - lambda a pick)',
+        low=0.01, high=1.0, live=True)
+    learning_window: int = param(
+        10, 'periods', 'Length of one regression window (no impact and no sample near the '
+        'fell in it); longer windows average the velocity noise', low=2, high=200,
+        live=True)
+    learning_range: float = param(
+        0.5, '', 'The estimates of J and K stay within this fraction of the given values '
+        '(0.5: from half to one and a half times)', low=0.0, high=0.9, live=True)
+    learning_max_damping_ratio: float = param(
+        0.5, '', 'The damping estimate stays within [0, 2 zeta sqrt(K J)] for this zeta',
+        low=0.0, high=5.0, live=True)
+    learning_fell_margin: float = param(
+        0.01, 'rad', 'Samples closer than this to the fell are left out of the regression '
+        '(an impact may be in them)', low=0.0, high=0.5, live=True)
+
+    def __post_init__(self) -> None:  # noqa: D105
+        validate(self)

@@ -40,14 +40,15 @@ import numpy as np
 
 from beatup_control.metrics import GOALS, PickMetrics, Summary, goals, pick_metrics, summarize
 from beatup_control.offline import ROWS, format_value
-from beatup_control.tools.bagdata import BagData, read_bags
 from beatup_control.params import ProfileParams
+from beatup_control.tools.bagdata import BagData, read_bags
 from beatup_sim import paper
 from beatup_sim.model import BeaterParams
 
 __all__ = [
     'MetricRow', 'MetricsTable', 'ReportResult', 'PhysicalValues', 'physical_values',
-    'bag_metrics', 'bag_summary', 'format_value', 'metrics_table', 'normalised_jumps', 'write_report', 'main',
+    'bag_metrics', 'bag_summary', 'format_value', 'metrics_table', 'normalised_jumps',
+    'write_report', 'main',
 ]
 
 #: The physical values the report needs, by their BeaterParams / KeyValue name.
@@ -122,7 +123,8 @@ def bag_metrics(data: BagData, settle_fraction: float = 0.05,
 def bag_summary(data: BagData, metrics: PickMetrics, skip: int = 10) -> Summary:
     """The :class:`Summary` of one bag: the set velocity is the controller's
     ``beat_up_velocity`` on /diagnostics (else the default), from rest when the first
-    state's shaft speed is zero."""
+    state's shaft speed is zero.
+    """
     v_set = data.diagnostic_float('beat_up_velocity [rad/s]')
     if v_set is None:
         v_set = ProfileParams().beat_up_velocity

@@ -1,0 +1,226 @@
+"""Pick-to-pick learning of the beater model: J, c and K from the measured free motion.
+
+The controller is told J, c and K (its own node block, or the shared defaults); a real loom
+differs. Between impacts the beater obeys ``J θ'' + c θ' + K θ = u`` exactly, with the torque
+``u`` known to the controller (its own previous command, held over each period). Integrated
+over a window of ``m`` periods from state ``i`` to state ``i + m``:
+
+    J (θ'[i+m] - θ'[i]) + c (θ[i+m] - θ[i]) + K ∫θ dt = T Σ u
+
+with ``∫θ dt`` by the trapezoid rule over each period (error ``T³ θ''/12`` a period, 1e-4 of
+the torque term at 1 kHz). Each window is one row of a linear regression in ``p = (J, c, K)``,
+whatever the controller did: the fit does not depend on the estimate in use, so learning and
+control do not chase each other. Windows that hold an impact (a sample within
+``learning_fell_margin`` of the fell, or a period the controller took an impact in) are left
+out; longer windows average the velocity noise (``θ'`` enters as a difference).
+
+**Pick to pick** (the lifted model): at the end of each pick the normal equations of the
+pick's windows give the least-squares fit ``p̂_n``; the estimate moves a fraction λ
+(``learning_gain``) of the way there and is clamped to the bounds:
+
+    p[n+1] = sat(p[n] + λ (p̂_n - p[n]))
+
+With exact data ``p̂_n = p*`` (the truth), so the error ``e[n] = p[n] - p*`` obeys
+``e[n+1] = (1 - λ) e[n]``: it shrinks monotonically by ``1 - λ`` a pick for any
+``0 < λ ≤ 1`` (the clamp is a projection on a box holding p*, which only shortens the
+error). With noisy data ``p̂_n = p* + w_n`` and the estimate is a first-order low-pass of the
+fits: variance ``λ / (2 - λ)`` of that of one pick's fit. docs/control.md ("Learning the
+loom") gives the numbers and the closed-loop check over the bounds.
+
+**Frozen** (no data taken, the pick's fit discarded): while not running, in a pick whose
+shaft speed changes by more than 0.1 % (run-up, speed change), in a pick with lost states
+(:meth:`ModelLearner.lost`) and in a pick whose fit is ill-conditioned. **Reset** to the given
+values by :meth:`ModelLearner.reset` (a controller restart).
+
+This module imports nothing from ROS. Hot path: plain floats.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from beatup_control.params import LearningParams
+
+__all__ = ['ModelLearner']
+
+#: A pick's shaft speed may vary by this fraction and still count as steady.
+SPEED_TOLERANCE = 1e-3
+#: Fewest regression windows for a pick's fit.
+MIN_ROWS = 20
+#: Smallest reciprocal condition number of the scaled normal equations accepted.
+MIN_RCOND = 1e-6
+
+
+class ModelLearner:
+    """Least-squares estimates of J, c, K, pick by pick (see the module docstring).
+
+    Parameters
+    ----------
+    inertia, damping, stiffness : float
+        The values the controller was given (the start and the centre of the bounds).
+    period : float
+        Control period T [s].
+    params : LearningParams
+        Gain, window and bounds.
+
+    """
+
+    def __init__(self, inertia: float, damping: float, stiffness: float, period: float,
+                 params: LearningParams) -> None:
+        self.given = (float(inertia), float(damping), float(stiffness))
+        self._T = float(period)
+        self.params = params
+        self.picks_learned = 0
+        """Picks whose fit moved the estimate."""
+        self.picks_frozen = 0
+        """Picks left out (speed change, lost states, too few windows, ill-conditioned)."""
+        self.last_fit: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+        """The last pick's least-squares fit (J, c, K)."""
+        self.reset()
+
+    @property
+    def params(self) -> LearningParams:
+        """The learning parameters in force."""
+        return self._params
+
+    @params.setter
+    def params(self, params: LearningParams) -> None:
+        self._params = params
+        self._m = int(params.learning_window)
+        self._clear_window()
+
+    def reset(self) -> None:
+        """Forget everything learned: the estimate is the given values again."""
+        self.estimate = self.given
+        """(J, c, K) in use."""
+        self._clear_pick()
+        self._pick = None
+        self._speed0 = math.nan
+        self._frozen = True
+
+    def _clear_window(self) -> None:
+        self._th: list[float] = []
+        self._om: list[float] = []
+        self._area: list[float] = []  # trapezoid ∫θ dt of each period of the window
+        self._imp: list[float] = []   # T u of each period
+        self._u_last = math.nan
+        self._theta_last = math.nan
+        self._omega_last = math.nan
+
+    def _clear_pick(self) -> None:
+        self._n = np.zeros((3, 3))
+        self._b = np.zeros(3)
+        self._rows = 0
+        self._clear_window()
+
+    def lost(self) -> None:
+        """States were lost: the window restarts and the pick's data is discarded."""
+        self._frozen = True
+        self._clear_window()
+
+    def interrupt(self) -> None:
+        """Start a new window: the free motion was interrupted (an impact, a state not taken)."""
+        self._clear_window()
+
+    def sample(self, theta: float, omega: float, applied: float, valid: bool) -> None:
+        """Take the measured state and the torque about to be applied over the next period.
+
+        ``valid``: the period that ended at this state was free motion (no impact in it,
+        not near the fell, the controller running).
+        """
+        if not valid:
+            self._clear_window()
+            return
+        if math.isnan(self._u_last):  # a clean state: a window starts here
+            self._theta_last, self._omega_last, self._u_last = theta, omega, applied
+            self._th.append(theta)
+            self._om.append(omega)
+            return
+        T = self._T
+        self._area.append(0.5 * T * (self._theta_last + theta))
+        self._imp.append(T * self._u_last)
+        self._th.append(theta)
+        self._om.append(omega)
+        self._theta_last, self._omega_last, self._u_last = theta, omega, applied
+        m = self._m
+        if len(self._area) > m:
+            del self._area[0], self._imp[0], self._th[0], self._om[0]
+        if len(self._area) == m:
+            phi0 = self._om[-1] - self._om[0]
+            phi1 = self._th[-1] - self._th[0]
+            phi2 = math.fsum(self._area)
+            y = math.fsum(self._imp)
+            n, b = self._n, self._b
+            row = (phi0, phi1, phi2)
+            for i in range(3):
+                b[i] += row[i] * y
+                for j in range(3):
+                    n[i, j] += row[i] * row[j]
+            self._rows += 1
+
+    def pick(self, pick: int, shaft_speed: float, running: bool) -> bool:
+        """Follow the shaft; at a new pick, learn from the one that ended; True if moved."""
+        if self._pick is None or pick != self._pick:
+            moved = False
+            if self._pick is not None and running and not self._frozen:
+                moved = self._learn()
+            elif self._pick is not None:
+                self.picks_frozen += 1
+            self._pick = pick
+            self._speed0 = shaft_speed
+            self._frozen = not running or shaft_speed <= 0.0
+            self._clear_pick()
+            return moved
+        if not running or abs(shaft_speed - self._speed0) > SPEED_TOLERANCE * abs(self._speed0):
+            self._frozen = True
+        return False
+
+    def _learn(self) -> bool:
+        if self._rows < MIN_ROWS:
+            self.picks_frozen += 1
+            return False
+        scale = np.sqrt(np.diag(self._n))
+        if not np.all(scale > 0.0):
+            self.picks_frozen += 1
+            return False
+        a = self._n / np.outer(scale, scale)
+        if 1.0 / np.linalg.cond(a) < MIN_RCOND:
+            self.picks_frozen += 1
+            return False
+        fit = np.linalg.solve(a, self._b / scale) / scale
+        self.last_fit = (float(fit[0]), float(fit[1]), float(fit[2]))
+        lam = self._params.learning_gain
+        est = [e + lam * (f - e) for e, f in zip(self.estimate, self.last_fit)]
+        self.estimate = self.clamp(*est)
+        self.picks_learned += 1
+        return True
+
+    def clamp(self, inertia: float, damping: float, stiffness: float
+              ) -> tuple[float, float, float]:
+        """Return (J, c, K) within the bounds.
+
+        J and K within ``learning_range`` of the given values, c within
+        ``[0, 2 ζ sqrt(K J)]`` (at least up to the given c).
+        """
+        r = self._params.learning_range
+        j0, _, k0 = self.given
+        J = min(max(inertia, j0 * (1.0 - r)), j0 * (1.0 + r))
+        K = min(max(stiffness, k0 * (1.0 - r)), k0 * (1.0 + r))
+        c_max = 2.0 * self._params.learning_max_damping_ratio * math.sqrt(K * J)
+        c = min(max(damping, 0.0), max(c_max, self.given[1]))
+        return J, c, K
+
+    def summary(self) -> dict[str, str]:
+        """Return the learning state as key/value text, for /diagnostics."""
+        J, c, K = self.estimate
+        fj, fc, fk = self.last_fit
+        return {
+            'learning inertia [kg*m^2]': f'{J:.6g}',
+            'learning damping [N*m*s/rad]': f'{c:.6g}',
+            'learning stiffness [N*m/rad]': f'{K:.6g}',
+            'learning last fit (J c K)': f'{fj:.6g} {fc:.6g} {fk:.6g}',
+            'learning picks learned': str(self.picks_learned),
+            'learning picks frozen': str(self.picks_frozen),
+        }
