@@ -121,9 +121,10 @@ def bag_metrics(data: BagData, settle_fraction: float = 0.05,
 
 
 def bag_summary(data: BagData, metrics: PickMetrics, skip: int = 10) -> Summary:
-    """The :class:`Summary` of one bag: the set velocity is the controller's
-    ``beat_up_velocity`` on /diagnostics (else the default), from rest when the first
-    state's shaft speed is zero.
+    """Return the :class:`Summary` of one bag.
+
+    The set velocity is the controller's ``beat_up_velocity`` on /diagnostics (else the
+    default); the run started from rest when the first state's shaft speed is zero.
     """
     v_set = data.diagnostic_float('beat_up_velocity [rad/s]')
     if v_set is None:
