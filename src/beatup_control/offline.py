@@ -23,7 +23,9 @@ from __future__ import annotations
 import argparse
 from collections.abc import Callable, Sequence
 import dataclasses
+import json
 import math
+from pathlib import Path
 import sys
 import time
 from typing import Any, Protocol
@@ -35,9 +37,10 @@ from beatup_control.controller import BeatupController
 from beatup_control.metrics import GOALS, PickMetrics, Summary, goals, pick_metrics, summarize
 from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_sim.model import TWO_PI, BeaterParams, ImpactRecord, LoomModel, ShaftParams
+from beatup_sim.ros.node_params import LoomNodeParams
 
 __all__ = ['Run', 'run', 'model_substeps', 'compare', 'markdown_table', 'main', 'SensorLike',
-           'ROWS', 'format_value']
+           'ROWS', 'format_value', 'assignments', 'run_record', 'SENSOR_NAMES']
 
 
 class SensorLike(Protocol):
@@ -272,16 +275,92 @@ def compare(picks_per_minute: float, picks: int, run_up_time: float = 0.0,
             modes: Sequence[str] = ('closed_loop', 'feedforward_only'),
             beater: BeaterParams | None = None, profile: ProfileParams | None = None,
             feedback: FeedbackParams | None = None,
-            progress: Callable[[str, int, int], None] | None = None) -> dict[str, Run]:
-    """Run the same scenario in each mode; return the runs by mode."""
+            progress: Callable[[str, int, int], None] | None = None,
+            controller_beater: BeaterParams | None = None,
+            learning: LearningParams | None = None,
+            sensor: Callable[[], SensorLike | None] | None = None) -> dict[str, Run]:
+    """Run the same scenario in each mode; return the runs by mode.
+
+    ``beater`` is the loom's truth, ``controller_beater`` what the controller is told (default
+    the truth); ``sensor`` makes a fresh sensor for each run (the same seed, the same noise).
+    """
     shaft = ShaftParams(picks_per_minute=picks_per_minute, run_up_time=run_up_time)
     feedback = feedback or FeedbackParams()
     out = {}
     for mode in modes:
         cb = None if progress is None else (lambda p, n, m=mode: progress(m, p, n))
         out[mode] = run(beater, shaft, profile, replace(feedback, mode=mode), picks=picks,
-                        progress=cb)
+                        progress=cb, controller_beater=controller_beater, learning=learning,
+                        sensor=None if sensor is None else sensor())
     return out
+
+
+#: ``--plant`` names besides the BeaterParams fields: the loom node's sensor settings.
+SENSOR_NAMES = ('encoder_counts', 'velocity_noise', 'seed')
+
+
+def _convert(default: Any, text: str, name: str) -> Any:
+    if isinstance(default, bool):
+        if text.lower() not in ('true', 'false', '1', '0'):
+            raise ValueError(f'{name}: {text!r} is not a bool (true or false)')
+        return text.lower() in ('true', '1')
+    if isinstance(default, int):
+        return int(text)
+    if isinstance(default, float):
+        return float(text)
+    return text
+
+
+def assignments(items: Sequence[str], groups: dict[str, Any]) -> dict[str, Any]:
+    """Apply ``NAME=VALUE`` items to the parameter sets ``groups`` (by name); return them.
+
+    Each name must be a field of exactly one group; the value is converted to the field's
+    type and the changed set validated (:class:`~beatup_common.schema.ParameterError`).
+    """
+    changes: dict[str, dict[str, Any]] = {g: {} for g in groups}
+    for item in items:
+        name, sep, text = item.partition('=')
+        name = name.strip()
+        if not sep:
+            raise ValueError(f'{item!r} is not NAME=VALUE')
+        owner = [g for g, obj in groups.items()
+                 if name in {f.name for f in dataclasses.fields(obj)}]
+        if not owner:
+            known = sorted(f.name for obj in groups.values() for f in dataclasses.fields(obj))
+            raise ValueError(f'unknown parameter {name!r}; known: {", ".join(known)}')
+        g = owner[0]
+        changes[g][name] = _convert(getattr(groups[g], name), text.strip(), name)
+    return {g: replace(obj, **changes[g]) if changes[g] else obj for g, obj in groups.items()}
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, (float, np.floating)):
+        v = float(value)
+        return None if math.isnan(v) else ('inf' if v == math.inf else '-inf'
+                                           if v == -math.inf else v)
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [_jsonable(v) for v in value]
+    return value
+
+
+def run_record(r: Run, torque_limit: float | None = None) -> dict[str, Any]:
+    """Return ``{'summary', 'goals', 'per_pick', 'learning'}`` of a run, JSON-ready.
+
+    Every per-pick metric as a list (NaN as null, an infinite settling time as ``"inf"``).
+    """
+    m = r.metrics()
+    s = summarize(m, set_velocity=r.profile.beat_up_velocity,
+                  from_rest=bool(r.shaft_speed.size and r.shaft_speed[0] == 0.0))
+    limit = r.beater.torque_limit if torque_limit is None else torque_limit
+    return _jsonable({'summary': s.as_dict(), 'goals': goals(s, limit),
+                      'per_pick': {f: getattr(m, f) for f in m._fields},
+                      'learning': r.learning or {}})
 
 
 def format_value(value: float, spec: str) -> str:
@@ -345,8 +424,38 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--run-up', type=float, default=1.0,
                         help='run-up time of the loom from rest [s]; 0 starts at speed (no '
                         'start from rest: the starting-mark goal is not met) (default 1)')
+    parser.add_argument('--plant', action='append', default=[], metavar='NAME=VALUE',
+                        help='the loom\'s truth (repeatable): a beater parameter '
+                        '(beater_inertia=0.0165, impact_model=newton, ...) or the sensor '
+                        '(encoder_counts, velocity_noise, seed); the controller is not told')
+    parser.add_argument('--set', action='append', default=[], metavar='NAME=VALUE',
+                        dest='settings', help='a controller parameter as the node takes it '
+                        '(repeatable): its model of the beater (beater_inertia, damping, ...), '
+                        'profile, feedback or learning (learning=false)')
+    parser.add_argument('--json', type=Path, metavar='PATH',
+                        help='also write summary, goals and per-pick metrics of every run')
     parser.add_argument('--quiet', action='store_true', help='no progress on stderr')
     args = parser.parse_args(argv)
+    try:
+        plant = assignments(args.plant, {'beater': BeaterParams(),
+                                         'sensor': LoomNodeParams()})
+        if any(n.partition('=')[0].strip() not in
+               {f.name for f in dataclasses.fields(BeaterParams)} | set(SENSOR_NAMES)
+               for n in args.plant):
+            raise ValueError(f'--plant takes the beater parameters and {", ".join(SENSOR_NAMES)}')
+        # The controller's model defaults to the shared /** values, not to the plant's truth.
+        mine = assignments(args.settings, {'beater': BeaterParams(), 'profile': ProfileParams(),
+                                           'feedback': FeedbackParams(),
+                                           'learning': LearningParams()})
+    except ValueError as err:
+        parser.error(str(err))
+    sens = plant['sensor']
+    sensor = None
+    if sens.encoder_counts or sens.velocity_noise:
+        from beatup_sim.sensor import Sensor
+
+        def sensor() -> SensorLike:
+            return Sensor(sens.encoder_counts, sens.velocity_noise, sens.seed)
 
     def progress(mode: str, pick: int, picks: int) -> None:
         if not args.quiet and (pick % 100 == 0 or pick == picks):
@@ -357,8 +466,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not args.quiet:
             print(f'{ppm:g} ppm, {args.picks} picks, run-up {args.run_up:g} s',
                   file=sys.stderr, flush=True)
-        results[f'{ppm:g} ppm'] = compare(ppm, args.picks, args.run_up, progress=progress)
-    print(markdown_table(results, BeaterParams().torque_limit), end='')
+        results[f'{ppm:g} ppm'] = compare(
+            ppm, args.picks, args.run_up, beater=plant['beater'], profile=mine['profile'],
+            feedback=mine['feedback'], progress=progress, controller_beater=mine['beater'],
+            learning=mine['learning'], sensor=sensor)
+    print(markdown_table(results, plant['beater'].torque_limit), end='')
+    if args.json is not None:
+        doc = {'plant': args.plant, 'set': args.settings, 'picks': args.picks,
+               'run_up': args.run_up,
+               'runs': {name: {mode: run_record(r) for mode, r in runs.items()}
+                        for name, runs in results.items()}}
+        args.json.write_text(json.dumps(doc, indent=1, allow_nan=False) + '\n')
     return 0
 
 

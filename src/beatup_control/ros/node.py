@@ -85,7 +85,7 @@ from beatup_common.schema import ParameterError
 from beatup_control.controller import BeatupController, Flags
 from beatup_control.design import DesignRefused, design
 from beatup_control.online import PickLog, RingStats
-from beatup_control.params import FeedbackParams, ProfileParams
+from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_control.profile import InfeasibleProfile, nominal_drrd
 from beatup_control.ros.node_params import ControllerNodeParams
 from beatup_sim.model import BeaterParams, ShaftParams
@@ -100,7 +100,8 @@ _FAILURE = TransitionCallbackReturn.FAILURE
 
 def _groups() -> dict[str, Any]:
     return {'beater': BeaterParams(), 'shaft': ShaftParams(), 'profile': ProfileParams(),
-            'feedback': FeedbackParams(), 'node': ControllerNodeParams()}
+            'feedback': FeedbackParams(), 'learning': LearningParams(),
+            'node': ControllerNodeParams()}
 
 
 class BeatupControllerNode(LifecycleNode):
@@ -214,6 +215,8 @@ class BeatupControllerNode(LifecycleNode):
         if feedback_changed:
             report = ctl.redesign(feedback, designed)
             self._log_report(report, 're-designed')
+        if new['learning'] != old['learning']:
+            ctl.set_learning(new['learning'])
 
     @property
     def parameters(self) -> dict[str, Any]:
@@ -240,7 +243,8 @@ class BeatupControllerNode(LifecycleNode):
         g = self._params.groups
         try:
             self.controller = BeatupController(g['beater'], g['profile'], g['feedback'],
-                                               shaft_speed=self._check_speed(g['shaft']))
+                                               shaft_speed=self._check_speed(g['shaft']),
+                                               learning=g['learning'])
         except (DesignRefused, InfeasibleProfile) as err:
             self.get_logger().error(f'configure refused: {err}')
             return _FAILURE
@@ -472,6 +476,12 @@ class BeatupControllerNode(LifecycleNode):
             values['state'] = ctl.state
             values['mode'] = ctl.feedback.mode
             values['beat_up_velocity [rad/s]'] = ctl.profile.beat_up_velocity
+            values['learning'] = str(ctl.learning.learning)
+            J, c, K = ctl.model
+            values.update({'model inertia [kg*m^2]': J, 'model damping [N*m*s/rad]': c,
+                           'model stiffness [N*m/rad]': K})
+            if ctl.learner is not None:
+                values.update(ctl.learner.summary())
             values.update(ctl.report.summary())
             values.update({f'count_{k}': v for k, v in ctl.counters.items()})
         m = self._log.completed()

@@ -16,6 +16,7 @@ Usage: ``ros2 run beatup beatup_demo [--picks N] [--ppm PPM] [--seed S] [-o DIR]
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import gc
 import multiprocessing
@@ -31,15 +32,20 @@ import rclpy
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
+import yaml
 
 from beatup_common.config import config_file
 from beatup_common.interfaces import IMPACT, JOINT_STATES, QOS
 from beatup_common.ros.executors import make_executor
+from beatup_control.offline import SENSOR_NAMES, assignments
+from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_control.ros.node import BeatupControllerNode
+from beatup_control.ros.node_params import ControllerNodeParams
 from beatup_control.tools.record import DEFAULT_TOPICS, BagRecorder
 from beatup_control.tools.report import write_report
-from beatup_sim.model import TWO_PI
+from beatup_sim.model import TWO_PI, BeaterParams
 from beatup_sim.ros.node import LoomSimNode
+from beatup_sim.ros.node_params import LoomNodeParams
 from beatup_sim.tools.paper_cli import table1
 
 __all__ = ['main', 'run_scenario', 'MODES']
@@ -105,12 +111,38 @@ def _params_files() -> list[str]:
     return args
 
 
+def plant_and_settings(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Return ``--plant`` (the loom's own values) and ``--set`` (the controller's), typed.
+
+    Raises ValueError for an unknown name, a value of the wrong type or out of range.
+    """
+    beater_names = {f.name for f in dataclasses.fields(BeaterParams)}
+    plant_names = beater_names | set(SENSOR_NAMES)
+    for item in args.plant:
+        name = item.partition('=')[0].strip()
+        if name not in plant_names:
+            raise ValueError(f'--plant {name!r}: the loom\'s truth is a beater parameter or '
+                             f'one of {", ".join(SENSOR_NAMES)}')
+    loom = assignments(args.plant, {'beater': BeaterParams(), 'node': LoomNodeParams()})
+    ctl = assignments(args.settings, {
+        'beater': BeaterParams(), 'profile': ProfileParams(), 'feedback': FeedbackParams(),
+        'learning': LearningParams(), 'node': ControllerNodeParams()})
+
+    def changed(items: list[str], groups: dict[str, Any]) -> dict[str, Any]:
+        names = [i.partition('=')[0].strip() for i in items]
+        return {n: getattr(g, n) for n in names for g in groups.values()
+                if n in {f.name for f in dataclasses.fields(g)}}
+    return changed(args.plant, loom), changed(args.settings, ctl)
+
+
 def _overrides(args: argparse.Namespace, control_mode: str) -> tuple[dict, dict]:
     """Return the (loom, controller) parameter overrides of one run."""
     physics = {'picks_per_minute': float(args.ppm), 'run_up_time': float(args.run_up_time)}
+    plant, settings = plant_and_settings(args)
     loom = {**physics, 'mode': 'realtime' if args.realtime else 'lockstep',
-            'seed': int(args.seed)}
-    controller = {**physics, 'mode': control_mode, 'use_sim_time': not args.realtime}
+            'seed': int(args.seed), **plant}
+    controller = {**physics, **settings, 'mode': control_mode,
+                  'use_sim_time': not args.realtime}
     return loom, controller
 
 
@@ -143,10 +175,10 @@ def run_scenario(args: argparse.Namespace, control_mode: str, bag: Path,
             # messages in about one run in four. The controller's first commands can still
             # reach the loom before the recorder has matched them (DDS discovery across
             # processes gives no order): the demo warns when a bag is short.
-            procs.append(_spawn('loom_sim', loom_p))
+            procs.append(_spawn('loom_sim', loom_p, bag.parent))
             _spin_until(executor, lambda: heard(JOINT_STATES) > 0 and heard(IMPACT) > 0,
                         30.0, 'the loom')
-            procs.append(_spawn('beatup_controller', ctl_p))
+            procs.append(_spawn('beatup_controller', ctl_p, bag.parent))
         else:
             sim = LoomSimNode(context=ctx, cli_args=_params_files(),
                               parameter_overrides=_parameters(loom_p))
@@ -190,12 +222,26 @@ def _parameters(values: dict[str, Any]) -> list[Parameter]:
     return [Parameter(name, value=value) for name, value in values.items()]
 
 
-def _spawn(executable: str, params: dict[str, Any]) -> subprocess.Popen:
+def _spawn(executable: str, params: dict[str, Any], folder: Path | None = None
+           ) -> subprocess.Popen:
+    """Start a node as its own process with ``params`` over the parameter files.
+
+    The values are written to ``folder/<executable>.yaml`` under the fully qualified node name
+    (``/loom_sim:``), given after loom.yaml: a key that first appears after ``/**`` wins over
+    it, so the loom's truth and the controller's own model can differ. (``-p name:=value``
+    joins ``/**``, which both nodes read, and ``-p node:name:=value`` joins the node's block
+    of controller.yaml or loom.yaml, which ``/**`` overrides.)
+    """
     module = {'loom_sim': 'beatup_sim.ros.node', 'beatup_controller': 'beatup_control.ros.node'}
     cmd = [sys.executable, '-m', module[executable], *_params_files()]
-    for name, value in params.items():
-        text = str(value).lower() if isinstance(value, bool) else str(value)
-        cmd += ['-p', f'{name}:={text}']
+    if folder is not None:
+        path = folder / f'{executable}.yaml'
+        path.write_text(yaml.safe_dump({f'/{executable}': {'ros__parameters': params}}))
+        cmd += ['--params-file', str(path)]
+    else:
+        for name, value in params.items():
+            text = str(value).lower() if isinstance(value, bool) else str(value)
+            cmd += ['-p', f'{name}:={text}']
     return subprocess.Popen(cmd, env=os.environ.copy(), stdout=subprocess.DEVNULL)
 
 
@@ -238,6 +284,14 @@ def parser() -> argparse.ArgumentParser:
                    help='run on the wall clock at 1 kHz instead of in lockstep')
     p.add_argument('--processes', action='store_true',
                    help='run loom_sim and beatup_controller as separate processes over DDS')
+    p.add_argument('--plant', action='append', default=[], metavar='NAME=VALUE',
+                   help='the loom\'s truth (repeatable): a beater parameter of loom_sim '
+                   '(beater_inertia=0.0165, impact_model=newton, ...) or its sensor '
+                   '(encoder_counts, velocity_noise, seed); the controller is not told')
+    p.add_argument('--set', action='append', default=[], metavar='NAME=VALUE',
+                   dest='settings', help='a beatup_controller parameter (repeatable): its '
+                   'own model of the beater (beater_inertia, damping, ...), profile, '
+                   'feedback or learning (learning=false)')
     p.add_argument('--timeout', type=float, default=600.0,
                    help='give up a run after this many seconds (default: %(default)s)')
     return p
@@ -248,6 +302,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     if args.picks < 1:
         parser().error('--picks must be at least 1')
+    try:
+        plant_and_settings(args)
+    except ValueError as err:
+        parser().error(str(err))
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     stamp = datetime.datetime.now().strftime('%Y%m%d-%H%M%S')
     out = args.output or Path('runs') / stamp
@@ -255,7 +313,11 @@ def main(argv: list[str] | None = None) -> int:
     print(table1())
     clock = 'realtime' if args.realtime else 'lockstep'
     where = 'separate processes' if args.processes else 'one process'
-    print(f'\n{args.picks} picks at {args.ppm:g} ppm, {clock}, {where}; output {out}')
+    print(f'\n{args.picks} picks at {args.ppm:g} ppm, run-up {args.run_up_time:g} s, {clock}, '
+          f'{where}; output {out}')
+    if args.plant or args.settings:
+        print(f'loom truth: {" ".join(args.plant) or "as loom.yaml"}; controller: '
+              f'{" ".join(args.settings) or "as controller.yaml and loom.yaml"}')
     t0 = time.monotonic()
     bags = [out / mode for mode in MODES]
     for mode, run in zip(MODES, run_all(args, bags)):
