@@ -1,0 +1,190 @@
+"""Learning the loom: the least-squares model pick by pick, its freezes, and the goals it wins."""
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+
+from beatup_control.controller import BeatupController
+from beatup_control.learning import ModelLearner
+from beatup_control.metrics import GOALS, goals
+from beatup_control.offline import main, run
+from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
+from beatup_sim.model import BeaterParams, LoomModel, ShaftParams
+
+NOMINAL = BeaterParams()
+J0 = NOMINAL.inertia
+#: The loom 30 % heavier than the controller is told.
+HEAVY = dataclasses.replace(NOMINAL, beater_inertia=NOMINAL.beater_inertia + 0.3 * J0)
+OFF = LearningParams(learning=False)
+T = 1e-3
+
+
+def free_motion(beater, picks=3, samples=200, seed=0):
+    """Free motion of the model under a torque rich in J, c and K terms, state per period."""
+    model = LoomModel(dataclasses.replace(beater, fell_position=1.5, max_displacement=1.5),
+                      ShaftParams(), T / 2)
+    rng = np.random.default_rng(seed)
+    u = 5.0 * np.sin(2 * np.pi * 7 * T * np.arange(picks * samples)) + rng.normal(
+        0, 1.0, picks * samples)
+    states = []
+    for k in range(picks * samples):
+        states.append((model.theta, model.omega, u[k]))
+        model.step(u[k])
+        model.step(u[k])
+    return states
+
+
+def feed(learner, states, samples=200, speed=31.4):
+    """Hand the states to the learner as the controller does: torque held over the next."""
+    for k, (th, om, u) in enumerate(states):
+        learner.pick(k // samples, speed, True)
+        learner.sample(th, om, u, True)
+    learner.pick(len(states) // samples, speed, True)
+
+
+def test_one_pick_of_exact_data_fits_the_truth():
+    learner = ModelLearner(NOMINAL.inertia, NOMINAL.damping, NOMINAL.shaft_stiffness, T,
+                           LearningParams(learning_gain=1.0))
+    feed(learner, free_motion(HEAVY, picks=2))
+    j, c, k = learner.last_fit
+    # the regression is the physics (trapezoid ∫θ dt, 1e-4 of the torque term)
+    assert j == pytest.approx(HEAVY.inertia, rel=1e-3)
+    assert k == pytest.approx(HEAVY.shaft_stiffness, rel=1e-3)
+    assert c == pytest.approx(HEAVY.damping, abs=2e-3)
+    assert learner.estimate == pytest.approx(learner.last_fit)  # λ = 1: in one pick
+
+
+def test_the_error_shrinks_by_one_minus_the_gain_each_pick():
+    lam = 0.3
+    learner = ModelLearner(NOMINAL.inertia, NOMINAL.damping, NOMINAL.shaft_stiffness, T,
+                           LearningParams(learning_gain=lam))
+    states = free_motion(HEAVY, picks=6)
+    errors = []
+    for n in range(6):
+        feed(learner, states[n * 200:(n + 1) * 200])
+        errors.append(learner.estimate[0] - HEAVY.inertia)
+    # the first pick is the pick the learner first saw: 5 updates
+    ratios = np.array(errors[1:]) / np.array(errors[:-1])
+    np.testing.assert_allclose(ratios, 1 - lam, rtol=2e-2)
+
+
+def test_bounds_hold_the_estimate():
+    p = LearningParams(learning_range=0.1)
+    learner = ModelLearner(NOMINAL.inertia, NOMINAL.damping, NOMINAL.shaft_stiffness, T, p)
+    feed(learner, free_motion(HEAVY, picks=4))
+    assert learner.estimate[0] == pytest.approx(1.1 * NOMINAL.inertia)  # J 30 % off: clamped
+
+
+def test_frozen_while_the_speed_changes_and_after_lost_states():
+    learner = ModelLearner(NOMINAL.inertia, NOMINAL.damping, NOMINAL.shaft_stiffness, T,
+                           LearningParams())
+    states = free_motion(HEAVY, picks=2)
+    for k, (th, om, u) in enumerate(states):
+        learner.pick(k // 200, 31.4 + 0.01 * k, True)  # a run-up
+        learner.sample(th, om, u, True)
+    learner.pick(2, 31.4, True)
+    assert learner.picks_learned == 0 and learner.estimate == learner.given
+    learner = ModelLearner(NOMINAL.inertia, NOMINAL.damping, NOMINAL.shaft_stiffness, T,
+                           LearningParams())
+    for k, (th, om, u) in enumerate(states[:200]):
+        learner.pick(0, 31.4, True)
+        learner.sample(th, om, u, True)
+        if k == 100:
+            learner.lost()
+    learner.pick(1, 31.4, True)
+    assert learner.picks_learned == 0 and learner.picks_frozen == 1
+    # not running: nothing learned either
+    feed(learner, states, speed=31.4)
+    assert learner.picks_learned > 0
+    learner.reset()
+    assert learner.estimate == learner.given
+
+
+@pytest.fixture(scope='module')
+def heavy_runs():
+    """600 ppm, the loom 30 % heavier than the controller is told: off and on."""
+    shaft = ShaftParams(picks_per_minute=600.0, run_up_time=1.0)
+    return {on: run(HEAVY, shaft, picks=80, controller_beater=NOMINAL,
+                    learning=LearningParams(learning=on)) for on in (False, True)}
+
+
+def test_a_wrong_model_fails_the_goals_and_learning_wins_them_within_50_picks(heavy_runs):
+    off, on = heavy_runs[False], heavy_runs[True]
+    m_off, m_on = off.metrics(), on.metrics()
+    from beatup_control.metrics import PickMetrics, summarize
+    late = slice(50, None)
+
+    def last(m):
+        return summarize(PickMetrics(*(x[late] for x in m)), set_velocity=3.0)
+    s_off, s_on = last(m_off), last(m_on)
+    g_off, g_on = goals(s_off, 40.0), goals(s_on, 40.0)
+    # learning off: the impact is 25 % fast and the re-plan never settles within 1/4 pick
+    assert s_off.impact_velocity_mean > 3.6 and s_off.settling_max > 0.4
+    assert not g_off[GOALS[1]]
+    # learning on: every goal but the starting mark (this window starts at speed) holds
+    assert all(g_on[g] for g in GOALS[:5]), g_on
+    assert s_on.impact_velocity_mean == pytest.approx(3.0, rel=0.01)
+    assert on.learning['model'][0] == pytest.approx(HEAVY.inertia, rel=0.01)
+    assert off.learning['model'][0] == NOMINAL.inertia
+    # a start from rest with the wrong model leaves a mark the learning takes away later
+    assert off.summary().starting_mark > 0.02
+
+
+def test_the_demand_fails_the_torque_goal_when_the_limit_is_tight(heavy_runs):
+    """The same wrong model, the drive limited to 35 N·m: the feedback asks for more."""
+    tight = dataclasses.replace(HEAVY, torque_limit=35.0)
+    shaft = ShaftParams(picks_per_minute=600.0, run_up_time=1.0)
+    r = run(tight, shaft, picks=30, controller_beater=dataclasses.replace(
+        NOMINAL, torque_limit=35.0), learning=OFF)
+    s = r.summary()
+    assert s.saturated_share > 0.0 and s.torque_peak == pytest.approx(35.0)
+    assert not goals(s, 35.0)[GOALS[4]]
+
+
+def test_learning_switches_on_and_off_from_the_given_model():
+    ctrl = BeatupController(NOMINAL, ProfileParams(), FeedbackParams(), learning=OFF)
+    assert ctrl.learner is None
+    ctrl.set_learning(LearningParams())
+    assert ctrl.learner is not None and ctrl.model == (NOMINAL.inertia, NOMINAL.damping,
+                                                       NOMINAL.shaft_stiffness)
+    ctrl.set_learning(OFF)
+    assert ctrl.learner is None
+
+
+def test_restart_forgets_what_was_learned(heavy_runs):
+    shaft = ShaftParams(picks_per_minute=600.0, run_up_time=1.0)
+    restarted = {}
+
+    def hook(k, ctrl, model):
+        if model.shaft.pick == 40 and not restarted:
+            restarted['before'] = ctrl.model
+            ctrl.restart()
+            restarted['after'] = ctrl.model
+    run(HEAVY, shaft, picks=41, controller_beater=NOMINAL, hook=hook)
+    assert restarted['before'][0] == pytest.approx(HEAVY.inertia, rel=0.01)
+    assert restarted['after'][0] == NOMINAL.inertia
+
+
+def test_offline_cli_plant_set_and_json(tmp_path, capsys):
+    path = tmp_path / 'out.json'
+    assert main(['--ppm', '600', '--picks', '12', '--quiet', '--plant',
+                 f'beater_inertia={HEAVY.beater_inertia}', '--set', 'learning=false',
+                 '--json', str(path)]) == 0
+    doc = json.loads(path.read_text())
+    closed = doc['runs']['600 ppm']['closed_loop']
+    assert set(closed) >= {'summary', 'goals', 'per_pick'}
+    per = closed['per_pick']
+    for name in ('impact_velocity', 'settling_time', 'period', 'secondary_impacts',
+                 'torque_peak'):
+        assert len(per[name]) == 12
+    assert closed['learning']['model'][0] == NOMINAL.inertia  # not told the truth
+    assert closed['summary']['impact_velocity_mean'] > 3.3  # the heavy loom, unlearned
+    base = doc['runs']['600 ppm']['feedforward_only']
+    assert None in base['per_pick']['settling_time'] or 'inf' in base['per_pick'][
+        'settling_time']
+    assert math.isfinite(closed['summary']['torque_peak'])
+    with pytest.raises(SystemExit):
+        main(['--picks', '2', '--plant', 'weight_position=1'])  # not the loom's
