@@ -95,7 +95,7 @@ class Scenario:
 
 
 def window(m: PickMetrics, lo: int, hi: int) -> PickMetrics:
-    """Picks ``lo`` to ``hi - 1`` of the per-pick metrics."""
+    """Return picks ``lo`` to ``hi - 1`` of the per-pick metrics."""
     return PickMetrics(*(x[lo:hi] for x in m))
 
 
@@ -147,7 +147,7 @@ def _fmt(x: float, spec: str) -> str:
 
 
 def table(results: list[dict[str, Any]]) -> str:
-    """The markdown table: one row per case, speed and learning setting."""
+    """Return the markdown table: one row per case, speed and learning setting."""
     head = ('| loom (controller at the nominal defaults) | ppm | learning | picks 50-399: '
             'settling max [pick] | CV [%] | growth | failed | first start: mark [%] | '
             'restart: mark [%] | restart: failed | speed change 300->600: failed (from 20 '
