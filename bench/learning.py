@@ -41,15 +41,21 @@ import numpy as np
 
 from beatup_control.metrics import GOALS, PickMetrics, goals, summarize
 from beatup_control.offline import run
-from beatup_control.params import LearningParams
+from beatup_control.params import FeedbackParams, LearningParams
 from beatup_sim.model import BeaterParams, ShaftParams
 from beatup_sim.sensor import Sensor
 
 NOMINAL = BeaterParams()
 J0 = NOMINAL.inertia
 R = dataclasses.replace
-#: name -> (the loom's truth, sensor settings or None)
-CASES: dict[str, tuple[BeaterParams, tuple[int, float] | None]] = {
+#: The observer set for a real sensor (what commissioning would set, not learned): trust the
+#: model more (process_noise 0.1 N*m) and the angle as its quantisation (q / sqrt(12)).
+def _observer(counts: int) -> FeedbackParams:
+    return FeedbackParams(process_noise=0.1, position_noise=2 * math.pi / counts / math.sqrt(12))
+
+
+#: name -> (the loom's truth, sensor settings or None[, the controller's feedback])
+CASES: dict[str, tuple[Any, ...]] = {
     'nominal': (NOMINAL, None),
     'J +30 %': (R(NOMINAL, beater_inertia=NOMINAL.beater_inertia + 0.3 * J0), None),
     'J -30 %': (R(NOMINAL, beater_inertia=NOMINAL.beater_inertia - 0.3 * J0), None),
@@ -62,6 +68,10 @@ CASES: dict[str, tuple[BeaterParams, tuple[int, float] | None]] = {
     'newton e=0.7': (R(NOMINAL, impact_model='newton', restitution=0.7), None),
     'encoder 2^17, 0.05 rad/s': (NOMINAL, (2**17, 0.05)),
     'encoder 2^12, 0.05 rad/s': (NOMINAL, (2**12, 0.05)),
+    'encoder 2^17, 0.05 rad/s; observer set for it': (NOMINAL, (2**17, 0.05),
+                                                      _observer(2**17)),
+    'encoder 2^12, 0.05 rad/s; observer set for it': (NOMINAL, (2**12, 0.05),
+                                                      _observer(2**12)),
 }
 STOP_PICK, SPEED_PICK, LEARNED_FROM, SPEED_GRACE, RESTART_WINDOW = 400, 700, 50, 20, 100
 RUN_UP = 1.0
@@ -111,13 +121,14 @@ def check(m: PickMetrics, v_set: float, from_rest: bool, limit: float) -> dict[s
 
 def one(case: str, ppm: float, learning: bool, picks: int) -> dict[str, Any]:
     """Run one case at one speed, learning on or off; return the windows' numbers."""
-    truth, sensor = CASES[case]
+    truth, sensor, *rest = CASES[case]
+    feedback = rest[0] if rest else FeedbackParams()
     scen = Scenario(ppm, STOP_PICK, SPEED_PICK if ppm == 300.0 else None)
     t0 = time.perf_counter()
     r = run(truth, ShaftParams(picks_per_minute=ppm, run_up_time=RUN_UP), picks=picks,
             sensor=None if sensor is None else Sensor(sensor[0], sensor[1], 0),
             controller_beater=NOMINAL, learning=LearningParams(learning=learning),
-            hook=scen)
+            feedback=feedback, hook=scen)
     wall = time.perf_counter() - t0
     m = r.metrics()
     v_set, limit = r.profile.beat_up_velocity, truth.torque_limit
@@ -150,8 +161,8 @@ def table(results: list[dict[str, Any]]) -> str:
     """Return the markdown table: one row per case, speed and learning setting."""
     head = ('| loom (controller at the nominal defaults) | ppm | learning | picks 50-399: '
             'settling max [pick] | CV [%] | growth | failed | first start: mark [%] | '
-            'restart: mark [%] | restart: failed | speed change 300->600: failed (from 20 '
-            'picks on) |')
+            'restart: mark [%] (bound 1 %) | restart: failed | speed change 300->600: '
+            'failed (from 20 picks on) |')
     lines = [head, '|---|---:|---|---:|---:|---:|---|---:|---:|---|---|']
     for r in results:
         ls = r['learned']['summary']
@@ -186,8 +197,14 @@ def main(argv: list[str] | None = None) -> int:
                    metavar='CASE')
     p.add_argument('--out', type=Path, default=Path(__file__).parent / 'results'
                    / 'learning.md')
+    p.add_argument('--merge', action='store_true',
+                   help='keep the other runs of the existing JSON next to --out')
     args = p.parse_args(argv)
     results = []
+    kept = []
+    if args.merge and args.out.with_suffix('.json').exists():
+        kept = [r for r in json.loads(args.out.with_suffix('.json').read_text())
+                if r['case'] not in args.cases or r['ppm'] not in args.ppm]
     total = len(args.cases) * len(args.ppm) * 2
     t0 = time.perf_counter()
     for case in args.cases:
@@ -201,9 +218,12 @@ def main(argv: list[str] | None = None) -> int:
                       f'{100 * r["restart"]["summary"]["starting_mark"]:.2f} % '
                       f'({r["seconds"]:.1f} s; {time.perf_counter() - t0:.0f} s so far)',
                       file=sys.stderr, flush=True)
+    order = {c: i for i, c in enumerate(CASES)}
+    results = sorted(kept + results, key=lambda r: (order[r['case']], r['ppm'], r['learning']))
     text = table(results)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    cmd = 'python bench/learning.py' + ('' if argv is None else ' ' + ' '.join(argv))
+    cmd = 'python bench/learning.py' + ('' if not args.merge else
+                                        ' (then --merge --cases for the added cases)')
     args.out.write_text(f'<!-- produced by: {cmd} -->\n\n{text}')
     args.out.with_suffix('.json').write_text(json.dumps(_jsonable(results), indent=1) + '\n')
     print(text, end='')

@@ -1,6 +1,8 @@
 # The beat-up controller (`ros2 run beatup beatup_controller --ros-args --params-file
 # config/controller.yaml --params-file config/loom.yaml`): the physics it designs from
-# come from loom.yaml (`/**`), the same values the simulated loom uses. Every value is
+# come from loom.yaml (`/**`), the same values the simulated loom uses, unless a
+# `/beatup_controller:` block in a file given after loom.yaml sets its own (docs/control.md,
+# "The loom's truth and the controller's knowledge"); it learns J, c and K as it runs. Every value is
 # its dataclass default (tests/test_controller_node.py checks that). Give this file
 # before loom.yaml, so that `-p name:=value` on the command line wins over both (rcl applies
 # the blocks in the order their keys first appear, and `-p` joins the `/**` block).
@@ -35,6 +37,13 @@ beatup_controller:
     min_gain_margin: 6.0            # dB (live)
     min_phase_margin: 35.0          # deg (live)
     impact_detection: 1.0           # rad/s (live)
+    # learning (beatup_control.params.LearningParams)
+    learning: true                  # - (live)
+    learning_gain: 0.5              # - (live)
+    learning_window: 10             # periods (live)
+    learning_range: 0.5             # - (live)
+    learning_max_damping_ratio: 0.5 # - (live)
+    learning_fell_margin: 0.01      # rad (live)
     # node (beatup_control.ros.node_params.ControllerNodeParams)
     autostart: true                 # -
     state_timeout: 0.05             # s (live)

@@ -54,7 +54,7 @@ from beatup_common.ros import messages as ros_io
 from beatup_common.schema import markdown_table, specs
 from beatup_control.metrics import pick_metrics, summarize
 from beatup_control.offline import run as offline_run
-from beatup_control.params import FeedbackParams, ProfileParams
+from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_control.ros.node import BeatupControllerNode
 from beatup_control.ros.node_params import ControllerNodeParams
 from beatup_sim.model import TWO_PI, BeaterParams, ShaftParams
@@ -68,6 +68,8 @@ CONTROLLER_YAML = ROOT / 'config' / 'controller.yaml'
 PARAMS_FILES = ['--ros-args', '--params-file', str(CONTROLLER_YAML),
                 '--params-file', str(LOOM_YAML)]
 CONTROL_GROUPS = (ProfileParams, FeedbackParams, ControllerNodeParams)
+#: ... and the learning, in controller.yaml too (its README table is not rendered yet).
+YAML_GROUPS = (ProfileParams, FeedbackParams, LearningParams, ControllerNodeParams)
 T_NS = 1_000_000  # control period at the default 1 kHz [ns]
 PICKS = 100  # closed-loop run
 SKIP = 10  # start-up picks of issue 4
@@ -290,18 +292,23 @@ def run_loop(picks: int, sim_params=None, **ctl_params) -> Finished:
 
 def offline_of(run: Finished, picks: int):
     g = run.groups
-    return offline_run(g['beater'], g['shaft'], g['profile'], g['feedback'], picks=picks)
+    # the same learning setting as the node (on by default): the same code, the same bits
+    return offline_run(g['beater'], g['shaft'], g['profile'], g['feedback'], picks=picks,
+                       learning=g['learning'])
 
 
 def assert_same_metrics(mine, theirs) -> None:
     for field in mine._fields:
+        if field == 'demand_peak':
+            continue  # the unsaturated command is not on a topic; the offline run has it
         np.testing.assert_array_equal(getattr(mine, field), getattr(theirs, field),
                                       err_msg=field)
 
 
 def default_groups() -> dict:
     return {'beater': BeaterParams(), 'shaft': ShaftParams(), 'profile': ProfileParams(),
-            'feedback': FeedbackParams(), 'node': ControllerNodeParams()}
+            'feedback': FeedbackParams(), 'learning': LearningParams(),
+            'node': ControllerNodeParams()}
 
 
 # -- 1. the closed loop -----------------------------------------------------------------
@@ -713,7 +720,7 @@ def _controller_yaml() -> dict:
 
 def test_yaml_holds_every_controller_parameter_at_its_dataclass_default():
     params = _controller_yaml()
-    expected = {s.name: s.default for g in CONTROL_GROUPS for s in specs(g)}
+    expected = {s.name: s.default for g in YAML_GROUPS for s in specs(g)}
     assert params == expected
     for name, value in params.items():
         assert type(value) is type(expected[name]), name  # 1000.0, not 1000
@@ -727,9 +734,13 @@ def test_readme_holds_the_rendered_controller_parameter_table():
                              'markdown_table(ProfileParams, FeedbackParams, '
                              'ControllerNodeParams)')
     section = readme[readme.index('\n## beatup_controller'):]
+    # the learning's keys are documented with the learning, in docs/control.md
+    control = (ROOT / 'docs' / 'control.md').read_text()
+    learning = control[control.index('\n## Learning the loom'):]
     status = values_of(_status_of_a_configured_node())
     for key in status:
-        assert f'`{key}`' in section, f'/diagnostics key {key!r} is not in the README'
+        assert f'`{key}`' in section or f'`{key}`' in learning, (
+            f'/diagnostics key {key!r} is neither in the README nor in docs/control.md')
 
 
 def _status_of_a_configured_node():

@@ -213,13 +213,12 @@ class ModelLearner:
         return J, c, K
 
     def summary(self) -> dict[str, str]:
-        """Return the learning state as key/value text, for /diagnostics."""
-        J, c, K = self.estimate
+        """Return the learning state as key/value text, for /diagnostics.
+
+        The estimate in use is the controller's model, published with it.
+        """
         fj, fc, fk = self.last_fit
         return {
-            'learning inertia [kg*m^2]': f'{J:.6g}',
-            'learning damping [N*m*s/rad]': f'{c:.6g}',
-            'learning stiffness [N*m/rad]': f'{K:.6g}',
             'learning last fit (J c K)': f'{fj:.6g} {fc:.6g} {fk:.6g}',
             'learning picks learned': str(self.picks_learned),
             'learning picks frozen': str(self.picks_frozen),
