@@ -9,9 +9,8 @@ import sys
 
 import pytest
 
-from beatup_control.metrics import summarize
 from beatup_control.tools.bagdata import read_bag
-from beatup_control.tools.report import bag_metrics, metrics_table, physical_values
+from beatup_control.tools.report import bag_metrics, bag_summary, metrics_table, physical_values
 
 PICKS = 12
 
@@ -56,15 +55,34 @@ def test_printed_table_equals_the_table_computed_from_the_bags(demo):
     out, stdout, _ = demo
     labels = ['closed_loop', 'feedforward_only']
     datas = [read_bag(out / label) for label in labels]
-    summaries = [summarize(bag_metrics(d)) for d in datas]
     limits = [physical_values(d).torque_limit for d in datas]
+    summaries = [bag_summary(d, bag_metrics(d, torque_limit=lim))
+                 for d, lim in zip(datas, limits)]
     table = metrics_table(summaries, labels, limits).to_text()
     assert table in stdout
     # The closed loop's numbers from its bag: every pick beat up, repeatably, settled in the
     # pick and within the torque limit.
     closed = summaries[0]
+    assert closed.from_rest  # the demo runs up from rest by default
+    assert closed.saturated_share == 0.0
     assert closed.picks == PICKS and closed.picks_without_impact == 0
     assert closed.impact_velocity_cv <= 0.01
     assert closed.secondary_impacts == 0
     assert closed.settling_max <= 0.25
     assert closed.torque_peak <= limits[0]
+
+
+def test_plant_and_set_reach_one_node_each():
+    from beatup_control.tools.demo import _overrides, parser
+
+    args = parser().parse_args(['--plant', 'beater_inertia=0.0165', '--plant',
+                                'encoder_counts=4096', '--set', 'damping=0.05',
+                                '--set', 'learning=false'])
+    loom, ctl = _overrides(args, 'closed_loop')
+    assert loom['beater_inertia'] == 0.0165 and loom['encoder_counts'] == 4096
+    assert 'beater_inertia' not in ctl and 'damping' not in loom
+    assert ctl['damping'] == 0.05 and ctl['learning'] is False
+    for bad in (['--plant', 'weight_position=1'], ['--set', 'nonsense=1'],
+                ['--plant', 'beater_inertia=-1']):
+        with pytest.raises(ValueError):
+            _overrides(parser().parse_args(bad), 'closed_loop')
