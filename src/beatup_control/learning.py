@@ -37,9 +37,8 @@ This module imports nothing from ROS. Hot path: plain floats.
 
 from __future__ import annotations
 
+from collections import deque
 import math
-
-import numpy as np
 
 from beatup_control.params import LearningParams
 
@@ -49,8 +48,9 @@ __all__ = ['ModelLearner']
 SPEED_TOLERANCE = 1e-3
 #: Fewest regression windows for a pick's fit.
 MIN_ROWS = 20
-#: Smallest reciprocal condition number of the scaled normal equations accepted.
-MIN_RCOND = 1e-6
+#: Smallest determinant of the normal equations scaled to a unit diagonal that is accepted
+#: (1 for orthogonal regressors, 0 for dependent ones).
+MIN_DET = 1e-10
 
 
 class ModelLearner:
@@ -101,17 +101,17 @@ class ModelLearner:
         self._frozen = True
 
     def _clear_window(self) -> None:
-        self._th: list[float] = []
-        self._om: list[float] = []
-        self._area: list[float] = []  # trapezoid ∫θ dt of each period of the window
-        self._imp: list[float] = []   # T u of each period
+        m = self._m
+        self._th: deque[float] = deque(maxlen=m + 1)
+        self._om: deque[float] = deque(maxlen=m + 1)
+        self._area: deque[float] = deque(maxlen=m)  # trapezoid ∫θ dt of each period
+        self._imp: deque[float] = deque(maxlen=m)   # T u of each period
         self._u_last = math.nan
         self._theta_last = math.nan
-        self._omega_last = math.nan
 
     def _clear_pick(self) -> None:
-        self._n = np.zeros((3, 3))
-        self._b = np.zeros(3)
+        # the normal equations: the 6 entries of the symmetric 3x3 and the right-hand side
+        self._s = [0.0] * 9
         self._rows = 0
         self._clear_window()
 
@@ -133,31 +133,34 @@ class ModelLearner:
         if not valid:
             self._clear_window()
             return
+        th, om = self._th, self._om
         if math.isnan(self._u_last):  # a clean state: a window starts here
-            self._theta_last, self._omega_last, self._u_last = theta, omega, applied
-            self._th.append(theta)
-            self._om.append(omega)
+            self._theta_last, self._u_last = theta, applied
+            th.append(theta)
+            om.append(omega)
             return
         T = self._T
-        self._area.append(0.5 * T * (self._theta_last + theta))
-        self._imp.append(T * self._u_last)
-        self._th.append(theta)
-        self._om.append(omega)
-        self._theta_last, self._omega_last, self._u_last = theta, omega, applied
-        m = self._m
-        if len(self._area) > m:
-            del self._area[0], self._imp[0], self._th[0], self._om[0]
-        if len(self._area) == m:
-            phi0 = self._om[-1] - self._om[0]
-            phi1 = self._th[-1] - self._th[0]
-            phi2 = math.fsum(self._area)
-            y = math.fsum(self._imp)
-            n, b = self._n, self._b
-            row = (phi0, phi1, phi2)
-            for i in range(3):
-                b[i] += row[i] * y
-                for j in range(3):
-                    n[i, j] += row[i] * row[j]
+        area, imp = self._area, self._imp
+        area.append(0.5 * T * (self._theta_last + theta))
+        imp.append(T * self._u_last)
+        th.append(theta)
+        om.append(omega)
+        self._theta_last, self._u_last = theta, applied
+        if len(area) == self._m:
+            a = om[-1] - om[0]
+            b = th[-1] - th[0]
+            c = sum(area)
+            y = sum(imp)
+            s = self._s
+            s[0] += a * a
+            s[1] += a * b
+            s[2] += a * c
+            s[3] += b * b
+            s[4] += b * c
+            s[5] += c * c
+            s[6] += a * y
+            s[7] += b * y
+            s[8] += c * y
             self._rows += 1
 
     def pick(self, pick: int, shaft_speed: float, running: bool) -> bool:
@@ -181,16 +184,25 @@ class ModelLearner:
         if self._rows < MIN_ROWS:
             self.picks_frozen += 1
             return False
-        scale = np.sqrt(np.diag(self._n))
-        if not np.all(scale > 0.0):
+        s = self._s
+        if not (s[0] > 0.0 and s[3] > 0.0 and s[5] > 0.0):
             self.picks_frozen += 1
             return False
-        a = self._n / np.outer(scale, scale)
-        if 1.0 / np.linalg.cond(a) < MIN_RCOND:
+        # Scaled to a unit diagonal (a correlation matrix), solved by Cramer's rule: plain
+        # floats, a few µs at the pick boundary (numpy's cond and solve take ~50 µs here).
+        d0, d1, d2 = math.sqrt(s[0]), math.sqrt(s[3]), math.sqrt(s[5])
+        r01, r02, r12 = s[1] / (d0 * d1), s[2] / (d0 * d2), s[4] / (d1 * d2)
+        y0, y1, y2 = s[6] / d0, s[7] / d1, s[8] / d2
+        det = 1.0 + 2.0 * r01 * r02 * r12 - r01 * r01 - r02 * r02 - r12 * r12
+        if det < MIN_DET:
             self.picks_frozen += 1
             return False
-        fit = np.linalg.solve(a, self._b / scale) / scale
-        self.last_fit = (float(fit[0]), float(fit[1]), float(fit[2]))
+        a, b, c = r01, r02, r12
+        x0 = (y0 * (1.0 - c * c) - a * (y1 - c * y2) + b * (c * y1 - y2)) / det
+        x1 = ((y1 - c * y2) - y0 * (a - b * c) + b * (a * y2 - b * y1)) / det
+        x2 = ((y2 - c * y1) - a * (a * y2 - b * y1) + y0 * (a * c - b)) / det
+        fit = (x0 / d0, x1 / d1, x2 / d2)
+        self.last_fit = fit
         lam = self._params.learning_gain
         est = [e + lam * (f - e) for e, f in zip(self.estimate, self.last_fit)]
         self.estimate = self.clamp(*est)
