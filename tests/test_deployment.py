@@ -132,7 +132,9 @@ def loop_metrics(bag: Path, picks: int, namespace: str | None = None) -> PickMet
 
 def offline_metrics(ppm: float, picks: int) -> PickMetrics:
     m = offline_run(shaft=ShaftParams(picks_per_minute=ppm), picks=picks).metrics()
-    return m._replace(demand_peak=np.full(len(m), np.nan))  # a bag holds no demand
+    # a bag holds no demand (PickMetrics._replace trips over its __len__, the pick count)
+    return PickMetrics(*(np.full(len(m), np.nan) if f == 'demand_peak' else v
+                         for f, v in zip(PickMetrics._fields, m)))
 
 
 def assert_same_metrics(mine: PickMetrics, theirs: PickMetrics) -> float:
