@@ -18,6 +18,7 @@ from beatup_control.offline import ROWS
 from beatup_control.tools.bagdata import read_bag, read_bags
 from beatup_control.tools.report import (
     PLOTS,
+    STARTING_MARK_GOAL,
     format_value,
     main,
     normalised_jumps,
@@ -27,6 +28,7 @@ from beatup_control.tools.report import (
 from beatup_sim import paper
 
 PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
+MARK = 'starting mark: max dev. from the set velocity'
 
 
 @pytest.fixture(scope='module')
@@ -46,8 +48,10 @@ def report(bags, tmp_path_factory):
 
 def truth_summary(truth, skip=10):
     pm = pick_metrics(truth.t, truth.theta, truth.omega, truth.nominal_position,
-                      truth.nominal_velocity, truth.effort, truth.shaft_angle, truth.impacts)
-    return pm, summarize(pm, skip=skip)
+                      truth.nominal_velocity, truth.effort, truth.shaft_angle, truth.impacts,
+                      torque_limit=40.0)
+    return pm, summarize(pm, skip=skip, set_velocity=3.0,
+                         from_rest=bool(truth.shaft_speed[0] == 0.0))
 
 
 def test_bag_reads_back_into_the_arrays_it_was_written_from(bags):
@@ -189,12 +193,11 @@ def test_complete_bags_are_not_reported_partial(report):
     assert all(ok is not None for _, met in report.table.goals for ok in met)
 
 
-def hand_starting_mark(velocities):
-    """Largest |v - v_ss| / |v_ss|, v_ss the mean (fewer than 100 picks: all of them)."""
+def hand_starting_mark(velocities, v_set=3.0):
+    """Largest |v - v_set| / v_set over the picks with an impact (the set velocity 3 rad/s)."""
     v = np.asarray(velocities, dtype=float)
     v = v[np.isfinite(v)]
-    v_ss = v.mean()
-    return float(np.max(np.abs(v - v_ss)) / abs(v_ss))
+    return float(np.max(np.abs(v - v_set)) / v_set)
 
 
 @pytest.fixture(scope='module')
@@ -225,16 +228,16 @@ def test_bag_cut_mid_run_says_so_and_leaves_out_its_first_pick(partial):
     assert math.isnan(pm.peak_error[0]) and math.isnan(pm.torque_peak[0])
     np.testing.assert_allclose(pm.peak_error[1:], truth_pm.peak_error[3:], rtol=1e-12)
     # the starting mark of the complete part (picks 3-6), against the full run's picks 3-6
-    mark = result.table.value('starting mark: max dev. from steady state', 'mid_run')
+    mark = result.table.value(MARK, 'mid_run')
     assert mark == pytest.approx(100 * hand_starting_mark(truth_pm.impact_velocity[3:]),
                                  rel=1e-12)
-    full = result.table.value('starting mark: max dev. from steady state', 'full')
+    full = result.table.value(MARK, 'full')
     assert full == pytest.approx(100 * hand_starting_mark(truth_pm.impact_velocity), rel=1e-12)
     assert full > mark + 5  # picks 0-2 hold the run's worst deviation
     assert result.table.value('picks', 'mid_run') == 4
-    met = dict(result.table.goals)['no starting mark (<= 2 %)']
+    met = dict(result.table.goals)[STARTING_MARK_GOAL]
     assert met[0] is False and met[1] is None  # full: measured and missed; mid_run: n/a
-    assert '| goal: no starting mark (<= 2 %) |  | no | n/a |' in text
+    assert f'| goal: {STARTING_MARK_GOAL} |  | no | n/a |' in text
 
 
 def test_commands_three_picks_late_leave_those_picks_out(partial):
@@ -254,7 +257,9 @@ def test_commands_three_picks_late_leave_those_picks_out(partial):
     np.testing.assert_allclose(pm.peak_error[3:], truth_pm.peak_error[3:], rtol=1e-12)
     np.testing.assert_allclose(pm.torque_peak[3:], truth_pm.torque_peak[3:], rtol=1e-12)
     # every figure is that of picks 3-6 of the full run
-    want = summarize(truth_pm, complete=truth_pm.pick >= 3)
+    from_rest = bool(result.table.value('started from rest (1: yes)', 'full'))
+    want = summarize(truth_pm, set_velocity=3.0, from_rest=from_rest,
+                     complete=truth_pm.pick >= 3)
     for label, _unit, get, _spec in ROWS:
         got = result.table.value(label, 'commands_late')
         if isinstance(get(want), float) and math.isnan(get(want)):
@@ -262,11 +267,11 @@ def test_commands_three_picks_late_leave_those_picks_out(partial):
         else:
             assert got == pytest.approx(get(want), rel=1e-12), label
     assert result.table.value('picks', 'commands_late') == 4
-    assert result.table.value('starting mark: max dev. from steady state', 'commands_late') == \
+    assert result.table.value(MARK, 'commands_late') == \
         pytest.approx(100 * hand_starting_mark(truth_pm.impact_velocity[3:]), rel=1e-12)
     assert result.table.value('peak post-impact velocity error, max', 'commands_late') == \
         pytest.approx(np.max(truth_pm.peak_error[3:]), rel=1e-12)
-    assert dict(result.table.goals)['no starting mark (<= 2 %)'][2] is None
+    assert dict(result.table.goals)[STARTING_MARK_GOAL][2] is None
     assert len(result.warnings) == 2
     assert result.warnings[1].startswith('WARNING: commands_late: partial recording: '
                                          '`/joint_commands` starts late')

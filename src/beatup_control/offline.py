@@ -23,7 +23,9 @@ from __future__ import annotations
 import argparse
 from collections.abc import Callable, Sequence
 import dataclasses
+import json
 import math
+from pathlib import Path
 import sys
 import time
 from typing import Any, Protocol
@@ -33,11 +35,12 @@ import numpy as np
 from beatup_common.schema import replace
 from beatup_control.controller import BeatupController
 from beatup_control.metrics import GOALS, PickMetrics, Summary, goals, pick_metrics, summarize
-from beatup_control.params import FeedbackParams, ProfileParams
+from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_sim.model import TWO_PI, BeaterParams, ImpactRecord, LoomModel, ShaftParams
+from beatup_sim.ros.node_params import LoomNodeParams
 
 __all__ = ['Run', 'run', 'model_substeps', 'compare', 'markdown_table', 'main', 'SensorLike',
-           'ROWS', 'format_value']
+           'ROWS', 'format_value', 'assignments', 'run_record', 'SENSOR_NAMES']
 
 
 class SensorLike(Protocol):
@@ -76,26 +79,40 @@ class Run:
     """Main-shaft speed [rad/s]."""
     flags: np.ndarray
     """:class:`beatup_control.controller.Flags` of each command."""
+    demand: np.ndarray
+    """Command k before saturation [N·m] (what the law asked for)."""
     impacts: list[ImpactRecord]
     """Every impact of the run."""
     update_time: np.ndarray | None
     """Time each controller update took [s] (``time_updates=True``), else None."""
     beater: BeaterParams
+    """The loom's truth (the model stepped)."""
     shaft: ShaftParams
     profile: ProfileParams
     feedback: FeedbackParams
     counters: dict[str, int]
     """The controller's counters at the end."""
+    controller_beater: BeaterParams | None = None
+    """What the controller was told of the beater (None: the truth)."""
+    learning: dict[str, Any] | None = None
+    """The controller's learning state at the end (:attr:`BeatupController.learning`)."""
 
     def metrics(self, settle_fraction: float = 0.05) -> PickMetrics:
-        """Return the per-pick metrics (:func:`beatup_control.metrics.pick_metrics`)."""
+        """Return the per-pick metrics (:func:`beatup_control.metrics.pick_metrics`).
+
+        The torque of each period is the one applied; it is saturated at the loom's limit,
+        and the demand is the unsaturated command of the period (command k-1).
+        """
+        demand = np.concatenate([[0.0], self.demand[:-1]])
         return pick_metrics(self.t, self.theta, self.omega, self.nominal_position,
                             self.nominal_velocity, self.torque, self.shaft_angle, self.impacts,
-                            settle_fraction)
+                            settle_fraction, torque_limit=self.beater.torque_limit,
+                            demand=demand)
 
     def summary(self, skip: int = 10) -> Summary:
         """Return the run's :class:`~beatup_control.metrics.Summary`."""
-        return summarize(self.metrics(), skip=skip)
+        return summarize(self.metrics(), skip=skip, set_velocity=self.profile.beat_up_velocity,
+                         from_rest=bool(self.shaft_speed.size and self.shaft_speed[0] == 0.0))
 
 
 def model_substeps(sim_rate: float, feedback: FeedbackParams) -> int:
@@ -114,7 +131,9 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
         impacts_first: bool = True, time_updates: bool = False,
         update_clock: Callable[[], float] = time.perf_counter,
         progress: Callable[[int, int], None] | None = None,
-        drop: Callable[[], bool] | None = None) -> Run:
+        drop: Callable[[], bool] | None = None,
+        controller_beater: BeaterParams | None = None, learning: LearningParams | None = None,
+        hook: Callable[[int, BeatupController, LoomModel], None] | None = None) -> Run:
     """Run the loop until the shaft has completed ``picks`` picks.
 
     The last sample recorded is the first state of pick ``picks``, so the metrics see
@@ -123,8 +142,8 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
     Parameters
     ----------
     beater, shaft, profile, feedback
-        Parameter sets (defaults when None). ``shaft.run_up_time > 0`` runs the loom up from
-        rest.
+        Parameter sets (defaults when None). ``beater`` is the loom's truth, the model
+        stepped. ``shaft.run_up_time > 0`` runs the loom up from rest.
     picks : int
         Complete picks to run.
     sim_rate : float
@@ -148,6 +167,14 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
         it: no update, the command held for one more period, and the next state that gets
         through is preceded by :meth:`BeatupController.skip`, as the controller node does.
         The row of a lost state holds the references at its stamp and the held command.
+    controller_beater : BeaterParams, optional
+        What the controller is told of the beater (its own model parameters); default the
+        truth, ``beater``.
+    learning : LearningParams, optional
+        The controller's learning parameters (default: :class:`LearningParams`, on).
+    hook : callable, optional
+        Called as ``hook(k, controller, model)`` before each state k is read: a scenario's
+        events (a stop, a restart, a speed change) act on the controller and the loom here.
 
     """
     beater = beater or BeaterParams()
@@ -157,7 +184,8 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
     T = feedback.period
     substeps = model_substeps(sim_rate, feedback)
     model = LoomModel(beater, shaft, T / substeps)
-    ctrl = BeatupController(beater, profile, feedback, shaft_speed=shaft.speed)
+    ctrl = BeatupController(controller_beater or beater, profile, feedback,
+                            shaft_speed=shaft.speed, learning=learning)
     ctrl.start()
     # One row a period (t, θ, θ', reference p/v, nominal p/v, torque, command, shaft angle
     # and speed, flags): one append instead of one per column; columns split at the end.
@@ -179,6 +207,8 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
     rate = feedback.control_rate
     clock = update_clock
     while True:
+        if hook is not None:
+            hook(k, ctrl, model)
         stamp = k / rate  # as the ROS stamp k * period_ns / 1e9
         theta = true_theta = model.theta
         omega = true_omega = model.omega
@@ -190,6 +220,7 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
             # the periods before wait for the next state that gets through.
             lost += 1
             torque, flags = held, 0
+            demand = held
             ref, nom = ctrl.generator.tracked(stamp), ctrl.nominal(stamp)
         else:
             if lost:
@@ -209,8 +240,9 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
                     on_impact(record)
             pending = []
             torque, ref, nom, flags = cmd
+            demand = ctrl.demand
         row_((stamp, true_theta, true_omega, ref[0], ref[1], nom[0], nom[1], held, torque,
-              angle, speed, flags))
+              angle, speed, flags, demand))
         if shaft_.angle // TWO_PI >= picks:  # shaft_.pick, inlined
             break  # this first sample of pick `picks` completes the last pick
         for _ in steps:
@@ -225,24 +257,110 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
             progress(shown, picks)
     a = np.array(rows, dtype=float).T.copy()
     return Run(a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10],
-               a[11].astype(np.int64), impacts, np.asarray(ut) if time_updates else None,
-               beater, shaft, profile, feedback, dict(ctrl.counters))
+               a[11].astype(np.int64), a[12], impacts,
+               np.asarray(ut) if time_updates else None, beater, shaft, profile, feedback,
+               dict(ctrl.counters), controller_beater, _learning_state(ctrl))
+
+
+def _learning_state(ctrl: BeatupController) -> dict[str, Any]:
+    learner = ctrl.learner
+    out: dict[str, Any] = {'learning': ctrl.learning.learning, 'model': list(ctrl.model)}
+    if learner is not None:
+        out.update(picks_learned=learner.picks_learned, picks_frozen=learner.picks_frozen,
+                   last_fit=list(learner.last_fit))
+    return out
 
 
 def compare(picks_per_minute: float, picks: int, run_up_time: float = 0.0,
             modes: Sequence[str] = ('closed_loop', 'feedforward_only'),
             beater: BeaterParams | None = None, profile: ProfileParams | None = None,
             feedback: FeedbackParams | None = None,
-            progress: Callable[[str, int, int], None] | None = None) -> dict[str, Run]:
-    """Run the same scenario in each mode; return the runs by mode."""
+            progress: Callable[[str, int, int], None] | None = None,
+            controller_beater: BeaterParams | None = None,
+            learning: LearningParams | None = None,
+            sensor: Callable[[], SensorLike | None] | None = None) -> dict[str, Run]:
+    """Run the same scenario in each mode; return the runs by mode.
+
+    ``beater`` is the loom's truth, ``controller_beater`` what the controller is told (default
+    the truth); ``sensor`` makes a fresh sensor for each run (the same seed, the same noise).
+    """
     shaft = ShaftParams(picks_per_minute=picks_per_minute, run_up_time=run_up_time)
     feedback = feedback or FeedbackParams()
     out = {}
     for mode in modes:
         cb = None if progress is None else (lambda p, n, m=mode: progress(m, p, n))
         out[mode] = run(beater, shaft, profile, replace(feedback, mode=mode), picks=picks,
-                        progress=cb)
+                        progress=cb, controller_beater=controller_beater, learning=learning,
+                        sensor=None if sensor is None else sensor())
     return out
+
+
+#: ``--plant`` names besides the BeaterParams fields: the loom node's sensor settings.
+SENSOR_NAMES = ('encoder_counts', 'velocity_noise', 'seed')
+
+
+def _convert(default: Any, text: str, name: str) -> Any:
+    if isinstance(default, bool):
+        if text.lower() not in ('true', 'false', '1', '0'):
+            raise ValueError(f'{name}: {text!r} is not a bool (true or false)')
+        return text.lower() in ('true', '1')
+    if isinstance(default, int):
+        return int(text)
+    if isinstance(default, float):
+        return float(text)
+    return text
+
+
+def assignments(items: Sequence[str], groups: dict[str, Any]) -> dict[str, Any]:
+    """Apply ``NAME=VALUE`` items to the parameter sets ``groups`` (by name); return them.
+
+    Each name must be a field of exactly one group; the value is converted to the field's
+    type and the changed set validated (:class:`~beatup_common.schema.ParameterError`).
+    """
+    changes: dict[str, dict[str, Any]] = {g: {} for g in groups}
+    for item in items:
+        name, sep, text = item.partition('=')
+        name = name.strip()
+        if not sep:
+            raise ValueError(f'{item!r} is not NAME=VALUE')
+        owner = [g for g, obj in groups.items()
+                 if name in {f.name for f in dataclasses.fields(obj)}]
+        if not owner:
+            known = sorted(f.name for obj in groups.values() for f in dataclasses.fields(obj))
+            raise ValueError(f'unknown parameter {name!r}; known: {", ".join(known)}')
+        g = owner[0]
+        changes[g][name] = _convert(getattr(groups[g], name), text.strip(), name)
+    return {g: replace(obj, **changes[g]) if changes[g] else obj for g, obj in groups.items()}
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, (float, np.floating)):
+        v = float(value)
+        return None if math.isnan(v) else ('inf' if v == math.inf else '-inf'
+                                           if v == -math.inf else v)
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [_jsonable(v) for v in value]
+    return value
+
+
+def run_record(r: Run, torque_limit: float | None = None) -> dict[str, Any]:
+    """Return ``{'summary', 'goals', 'per_pick', 'learning'}`` of a run, JSON-ready.
+
+    Every per-pick metric as a list (NaN as null, an infinite settling time as ``"inf"``).
+    """
+    m = r.metrics()
+    s = summarize(m, set_velocity=r.profile.beat_up_velocity,
+                  from_rest=bool(r.shaft_speed.size and r.shaft_speed[0] == 0.0))
+    limit = r.beater.torque_limit if torque_limit is None else torque_limit
+    return _jsonable({'summary': s.as_dict(), 'goals': goals(s, limit),
+                      'per_pick': {f: getattr(m, f) for f in m._fields},
+                      'learning': r.learning or {}})
 
 
 def format_value(value: float, spec: str) -> str:
@@ -259,17 +377,21 @@ ROWS: tuple[tuple[str, str, Callable[[Summary], Any], str], ...] = (
     ('picks without impact', '', lambda s: s.picks_without_impact, 'd'),
     ('impact velocity mean', 'rad/s', lambda s: s.impact_velocity_mean, '.4f'),
     ('impact velocity CV', '%', lambda s: 100 * s.impact_velocity_cv, '.3f'),
-    ('starting mark: max dev. from steady state', '%', lambda s: 100 * s.starting_mark, '.3f'),
+    ('starting mark: max dev. from the set velocity', '%', lambda s: 100 * s.starting_mark,
+     '.3f'),
+    ('started from rest (1: yes)', '', lambda s: int(s.from_rest), 'd'),
     ('secondary impacts (all picks)', '', lambda s: s.secondary_impacts, 'd'),
     ('secondary impacts after pick 10', '', lambda s: s.secondary_impacts_after_skip, 'd'),
     ('peak post-impact velocity error, mean', 'rad/s', lambda s: s.peak_error_mean, '.3f'),
     ('peak post-impact velocity error, max', 'rad/s', lambda s: s.peak_error_max, '.3f'),
-    ('growth ratio (last 100 / picks 11-110)', '', lambda s: s.growth_ratio, '.4f'),
+    ('pick-to-pick growth factor', '', lambda s: s.growth_factor, '.3f'),
     ('settling to 5 % of the jump, max', 'pick', lambda s: s.settling_max, '.3f'),
     ('settling, mean', 'ms', lambda s: 1e3 * s.settling_mean, '.2f'),
     ('tracking RMS error vs nominal, mean', 'mrad', lambda s: 1e3 * s.tracking_rms_mean,
      '.3f'),
     ('torque peak', 'N*m', lambda s: s.torque_peak, '.2f'),
+    ('demand peak (unsaturated command)', 'N*m', lambda s: s.demand_peak, '.2f'),
+    ('saturated periods', '%', lambda s: 100 * s.saturated_share, '.3f'),
 )
 
 
@@ -299,10 +421,41 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--ppm', type=float, nargs='+', default=[300.0, 600.0],
                         help='loom speeds [picks/min] (default: 300 600)')
     parser.add_argument('--picks', type=int, default=1000, help='picks per run (1000)')
-    parser.add_argument('--run-up', type=float, default=0.0,
-                        help='run-up time of the loom from rest [s] (default 0)')
+    parser.add_argument('--run-up', type=float, default=1.0,
+                        help='run-up time of the loom from rest [s]; 0 starts at speed (no '
+                        'start from rest: the starting-mark goal is not met) (default 1)')
+    parser.add_argument('--plant', action='append', default=[], metavar='NAME=VALUE',
+                        help='the loom\'s truth (repeatable): a beater parameter '
+                        '(beater_inertia=0.0165, impact_model=newton, ...) or the sensor '
+                        '(encoder_counts, velocity_noise, seed); the controller is not told')
+    parser.add_argument('--set', action='append', default=[], metavar='NAME=VALUE',
+                        dest='settings', help='a controller parameter as the node takes it '
+                        '(repeatable): its model of the beater (beater_inertia, damping, ...), '
+                        'profile, feedback or learning (learning=false)')
+    parser.add_argument('--json', type=Path, metavar='PATH',
+                        help='also write summary, goals and per-pick metrics of every run')
     parser.add_argument('--quiet', action='store_true', help='no progress on stderr')
     args = parser.parse_args(argv)
+    try:
+        plant = assignments(args.plant, {'beater': BeaterParams(),
+                                         'sensor': LoomNodeParams()})
+        if any(n.partition('=')[0].strip() not in
+               {f.name for f in dataclasses.fields(BeaterParams)} | set(SENSOR_NAMES)
+               for n in args.plant):
+            raise ValueError(f'--plant takes the beater parameters and {", ".join(SENSOR_NAMES)}')
+        # The controller's model defaults to the shared /** values, not to the plant's truth.
+        mine = assignments(args.settings, {'beater': BeaterParams(), 'profile': ProfileParams(),
+                                           'feedback': FeedbackParams(),
+                                           'learning': LearningParams()})
+    except ValueError as err:
+        parser.error(str(err))
+    sens = plant['sensor']
+    sensor = None
+    if sens.encoder_counts or sens.velocity_noise:
+        from beatup_sim.sensor import Sensor
+
+        def sensor() -> SensorLike:
+            return Sensor(sens.encoder_counts, sens.velocity_noise, sens.seed)
 
     def progress(mode: str, pick: int, picks: int) -> None:
         if not args.quiet and (pick % 100 == 0 or pick == picks):
@@ -313,8 +466,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not args.quiet:
             print(f'{ppm:g} ppm, {args.picks} picks, run-up {args.run_up:g} s',
                   file=sys.stderr, flush=True)
-        results[f'{ppm:g} ppm'] = compare(ppm, args.picks, args.run_up, progress=progress)
-    print(markdown_table(results, BeaterParams().torque_limit), end='')
+        results[f'{ppm:g} ppm'] = compare(
+            ppm, args.picks, args.run_up, beater=plant['beater'], profile=mine['profile'],
+            feedback=mine['feedback'], progress=progress, controller_beater=mine['beater'],
+            learning=mine['learning'], sensor=sensor)
+    print(markdown_table(results, plant['beater'].torque_limit), end='')
+    if args.json is not None:
+        doc = {'plant': args.plant, 'set': args.settings, 'picks': args.picks,
+               'run_up': args.run_up,
+               'runs': {name: {mode: run_record(r) for mode, r in runs.items()}
+                        for name, runs in results.items()}}
+        args.json.write_text(json.dumps(doc, indent=1, allow_nan=False) + '\n')
     return 0
 
 

@@ -41,6 +41,7 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 import dataclasses
+import math
 from pathlib import Path
 import sys
 
@@ -56,6 +57,7 @@ from beatup_control.metrics import (
     summarize,
 )
 from beatup_control.offline import ROWS, format_value
+from beatup_control.params import ProfileParams
 from beatup_control.tools.bagcheck import TOLERANCE, Coverage, check_bag, matched, pick_ranges
 from beatup_control.tools.bagdata import BagData, read_bags
 from beatup_sim import paper
@@ -63,8 +65,8 @@ from beatup_sim.model import BeaterParams
 
 __all__ = [
     'MetricRow', 'MetricsTable', 'ReportResult', 'PhysicalValues', 'physical_values',
-    'bag_metrics', 'format_value', 'metrics_table', 'normalised_jumps', 'write_report', 'main',
-    'STARTING_MARK_GOAL',
+    'bag_metrics', 'bag_summary', 'format_value', 'metrics_table', 'normalised_jumps',
+    'write_report', 'main', 'STARTING_MARK_GOAL',
 ]
 
 #: The physical values the report needs, by their BeaterParams / KeyValue name.
@@ -119,19 +121,36 @@ def physical_values(data: BagData, overrides: dict[str, float] | None = None
 # -- metrics ---------------------------------------------------------------------------
 
 
-def bag_metrics(data: BagData, settle_fraction: float = 0.05) -> PickMetrics:
+def bag_metrics(data: BagData, settle_fraction: float = 0.05,
+                torque_limit: float = math.inf) -> PickMetrics:
     """Per-pick metrics of one bag (:func:`beatup_control.metrics.pick_metrics`).
 
     The inputs are those of the offline loop (:class:`beatup_control.offline.Run`), so a
     lockstep bag and the offline run give the same numbers: the ``joint_states`` samples,
     the nominal reference (``points[1]`` of ``beater/reference``, matched to the state it
     answers by stamp), the torque *applied* over each period (``joint_states`` effort), the
-    shaft angle and the impact records.
+    shaft angle and the impact records. A period whose applied torque is at ``torque_limit``
+    is saturated; the unsaturated demand is not in a bag.
     """
     js, ref = data.joint_states, data.reference
     return pick_metrics(js.t, js.theta, js.omega, _on(js.t, ref.t, ref.nominal_position),
                         _on(js.t, ref.t, ref.nominal_velocity), js.effort, js.shaft_angle,
-                        data.impacts, settle_fraction)
+                        data.impacts, settle_fraction, torque_limit=torque_limit)
+
+
+def bag_summary(data: BagData, metrics: PickMetrics, skip: int = 10,
+                complete: np.ndarray | None = None) -> Summary:
+    """Return the :class:`Summary` of one bag, over its ``complete`` picks (default all).
+
+    The set velocity is the controller's ``beat_up_velocity`` on /diagnostics (else the
+    default); the run started from rest when the first state's shaft speed is zero.
+    """
+    v_set = data.diagnostic_float('beat_up_velocity [rad/s]')
+    if v_set is None:
+        v_set = ProfileParams().beat_up_velocity
+    speed = data.joint_states.shaft_speed
+    return summarize(metrics, skip=skip, set_velocity=v_set,
+                     from_rest=bool(speed.size and speed[0] == 0.0), complete=complete)
 
 
 def _on(t: np.ndarray, t_src: np.ndarray, values: np.ndarray) -> np.ndarray:
@@ -146,7 +165,7 @@ def _on(t: np.ndarray, t_src: np.ndarray, values: np.ndarray) -> np.ndarray:
 
 
 #: The goal a bag without the run's first picks cannot be checked against.
-STARTING_MARK_GOAL = 'no starting mark (<= 2 %)'
+STARTING_MARK_GOAL = next(g for g in GOALS if g.startswith('no starting mark'))
 
 
 def _from_run_start(pm: PickMetrics, complete: np.ndarray) -> tuple[PickMetrics, np.ndarray]:
@@ -162,6 +181,8 @@ def _from_run_start(pm: PickMetrics, complete: np.ndarray) -> tuple[PickMetrics,
     pad['pick'] = np.arange(lead, dtype=pm.pick.dtype)
     pad['impacts'] = np.zeros(lead, dtype=pm.impacts.dtype)
     pad['secondary_impacts'] = np.zeros(lead, dtype=pm.secondary_impacts.dtype)
+    pad['saturated_periods'] = np.zeros(lead, dtype=pm.saturated_periods.dtype)
+    pad['samples'] = np.zeros(lead, dtype=pm.samples.dtype)
     aligned = PickMetrics(*(np.concatenate([pad[name], getattr(pm, name)])
                             for name in PickMetrics._fields))
     return aligned, np.concatenate([np.zeros(lead, dtype=bool), complete])
@@ -539,13 +560,13 @@ def write_report(bags: Sequence[Path | str | BagData], out_dir: Path | str,
                  'beater_length': beater_length, 'shed_angle': shed_angle,
                  'fell_position': fell_position}
     values = tuple(physical_values(d, overrides) for d in datas)
-    raw = tuple(bag_metrics(d) for d in datas)
+    raw = tuple(bag_metrics(d, torque_limit=v.torque_limit) for d, v in zip(datas, values))
     coverage = tuple(check_bag(d, pm.pick, tolerance) for d, pm in zip(datas, raw))
     per_pick = tuple(mask_picks(pm, c.complete) for pm, c in zip(raw, coverage))
     summaries, unassessed = [], []
-    for pm, c in zip(raw, coverage):
+    for d, pm, c in zip(datas, raw, coverage):
         aligned, complete = _from_run_start(pm, c.complete)
-        summaries.append(summarize(aligned, skip=skip, complete=complete))
+        summaries.append(bag_summary(d, aligned, skip, complete))
         start_whole = len(aligned) > 0 and bool(complete[:skip].all())
         unassessed.append(GOALS if not complete.any() and c.partial
                           else () if start_whole else (STARTING_MARK_GOAL,))
