@@ -30,6 +30,7 @@ EXECUTABLES = {
     'beatup_record': 'beatup_control.tools.record:main',
     'beatup_report': 'beatup_control.tools.report:main',
     'beatup_offline': 'beatup_control.offline:main',
+    'beatup_stability': 'beatup_control.tools.stability_cli:main',
 }
 
 setup(

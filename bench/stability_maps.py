@@ -1,0 +1,439 @@
+"""Stability maps of the beat-up: spectral-radius heatmaps, bifurcation diagram, stochastic fell.
+
+Parts (``--parts``, all by default):
+
+- ``heat``: spectral radius of the 1-pick orbit over loom speed x damping and over fell
+  position x shaft stiffness (at ``--heat-ppm``), for ``feedforward_only`` (Newton on the
+  numpy batch of the open-loop map, all cells at once) and ``closed_loop`` (Newton on
+  :class:`beatup_control.stability.PickMap`, cell by cell); wall time of each map;
+- ``bif``: impact velocity of the last 50 of 400 picks from rest against loom speed
+  (150 ppm to the feasible maximum, speeds of a whole number of control periods a pick),
+  open loop (numpy batch of the open-loop map) and closed loop
+  (:func:`beatup_control.batch.run_batch`), with the default damping and with c = 0;
+- ``stoch``: a random fell displacement every pick (normal, ``--sigma`` mrad, seeded),
+  ``--seeds`` runs of 400 picks: the spread of the impact velocity over the runs against the
+  pick count, open against closed loop, default c and c = 0;
+- ``cont``: the open-loop orbit followed one control period a pick at a time from 150 ppm
+  up, with where each branch ends.
+
+Writes PNGs to docs/img/ and numbers to bench/results/stability_maps.json (+ .md).
+
+    .venv/bin/python bench/stability_maps.py [--n 40] [--parts heat bif stoch cont]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+from pathlib import Path
+import sys
+import time
+
+import numpy as np
+
+from beatup_control.batch import _shared_designs, run_batch
+from beatup_control.params import FeedbackParams, ProfileParams
+from beatup_control.profile import InfeasibleProfile, max_shaft_speed, nominal_drrd
+from beatup_control.stability import (
+    PickMap,
+    batch_orbits,
+    branch_end,
+    feedforward_batch_map,
+    feedforward_torques,
+    find_orbit,
+    section_ppm,
+)
+from beatup_sim.model import BeaterParams, ShaftParams
+
+REPO = Path(__file__).resolve().parent.parent
+IMG = REPO / 'docs' / 'img'
+RESULTS = REPO / 'bench' / 'results'
+FF = FeedbackParams(mode='feedforward_only')
+CL = FeedbackParams()
+PROFILE = ProfileParams()
+
+
+def log(msg: str) -> None:
+    """Progress on stderr."""
+    print(f'[{time.strftime("%H:%M:%S")}] {msg}', file=sys.stderr, flush=True)
+
+
+def speed_periods(n: int, low: float = 150.0) -> list[int]:
+    """Return up to ``n`` whole periods-a-pick from ``low`` ppm to the feasible maximum."""
+    top = max_shaft_speed(PROFILE, BeaterParams()) * 60.0 / (2 * math.pi)
+    ms = sorted({int(math.ceil(60000.0 / p)) for p in np.linspace(low, top, n)},
+                reverse=True)
+    return ms
+
+
+def feasible(beater: BeaterParams, m: int) -> bool:
+    """Return True when the DRRD is feasible for ``beater`` at ``m`` periods a pick."""
+    try:
+        nominal_drrd(PROFILE, beater, ShaftParams(picks_per_minute=section_ppm(m)).speed)
+    except InfeasibleProfile:
+        return False
+    return True
+
+
+def ff_map(beaters: list[BeaterParams], periods: list[int]) -> np.ndarray:
+    """Spectral radius of the open-loop orbit of each (beater, periods) cell; NaN: none."""
+    ok = [feasible(b, m) for b, m in zip(beaters, periods)]
+    idx = [i for i, x in enumerate(ok) if x]
+    bs = [beaters[i] for i in idx]
+    ms = [periods[i] for i in idx]
+    tq = [feedforward_torques(b, PROFILE, FF, m) for b, m in zip(bs, ms)]
+    z0 = np.zeros((len(bs), 2))
+    t, w, _ = feedforward_batch_map(bs, ms, tq, z0[:, 0], z0[:, 1], picks=30)
+    best = np.full(len(bs), np.nan)
+    for seed in (-1, -2):  # the last two states of the transient
+        got = batch_orbits(bs, ms, tq, np.column_stack([t[seed], w[seed]]))
+        rho = got['spectral_radius']
+        best = np.where(np.isnan(best), rho, np.fmin(best, rho))
+    out = np.full(len(beaters), np.nan)
+    out[idx] = best
+    out[[i for i, x in enumerate(ok) if not x]] = -1.0  # infeasible profile
+    return out
+
+
+def cl_map(beaters: list[BeaterParams], periods: list[int]) -> np.ndarray:
+    """Spectral radius of the closed-loop orbit of each cell (PickMap, Newton); NaN: none."""
+    out = np.full(len(beaters), np.nan)
+    with _shared_designs():
+        for i, (b, m) in enumerate(zip(beaters, periods)):
+            if not feasible(b, m):
+                out[i] = -1.0
+                continue
+            try:
+                out[i] = find_orbit(PickMap(b, PROFILE, CL, m), transient=4).spectral_radius
+            except ValueError:
+                pass
+            if i % 200 == 0:
+                log(f'  closed loop cell {i}/{len(beaters)}')
+    return out
+
+
+def heat(n: int, heat_ppm: float) -> dict:
+    """Both heatmaps for both modes."""
+    ms = speed_periods(n)
+    dampings = np.linspace(0.0, 0.12, n)
+    fells = np.linspace(0.20, 0.34, n)
+    stiff = np.linspace(10.0, 60.0, n)
+    m_heat = round(60000.0 / heat_ppm)
+    grids = {
+        'speed_damping': ([BeaterParams(damping=float(c)) for c in dampings for _ in ms],
+                          [m for _ in dampings for m in ms]),
+        'fell_stiffness': ([BeaterParams(fell_position=float(f), shaft_stiffness=float(k))
+                            for k in stiff for f in fells], [m_heat] * (n * n)),
+    }
+    out: dict = {'ppm': [section_ppm(m) for m in ms], 'damping': dampings.tolist(),
+                 'fell_position': fells.tolist(), 'shaft_stiffness': stiff.tolist(),
+                 'heat_ppm': section_ppm(m_heat)}
+    for name, (beaters, periods) in grids.items():
+        for mode, fn in (('feedforward_only', ff_map), ('closed_loop', cl_map)):
+            log(f'heatmap {name} {mode}: {len(beaters)} cells ...')
+            t0 = time.perf_counter()
+            rho = fn(beaters, periods)
+            wall = time.perf_counter() - t0
+            cols = len(ms) if name == 'speed_damping' else n
+            out[f'{name}/{mode}'] = {'rho': rho.reshape(-1, cols).tolist(), 'seconds': wall,
+                                     'cells': len(beaters),
+                                     'loadavg': os.getloadavg()[0]}
+            log(f'  {wall:.1f} s')
+    plot_heat(out)
+    return out
+
+
+def plot_heat(out: dict) -> None:
+    """docs/img/stability_heat.png."""
+    import matplotlib
+    matplotlib.use('Agg')
+    from matplotlib.colors import ListedColormap
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(2, 2, figsize=(12, 9), constrained_layout=True)
+    cmap = plt.get_cmap('viridis').copy()
+    cmap.set_bad('lightgrey')
+    for row, name in enumerate(('speed_damping', 'fell_stiffness')):
+        for col, mode in enumerate(('feedforward_only', 'closed_loop')):
+            ax = axes[row, col]
+            rho = np.array(out[f'{name}/{mode}']['rho'], dtype=float)
+            infeasible = rho < 0
+            shown = np.ma.masked_invalid(np.where(infeasible, np.nan, rho))
+            if name == 'speed_damping':
+                x, y = out['ppm'], out['damping']
+                ax.set_xlabel('loom speed [ppm]')
+                ax.set_ylabel('damping c [N m s/rad]')
+                ax.axhline(BeaterParams().damping, color='w', lw=0.8, ls='--')
+            else:
+                x, y = out['fell_position'], out['shaft_stiffness']
+                ax.set_xlabel('fell position [rad]')
+                ax.set_ylabel('shaft stiffness K [N m/rad]')
+                ax.plot([BeaterParams().fell_position], [BeaterParams().shaft_stiffness], 'w+',
+                        ms=12)
+            im = ax.pcolormesh(x, y, shown, cmap=cmap, vmin=0.0, vmax=1.0, shading='nearest')
+            if infeasible.any():
+                ax.pcolormesh(x, y, np.ma.masked_where(~infeasible, np.ones_like(rho)),
+                              cmap=ListedColormap(['black']), shading='nearest')
+            where = '' if name == 'speed_damping' else f' at {out["heat_ppm"]:g} ppm'
+            ax.set_title(f'{mode}{where}: spectral radius of the 1-pick orbit\n'
+                         '(grey: no 1-pick orbit found; black: profile infeasible)',
+                         fontsize=9)
+    fig.colorbar(im, ax=axes, shrink=0.6, label='spectral radius')
+    fig.suptitle('bench/stability_maps.py --parts heat', fontsize=9)
+    fig.savefig(IMG / 'stability_heat.png', dpi=110)
+    plt.close(fig)
+
+
+def bif(n: int) -> dict:
+    """Bifurcation diagram: last 50 of 400 picks from rest."""
+    ms = speed_periods(n)
+    out: dict = {'ppm': [section_ppm(m) for m in ms]}
+    for c in (BeaterParams().damping, 0.0):
+        beaters = [BeaterParams(damping=c) for _ in ms]
+        log(f'bifurcation, open loop, c = {c:g}: {len(ms)} speeds ...')
+        t0 = time.perf_counter()
+        tq = [feedforward_torques(b, PROFILE, FF, m) for b, m in zip(beaters, ms)]
+        z = np.zeros(len(ms))
+        _, _, vel = feedforward_batch_map(beaters, ms, tq, z, z, picks=400)
+        out[f'feedforward_only/{c:g}'] = {'v': vel[-50:].T.tolist(),
+                                          'seconds': time.perf_counter() - t0}
+        log(f'bifurcation, closed loop (run_batch), c = {c:g} ...')
+        t0 = time.perf_counter()
+        got = run_batch(beaters, [ShaftParams(picks_per_minute=section_ppm(m)) for m in ms],
+                        picks=400)
+        rows = []
+        for rec in got.impacts:
+            first = {}
+            for r in rec:
+                first.setdefault(r.pick, r.velocity_before)
+            rows.append([first.get(p, math.nan) for p in range(350, 400)])
+        out[f'closed_loop/{c:g}'] = {'v': rows, 'seconds': time.perf_counter() - t0}
+    plot_bif(out)
+    return out
+
+
+def period_of(v: np.ndarray, max_period: int = 16, tol: float = 1e-6) -> int | None:
+    """Smallest period of a sequence (NaN repeats NaN) up to ``max_period``, else None."""
+    for q in range(1, max_period + 1):
+        a, b = v[:-q], v[q:]
+        if np.all((np.isnan(a) & np.isnan(b)) | (np.abs(a - b) <= tol)):
+            return q
+    return None
+
+
+def plot_bif(out: dict) -> None:
+    """docs/img/stability_bifurcation.png."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(2, 1, figsize=(11, 9), sharex=True, constrained_layout=True)
+    ppm = np.array(out['ppm'])
+    for ax, c in zip(axes, (BeaterParams().damping, 0.0)):
+        for mode, colour in (('feedforward_only', 'tab:red'), ('closed_loop', 'tab:blue')):
+            v = np.array(out[f'{mode}/{c:g}']['v'], dtype=float)
+            x = np.repeat(ppm[:, None], v.shape[1], axis=1)
+            ax.plot(x.ravel(), v.ravel(), '.', ms=2.5, color=colour, label=mode)
+            miss = np.isnan(v).sum(axis=1)
+            if mode == 'feedforward_only':
+                ax.plot(ppm[miss > 0], np.zeros((miss > 0).sum()), 'x', color=colour, ms=4,
+                        label='open loop: a pick without impact (plotted at 0)')
+        ax.set_ylabel('impact velocity [rad/s]')
+        ax.set_title(f'c = {c:g} N m s/rad: last 50 of 400 picks from rest', fontsize=10)
+        ax.legend(fontsize=8, markerscale=3)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel('loom speed [ppm] (whole control periods a pick)')
+    fig.suptitle('bench/stability_maps.py --parts bif', fontsize=9)
+    fig.savefig(IMG / 'stability_bifurcation.png', dpi=110)
+    plt.close(fig)
+
+
+def stoch(sigma: float, seeds: int, speeds: list[float], picks: int = 400) -> dict:
+    """Per-pick random fell displacement: spread of the impact velocity over the runs."""
+    out: dict = {'sigma_mrad': sigma, 'seeds': seeds, 'picks': picks}
+    for ppm in speeds:
+        m = round(60000.0 / ppm)
+        for c in (BeaterParams().damping, 0.0):
+            beater = BeaterParams(damping=c)
+            rng = np.random.default_rng(12345)
+            fells = beater.fell_position + 1e-3 * sigma * rng.standard_normal((picks, seeds))
+            log(f'stochastic {ppm:g} ppm, c = {c:g} ...')
+            tq = feedforward_torques(beater, PROFILE, FF, m)
+            z = np.zeros(seeds)
+            _, _, v_ff = feedforward_batch_map([beater] * seeds, [m] * seeds, [tq] * seeds,
+                                               z, z, picks=picks, fells=fells)
+            pm = PickMap(beater, PROFILE, CL, m)
+            v_cl = np.full((picks, seeds), np.nan)
+            for s in range(seeds):
+                zz, hint = pm.zero_state(), (0.0, 0.0)
+                for k in range(picks):
+                    p = pm(zz, hint, fell=float(fells[k, s]))
+                    zz, hint = p.state, p.hint
+                    v_cl[k, s] = p.impact_velocity
+            key = f'{ppm:g}/{c:g}'
+            out[key] = {}
+            for mode, v in (('feedforward_only', v_ff), ('closed_loop', v_cl)):
+                sd = np.nanstd(v, axis=1)
+                out[key][mode] = {
+                    'std': sd.tolist(), 'mean': np.nanmean(v, axis=1).tolist(),
+                    'missed': np.isnan(v).sum(axis=1).tolist(),
+                    'std_picks_11_60': float(np.nanmean(sd[10:60])),
+                    'std_last_50': float(np.nanmean(sd[-50:]))}
+    plot_stoch(out, speeds)
+    return out
+
+
+def plot_stoch(out: dict, speeds: list[float]) -> None:
+    """docs/img/stability_stochastic.png."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(len(speeds), 2, figsize=(12, 4 * len(speeds)), squeeze=False,
+                             constrained_layout=True)
+    for i, ppm in enumerate(speeds):
+        for j, c in enumerate((BeaterParams().damping, 0.0)):
+            ax = axes[i, j]
+            for mode, colour in (('feedforward_only', 'tab:red'), ('closed_loop', 'tab:blue')):
+                sd = np.array(out[f'{ppm:g}/{c:g}'][mode]['std'])
+                ax.plot(np.arange(1, sd.size + 1), sd, color=colour, lw=0.8, label=mode)
+            ax.set_yscale('log')
+            ax.set_title(f'{ppm:g} ppm, c = {c:g}: fell σ = {out["sigma_mrad"]:g} mrad a pick, '
+                         f'{out["seeds"]} runs', fontsize=9)
+            ax.set_xlabel('pick')
+            ax.set_ylabel('std of impact velocity over the runs [rad/s]')
+            ax.grid(alpha=0.3, which='both')
+            ax.legend(fontsize=8)
+    fig.suptitle('bench/stability_maps.py --parts stoch', fontsize=9)
+    fig.savefig(IMG / 'stability_stochastic.png', dpi=110)
+    plt.close(fig)
+
+
+def cont() -> dict:
+    """Follow the open-loop orbit from 150 ppm, one control period a pick at a time."""
+    out: dict = {}
+    top = int(math.ceil(60000.0 / (max_shaft_speed(PROFILE, BeaterParams()) * 60 / 2 / math.pi)))
+    for c in (BeaterParams().damping, 0.0):
+        beater = BeaterParams(damping=c)
+        branches = []
+        m = 400
+        while m > top:
+            pm = PickMap(beater, PROFILE, FF, m)
+            try:
+                find_orbit(pm)
+            except ValueError:
+                m -= 1
+                continue
+            last, failed = branch_end(beater, PROFILE, FF, m, top)
+            entry = {'from_ppm': section_ppm(m), 'to_ppm': last.picks_per_minute,
+                     'ends_before_ppm': None if failed is None else section_ppm(failed),
+                     'multipliers_at_end': [[float(x.real), float(x.imag)]
+                                            for x in last.multipliers],
+                     'impact_velocity_at_end': last.impact_velocity,
+                     'impacts_at_end': len(last.pick.impacts),
+                     'closest_free_approach_mrad': 1e3 * last.pick.min_gap,
+                     'loss': last.loss()}
+            branches.append(entry)
+            log(f'  c = {c:g}: branch {entry["from_ppm"]:.1f}-{entry["to_ppm"]:.1f} ppm')
+            if failed is None:
+                break
+            m = failed - 1
+        out[f'{c:g}'] = branches
+    return out
+
+
+def markdown(res: dict) -> str:
+    """bench/results/stability_maps.md."""
+    lines = ['# Stability maps', '', 'Command: `.venv/bin/python bench/stability_maps.py '
+             + ' '.join(res['argv']) + '`', '']
+    if 'heat' in res:
+        h = res['heat']
+        lines += ['## Heatmaps: wall time', '', '| map | mode | cells | wall s | load1 |',
+                  '|---|---|---|---|---|']
+        for name in ('speed_damping', 'fell_stiffness'):
+            for mode in ('feedforward_only', 'closed_loop'):
+                e = h[f'{name}/{mode}']
+                rho = np.array(e['rho'], dtype=float)
+                lines.append(f'| {name} | {mode} | {e["cells"]} | {e["seconds"]:.1f} | '
+                             f'{e["loadavg"]:.2f} |')
+        lines += ['']
+        for name in ('speed_damping', 'fell_stiffness'):
+            for mode in ('feedforward_only', 'closed_loop'):
+                rho = np.array(h[f'{name}/{mode}']['rho'], dtype=float)
+                ok = rho[rho >= 0]
+                lines.append(f'- {name}, {mode}: {np.isfinite(ok).sum()} of {ok.size} feasible '
+                             f'cells have a 1-pick orbit; spectral radius '
+                             f'{np.nanmin(ok):.3g} to {np.nanmax(ok):.3g}; unstable cells: '
+                             f'{int((ok >= 1).sum())}; infeasible cells: {int((rho < 0).sum())}')
+        lines += ['']
+    if 'bif' in res:
+        b = res['bif']
+        lines += ['## Bifurcation diagram: period of the last 50 of 400 picks', '',
+                  '| ppm | ff c=0.03 | cl c=0.03 | ff c=0 | cl c=0 |', '|---|---|---|---|---|']
+        for i, ppm in enumerate(b['ppm']):
+            cells = []
+            for key in ('feedforward_only/0.03', 'closed_loop/0.03', 'feedforward_only/0',
+                        'closed_loop/0'):
+                v = np.array(b[key]['v'][i], dtype=float)
+                p = period_of(v)
+                miss = int(np.isnan(v).sum())
+                cells.append(f'{p if p else ">16"}' + (f' ({miss} missed)' if miss else ''))
+            lines.append(f'| {ppm:.1f} | ' + ' | '.join(cells) + ' |')
+        lines += ['']
+    if 'stoch' in res:
+        s = res['stoch']
+        lines += [f'## Stochastic fell (σ = {s["sigma_mrad"]:g} mrad, {s["seeds"]} runs)', '',
+                  '| case | mode | std picks 11-60 | std last 50 | picks missed |',
+                  '|---|---|---|---|---|']
+        for key, v in s.items():
+            if not isinstance(v, dict):
+                continue
+            for mode, e in v.items():
+                lines.append(f'| {key} | {mode} | {e["std_picks_11_60"]:.4g} | '
+                             f'{e["std_last_50"]:.4g} | {sum(e["missed"])} |')
+        lines += ['']
+    if 'cont' in res:
+        lines += ['## Open-loop 1-pick orbit, followed one period a pick at a time', '',
+                  '| c | branch [ppm] | ends before | multipliers at the end | v at end | '
+                  'loss |', '|---|---|---|---|---|---|']
+        for c, branches in res['cont'].items():
+            for e in branches:
+                mu = ', '.join(f'{re:.3g}' + (f'{im:+.3g}i' if abs(im) > 1e-12 else '')
+                               for re, im in e['multipliers_at_end'])
+                end = '-' if e['ends_before_ppm'] is None else f'{e["ends_before_ppm"]:.1f}'
+                lines.append(f'| {c} | {e["from_ppm"]:.1f}-{e["to_ppm"]:.1f} | {end} | {mu} | '
+                             f'{e["impact_velocity_at_end"]:.3g} | {e["loss"]} |')
+    return '\n'.join(lines) + '\n'
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--n', type=int, default=40, help='cells per heatmap axis (40)')
+    parser.add_argument('--bif-n', type=int, default=120, help='speeds of the diagram')
+    parser.add_argument('--heat-ppm', type=float, default=300.0)
+    parser.add_argument('--sigma', type=float, default=1.0, help='fell σ [mrad] (1)')
+    parser.add_argument('--seeds', type=int, default=16)
+    parser.add_argument('--stoch-ppm', type=float, nargs='+', default=[300.0, 600.0])
+    parser.add_argument('--parts', nargs='+', default=['cont', 'heat', 'bif', 'stoch'])
+    parser.add_argument('--out', type=Path, default=RESULTS / 'stability_maps.json')
+    args = parser.parse_args(argv)
+    IMG.mkdir(parents=True, exist_ok=True)
+    res: dict = {}
+    if args.out.exists():
+        res = json.loads(args.out.read_text())  # keep the parts not rerun
+    res['argv'] = sys.argv[1:] if argv is None else list(argv)
+    if 'cont' in args.parts:
+        res['cont'] = cont()
+    if 'heat' in args.parts:
+        res['heat'] = heat(args.n, args.heat_ppm)
+    if 'bif' in args.parts:
+        res['bif'] = bif(args.bif_n)
+    if 'stoch' in args.parts:
+        res['stoch'] = stoch(args.sigma, args.seeds, args.stoch_ppm)
+    args.out.write_text(json.dumps(res) + '\n')
+    args.out.with_suffix('.md').write_text(markdown(res))
+    log(f'wrote {args.out}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
