@@ -13,6 +13,8 @@ Parts (``--parts``, all by default):
 - ``stoch``: a random fell displacement every pick (normal, ``--sigma`` mrad, seeded),
   ``--seeds`` runs of 400 picks: the spread of the impact velocity over the runs against the
   pick count, open against closed loop, default c and c = 0;
+- ``env``: the spectral radius of both modes against loom speed over the whole feasible
+  envelope (every ``--env-step`` periods a pick), default c and c = 0;
 - ``cont``: the open-loop orbit followed one control period a pick at a time from 150 ppm
   up, with where each branch ends.
 
@@ -33,13 +35,14 @@ import time
 
 import numpy as np
 
-from beatup_control.batch import _shared_designs, run_batch
+from beatup_control.batch import _shared_designs
 from beatup_control.params import FeedbackParams, ProfileParams
 from beatup_control.profile import InfeasibleProfile, max_shaft_speed, nominal_drrd
 from beatup_control.stability import (
     PickMap,
     batch_orbits,
     branch_end,
+    continuation,
     feedforward_batch_map,
     feedforward_torques,
     find_orbit,
@@ -83,7 +86,8 @@ def ff_map(beaters: list[BeaterParams], periods: list[int]) -> np.ndarray:
     idx = [i for i, x in enumerate(ok) if x]
     bs = [beaters[i] for i in idx]
     ms = [periods[i] for i in idx]
-    tq = [feedforward_torques(b, PROFILE, FF, m) for b, m in zip(bs, ms)]
+    with _shared_designs():
+        tq = [feedforward_torques(b, PROFILE, FF, m) for b, m in zip(bs, ms)]
     z0 = np.zeros((len(bs), 2))
     t, w, _ = feedforward_batch_map(bs, ms, tq, z0[:, 0], z0[:, 1], picks=30)
     best = np.full(len(bs), np.nan)
@@ -185,29 +189,34 @@ def plot_heat(out: dict) -> None:
     plt.close(fig)
 
 
-def bif(n: int) -> dict:
-    """Bifurcation diagram: last 50 of 400 picks from rest."""
+def bif(n: int, cl_every: int = 1) -> dict:
+    """Bifurcation diagram: last 50 of 400 picks from rest (closed loop: every ``cl_every``)."""
     ms = speed_periods(n)
-    out: dict = {'ppm': [section_ppm(m) for m in ms]}
+    out: dict = {'ppm': [section_ppm(m) for m in ms], 'cl_every': cl_every}
     for c in (BeaterParams().damping, 0.0):
         beaters = [BeaterParams(damping=c) for _ in ms]
         log(f'bifurcation, open loop, c = {c:g}: {len(ms)} speeds ...')
         t0 = time.perf_counter()
-        tq = [feedforward_torques(b, PROFILE, FF, m) for b, m in zip(beaters, ms)]
+        with _shared_designs():
+            tq = [feedforward_torques(b, PROFILE, FF, m) for b, m in zip(beaters, ms)]
         z = np.zeros(len(ms))
         _, _, vel = feedforward_batch_map(beaters, ms, tq, z, z, picks=400)
         out[f'feedforward_only/{c:g}'] = {'v': vel[-50:].T.tolist(),
                                           'seconds': time.perf_counter() - t0}
-        log(f'bifurcation, closed loop (run_batch), c = {c:g} ...')
+        log(f'bifurcation, closed loop (PickMap), c = {c:g} ...')
         t0 = time.perf_counter()
-        got = run_batch(beaters, [ShaftParams(picks_per_minute=section_ppm(m)) for m in ms],
-                        picks=400)
         rows = []
-        for rec in got.impacts:
-            first = {}
-            for r in rec:
-                first.setdefault(r.pick, r.velocity_before)
-            rows.append([first.get(p, math.nan) for p in range(350, 400)])
+        for i, (b, m) in enumerate(zip(beaters, ms)):
+            if i % cl_every:
+                rows.append([math.nan] * 50)
+                continue
+            pm = PickMap(b, PROFILE, CL, m)
+            z, hint, v = pm.zero_state(), (0.0, 0.0), []
+            for _ in range(400):
+                p = pm(z, hint)
+                z, hint = p.state, p.hint
+                v.append(p.impact_velocity)
+            rows.append(v[-50:])
         out[f'closed_loop/{c:g}'] = {'v': rows, 'seconds': time.perf_counter() - t0}
     plot_bif(out)
     return out
@@ -242,7 +251,8 @@ def plot_bif(out: dict) -> None:
         ax.set_title(f'c = {c:g} N m s/rad: last 50 of 400 picks from rest', fontsize=10)
         ax.legend(fontsize=8, markerscale=3)
         ax.grid(alpha=0.3)
-    axes[-1].set_xlabel('loom speed [ppm] (whole control periods a pick)')
+    axes[-1].set_xlabel('loom speed [ppm] (whole control periods a pick; closed loop at every '
+                        f'{out.get("cl_every", 1)}. speed)')
     fig.suptitle('bench/stability_maps.py --parts bif', fontsize=9)
     fig.savefig(IMG / 'stability_bifurcation.png', dpi=110)
     plt.close(fig)
@@ -341,6 +351,58 @@ def cont() -> dict:
     return out
 
 
+def envelope(step: int) -> dict:
+    """Spectral radius against loom speed over the feasible envelope, both modes, c and 0."""
+    top = int(math.ceil(60000.0 / (max_shaft_speed(PROFILE, BeaterParams()) * 60 / 2 / math.pi)))
+    ms = list(range(400, top - 1, -step))
+    out: dict = {'ppm': [section_ppm(m) for m in ms]}
+    for c in (BeaterParams().damping, 0.0):
+        beater = BeaterParams(damping=c)
+        log(f'envelope c = {c:g}: closed loop ...')
+        t0 = time.perf_counter()
+        rho, vel = [], []
+        with _shared_designs():
+            for m in ms:
+                try:
+                    o = find_orbit(PickMap(beater, PROFILE, CL, m), transient=4)
+                    rho.append(o.spectral_radius)
+                    vel.append(o.impact_velocity)
+                except ValueError:
+                    rho.append(math.nan)
+                    vel.append(math.nan)
+        out[f'closed_loop/{c:g}'] = {'rho': rho, 'v': vel, 'seconds': time.perf_counter() - t0}
+        log(f'envelope c = {c:g}: open loop (continuation) ...')
+        orbits = continuation(beater, PROFILE, FF, ms)
+        out[f'feedforward_only/{c:g}'] = {
+            'rho': [math.nan if o is None else o.spectral_radius for o in orbits],
+            'v': [math.nan if o is None else o.impact_velocity for o in orbits]}
+    plot_envelope(out)
+    return out
+
+
+def plot_envelope(out: dict) -> None:
+    """docs/img/stability_envelope.png."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(10, 5), constrained_layout=True)
+    ppm = np.array(out['ppm'])
+    for key, style in (('closed_loop/0.03', 'b-'), ('closed_loop/0', 'b--'),
+                       ('feedforward_only/0.03', 'r.'), ('feedforward_only/0', 'rx')):
+        ax.plot(ppm, np.array(out[key]['rho'], dtype=float), style, ms=4,
+                label=key.replace('/', ', c = '))
+    ax.axhline(1.0, color='k', lw=0.8)
+    ax.set_xlabel('loom speed [ppm]')
+    ax.set_ylabel('spectral radius of the 1-pick orbit')
+    ax.set_ylim(0, 1.1)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title('no point: no 1-pick orbit found (open loop)', fontsize=9)
+    fig.suptitle('bench/stability_maps.py --parts env', fontsize=9)
+    fig.savefig(IMG / 'stability_envelope.png', dpi=110)
+    plt.close(fig)
+
+
 def markdown(res: dict) -> str:
     """bench/results/stability_maps.md."""
     lines = ['# Stability maps', '', 'Command: `.venv/bin/python bench/stability_maps.py '
@@ -391,6 +453,16 @@ def markdown(res: dict) -> str:
                 lines.append(f'| {key} | {mode} | {e["std_picks_11_60"]:.4g} | '
                              f'{e["std_last_50"]:.4g} | {sum(e["missed"])} |')
         lines += ['']
+    if 'env' in res:
+        e = res['env']
+        lines += ['## Spectral radius over the feasible envelope', '']
+        for key in ('closed_loop/0.03', 'closed_loop/0', 'feedforward_only/0.03',
+                    'feedforward_only/0'):
+            rho = np.array(e[key]['rho'], dtype=float)
+            lines.append(f'- {key}: orbit found at {np.isfinite(rho).sum()} of {rho.size} '
+                         f'speeds {e["ppm"][0]:.0f}-{e["ppm"][-1]:.0f} ppm; spectral radius '
+                         f'{np.nanmin(rho):.3g} to {np.nanmax(rho):.3g}')
+        lines += ['']
     if 'cont' in res:
         lines += ['## Open-loop 1-pick orbit, followed one period a pick at a time', '',
                   '| c | branch [ppm] | ends before | multipliers at the end | v at end | '
@@ -409,11 +481,15 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--n', type=int, default=40, help='cells per heatmap axis (40)')
     parser.add_argument('--bif-n', type=int, default=120, help='speeds of the diagram')
+    parser.add_argument('--bif-cl-every', type=int, default=1,
+                        help='closed loop at every k-th speed of the diagram only (1)')
     parser.add_argument('--heat-ppm', type=float, default=300.0)
     parser.add_argument('--sigma', type=float, default=1.0, help='fell σ [mrad] (1)')
     parser.add_argument('--seeds', type=int, default=16)
     parser.add_argument('--stoch-ppm', type=float, nargs='+', default=[300.0, 600.0])
-    parser.add_argument('--parts', nargs='+', default=['cont', 'heat', 'bif', 'stoch'])
+    parser.add_argument('--env-step', type=int, default=2,
+                        help='periods a pick between the speeds of the envelope scan (2)')
+    parser.add_argument('--parts', nargs='+', default=['cont', 'env', 'heat', 'bif', 'stoch'])
     parser.add_argument('--out', type=Path, default=RESULTS / 'stability_maps.json')
     args = parser.parse_args(argv)
     IMG.mkdir(parents=True, exist_ok=True)
@@ -423,10 +499,12 @@ def main(argv: list[str] | None = None) -> int:
     res['argv'] = sys.argv[1:] if argv is None else list(argv)
     if 'cont' in args.parts:
         res['cont'] = cont()
+    if 'env' in args.parts:
+        res['env'] = envelope(args.env_step)
     if 'heat' in args.parts:
         res['heat'] = heat(args.n, args.heat_ppm)
     if 'bif' in args.parts:
-        res['bif'] = bif(args.bif_n)
+        res['bif'] = bif(args.bif_n, args.bif_cl_every)
     if 'stoch' in args.parts:
         res['stoch'] = stoch(args.sigma, args.seeds, args.stoch_ppm)
     args.out.write_text(json.dumps(res) + '\n')
