@@ -118,7 +118,8 @@ def cl_map(beaters: list[BeaterParams], periods: list[int]) -> np.ndarray:
     return out
 
 
-def heat(n: int, heat_ppm: float) -> dict:
+def heat(n: int, heat_ppm: float, modes: tuple[str, ...] = ('feedforward_only', 'closed_loop'),
+         maps: tuple[str, ...] = ('speed_damping', 'fell_stiffness')) -> dict:
     """Both heatmaps for both modes."""
     ms = speed_periods(n)
     dampings = np.linspace(0.0, 0.12, n)
@@ -135,17 +136,22 @@ def heat(n: int, heat_ppm: float) -> dict:
                  'fell_position': fells.tolist(), 'shaft_stiffness': stiff.tolist(),
                  'heat_ppm': section_ppm(m_heat)}
     for name, (beaters, periods) in grids.items():
+        if name not in maps:
+            continue
         for mode, fn in (('feedforward_only', ff_map), ('closed_loop', cl_map)):
+            if mode not in modes:
+                continue
             log(f'heatmap {name} {mode}: {len(beaters)} cells ...')
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             rho = fn(beaters, periods)
-            wall = time.perf_counter() - t0
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             cols = len(ms) if name == 'speed_damping' else n
             out[f'{name}/{mode}'] = {'rho': rho.reshape(-1, cols).tolist(), 'seconds': wall,
-                                     'cells': len(beaters),
+                                     'cpu_seconds': cpu, 'cells': len(beaters),
                                      'loadavg': os.getloadavg()[0]}
-            log(f'  {wall:.1f} s')
-    plot_heat(out)
+            log(f'  {wall:.1f} s (CPU {cpu:.1f} s)')
+    if len(modes) == 2 and len(maps) == 2:
+        plot_heat(out)
     return out
 
 
@@ -409,19 +415,24 @@ def markdown(res: dict) -> str:
              + ' '.join(res['argv']) + '`', '']
     if 'heat' in res:
         h = res['heat']
-        lines += ['## Heatmaps: wall time', '', '| map | mode | cells | wall s | load1 |',
-                  '|---|---|---|---|---|']
+        lines += ['## Heatmaps: wall time', '',
+                  '| map | mode | cells | wall s | CPU s | load1 |', '|---|---|---|---|---|---|']
         for name in ('speed_damping', 'fell_stiffness'):
             for mode in ('feedforward_only', 'closed_loop'):
+                if f'{name}/{mode}' not in h:
+                    continue
                 e = h[f'{name}/{mode}']
                 rho = np.array(e['rho'], dtype=float)
+                cpu = e.get('cpu_seconds', math.nan)
                 lines.append(f'| {name} | {mode} | {e["cells"]} | {e["seconds"]:.1f} | '
-                             f'{e["loadavg"]:.2f} |')
+                             f'{cpu:.1f} | {e["loadavg"]:.2f} |')
         lines += ['']
         for name in ('speed_damping', 'fell_stiffness'):
             for mode in ('feedforward_only', 'closed_loop'):
+                if f'{name}/{mode}' not in h:
+                    continue
                 rho = np.array(h[f'{name}/{mode}']['rho'], dtype=float)
-                ok = rho[rho >= 0]
+                ok = rho[~(rho < 0)]  # feasible cells (NaN: no orbit found)
                 lines.append(f'- {name}, {mode}: {np.isfinite(ok).sum()} of {ok.size} feasible '
                              f'cells have a 1-pick orbit; spectral radius '
                              f'{np.nanmin(ok):.3g} to {np.nanmax(ok):.3g}; unstable cells: '
@@ -435,6 +446,9 @@ def markdown(res: dict) -> str:
             cells = []
             for key in ('feedforward_only/0.03', 'closed_loop/0.03', 'feedforward_only/0',
                         'closed_loop/0'):
+                if key.startswith('closed_loop') and i % b.get('cl_every', 1):
+                    cells.append('-')  # not run
+                    continue
                 v = np.array(b[key]['v'][i], dtype=float)
                 p = period_of(v)
                 miss = int(np.isnan(v).sum())
@@ -484,25 +498,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--bif-cl-every', type=int, default=1,
                         help='closed loop at every k-th speed of the diagram only (1)')
     parser.add_argument('--heat-ppm', type=float, default=300.0)
+    parser.add_argument('--heat-modes', nargs='+', default=['feedforward_only', 'closed_loop'])
+    parser.add_argument('--heat-maps', nargs='+', default=['speed_damping', 'fell_stiffness'])
     parser.add_argument('--sigma', type=float, default=1.0, help='fell σ [mrad] (1)')
     parser.add_argument('--seeds', type=int, default=16)
     parser.add_argument('--stoch-ppm', type=float, nargs='+', default=[300.0, 600.0])
     parser.add_argument('--env-step', type=int, default=2,
                         help='periods a pick between the speeds of the envelope scan (2)')
-    parser.add_argument('--parts', nargs='+', default=['cont', 'env', 'heat', 'bif', 'stoch'])
+    parser.add_argument('--parts', nargs='+', default=['cont', 'env', 'heat', 'bif', 'stoch'],
+                        help='parts to run; "none" rewrites the markdown from the JSON')
     parser.add_argument('--out', type=Path, default=RESULTS / 'stability_maps.json')
     args = parser.parse_args(argv)
     IMG.mkdir(parents=True, exist_ok=True)
     res: dict = {}
     if args.out.exists():
         res = json.loads(args.out.read_text())  # keep the parts not rerun
-    res['argv'] = sys.argv[1:] if argv is None else list(argv)
+    if set(args.parts) & {'cont', 'env', 'heat', 'bif', 'stoch'}:
+        res['argv'] = sys.argv[1:] if argv is None else list(argv)
     if 'cont' in args.parts:
         res['cont'] = cont()
     if 'env' in args.parts:
         res['env'] = envelope(args.env_step)
     if 'heat' in args.parts:
-        res['heat'] = heat(args.n, args.heat_ppm)
+        res['heat'] = heat(args.n, args.heat_ppm, tuple(args.heat_modes), tuple(args.heat_maps))
     if 'bif' in args.parts:
         res['bif'] = bif(args.bif_n, args.bif_cl_every)
     if 'stoch' in args.parts:

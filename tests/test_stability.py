@@ -30,7 +30,7 @@ FF = FeedbackParams(mode='feedforward_only')
 # -- 1. an impact-free damped linear oscillator: multipliers exp(λ P) -------------------
 
 
-@pytest.mark.parametrize('damping', [0.03, 0.3, 2.0])  # 2 %, 22 % of critical, overdamped
+@pytest.mark.parametrize('damping', [0.0, 0.03, 0.3, 2.0])  # 0, 2 %, 22 % critical, over
 def test_unforced_loom_has_the_multipliers_of_its_linear_oscillator(damping):
     """Mode ``off``: the beater at rest is the orbit, no impact; μ = exp(λ P) analytically."""
     beater = BeaterParams(damping=damping)
@@ -45,7 +45,10 @@ def test_unforced_loom_has_the_multipliers_of_its_linear_oscillator(damping):
     for mu in expected:
         assert np.min(np.abs(got - mu)) < 1e-7 * max(1.0, abs(mu)), (got, expected)
     assert orbit.spectral_radius == pytest.approx(np.max(np.abs(expected)), rel=1e-7)
-    assert orbit.stable
+    if damping > 0.0:
+        assert orbit.stable
+    else:  # undamped: marginal, |μ| = 1 (the finite differences put it a hair either side)
+        assert orbit.spectral_radius == pytest.approx(1.0, abs=1e-7)
 
 
 # -- 2. a harmonically forced oscillator against a rigid stop (Newton restitution e) -----
