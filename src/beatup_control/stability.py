@@ -429,11 +429,12 @@ def classify(multipliers: np.ndarray, pick: Pick | None = None) -> str:
     d = mu[i]
     rho = abs(d)
     if abs(d.imag) > 1e-9 * max(1.0, rho):
-        kind = f'complex pair |mu| = {rho:.4g} (Neimark-Sacker)'
+        kind = f'complex pair |mu| = {rho:.4g} (Neimark-Sacker'
     elif d.real < 0:
-        kind = f'real multiplier {d.real:.4g} (period doubling through -1)'
+        kind = f'real multiplier {d.real:.4g} (period doubling through -1'
     else:
-        kind = f'real multiplier {d.real:.4g} (fold through +1)'
+        kind = f'real multiplier {d.real:.4g} (fold through +1'
+    kind += ')' if rho >= 1.0 else ', if it reached the unit circle)'
     graze = ''
     if pick is not None:
         v = pick.impact_velocity
@@ -734,7 +735,8 @@ def analyse(picks_per_minute: float, mode: str, beater: BeaterParams | None = No
 
     The orbit is sought by Newton from a 20-pick transient and, failing that, from each of
     the last picks of a 400-pick run; when none converges, the orbit is followed from
-    ``low_ppm`` up towards this speed and the report says where and how that branch ends.
+    the nearest speed below with an orbit (down to ``low_ppm``) up towards this speed, and
+    the report says where and how that branch ends.
     """
     beater = beater or BeaterParams()
     profile = profile or ProfileParams()
@@ -762,10 +764,18 @@ def analyse(picks_per_minute: float, mode: str, beater: BeaterParams | None = No
         out['simulation'] = converges(pm, orbit)
     else:
         start = periods_per_pick(low_ppm, feedback.control_rate)
-        last, failed = branch_end(beater, profile, feedback, start, m)
+        # the nearest orbit at a lower speed, followed up towards this one
+        last, failed = None, None
+        for m2 in range(m + 1, start + 1):
+            try:
+                find_orbit(PickMap(beater, profile, feedback, m2))
+            except ValueError:
+                continue
+            last, failed = branch_end(beater, profile, feedback, m2, m)
+            break
         if last is not None and failed is not None:
-            where = (f'the orbit followed from {low_ppm:g} ppm ends between '
-                     f'{last.picks_per_minute:.4g} and '
+            where = (f'the nearest orbit at a lower speed, followed up towards this one, ends '
+                     f'between {last.picks_per_minute:.4g} and '
                      f'{section_ppm(failed, feedback.control_rate):.4g} ppm, where it has '
                      f'multipliers {", ".join(f"{x:.3g}" for x in last.multipliers)} and '
                      f'impact velocity {last.impact_velocity:.3g} rad/s and its closest free '
