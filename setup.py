@@ -31,6 +31,7 @@ EXECUTABLES = {
     'beatup_report': 'beatup_control.tools.report:main',
     'beatup_offline': 'beatup_control.offline:main',
     'beatup_identify': 'beatup_control.tools.identify:main',
+    'beatup_stability': 'beatup_control.tools.stability_cli:main',
 }
 
 setup(
