@@ -8,7 +8,7 @@ import pytest
 from scipy.optimize import brentq
 
 from beatup_control.offline import run
-from beatup_control.params import FeedbackParams
+from beatup_control.params import FeedbackParams, LearningParams
 from beatup_control.stability import (
     PickMap,
     batch_orbits,
@@ -186,7 +186,8 @@ def test_the_cases_include_a_stable_and_an_unstable_orbit():
 def test_iterating_the_map_is_the_offline_run(mode):
     feedback = FeedbackParams(mode=mode)
     pm = PickMap(feedback=feedback, periods=200)
-    r = run(shaft=ShaftParams(picks_per_minute=300.0), feedback=feedback, picks=5)
+    r = run(shaft=ShaftParams(picks_per_minute=300.0), feedback=feedback, picks=5,
+            learning=LearningParams(learning=False))
     z, hint = pm.zero_state(), (0.0, 0.0)
     for n in range(1, 6):
         torques: list[float] = []

@@ -51,7 +51,7 @@ from beatup_common.schema import replace
 from beatup_control.controller import BeatupController
 from beatup_control.law import held_feedforward
 from beatup_control.offline import model_substeps
-from beatup_control.params import FeedbackParams, ProfileParams
+from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_sim.model import BeaterParams, ImpactRecord, LoomModel, ShaftParams, transition
 
 __all__ = [
@@ -154,8 +154,11 @@ class PickMap:
         T = self.feedback.period
         self._substeps = model_substeps(sim_rate, self.feedback)
         self.model = LoomModel(self.beater, self.shaft, T / self._substeps)
+        # The map of the controller as designed: the model learning (an adaptive state of its
+        # own, outside the map's state) is off, as in the batch mode.
         self.controller = BeatupController(self.beater, self.profile, self.feedback,
-                                           shaft_speed=self.shaft.speed)
+                                           shaft_speed=self.shaft.speed,
+                                           learning=LearningParams(learning=False))
         b = self.profile.back_position
         J, c, K = self.beater.inertia, self.beater.damping, self.beater.shaft_stiffness
         #: The feedforward of the dwell (the torque fed forward at the section).
