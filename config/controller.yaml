@@ -46,3 +46,6 @@ beatup_controller:
     publish_reference: true         # - (live)
     diagnostics_rate: 1.0           # Hz
     timing_window: 2000             # periods
+    thread_priority: 0              # - (SCHED_FIFO 1..99; 0: default scheduler)
+    cpu_affinity: -1                # - (CPU to pin to; -1: every CPU)
+    lock_memory: false              # - (mlockall)

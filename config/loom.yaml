@@ -23,6 +23,9 @@ loom_sim:
     lockstep_resend: 0.5            # s
     drop_states: 0.0                # - (live)
     drop_seed: 1                    # -
+    thread_priority: 0              # - (SCHED_FIFO 1..99; 0: default scheduler)
+    cpu_affinity: -1                # - (CPU to pin to; -1: every CPU)
+    lock_memory: false              # - (mlockall)
 /**:
   ros__parameters:
     # beater and fell (beatup_sim.model.BeaterParams)

@@ -6,6 +6,11 @@ Measured on this stack (``bench/executors.py``, docs/performance.md): rclpy's
 wheels, so :func:`spin` never calls it: it keeps one persistent executor and calls its
 ``spin_once`` with a timeout until the context shuts down, which lets rclpy's signal handler
 end the loop. Timers fire under this loop (tested in ``tests/test_executors.py``).
+
+:func:`run_node` also sets the process up for real time, as ``controller_manager`` does: the
+DDS transports are chosen before ``rclpy.init`` (:mod:`beatup_common.dds`: UDP, no shared
+memory), and the node's ``thread_priority``, ``cpu_affinity`` and ``lock_memory`` parameters
+(:mod:`beatup_common.realtime`) are applied once the node is built (docs/realtime.md).
 """
 
 from __future__ import annotations
@@ -23,9 +28,10 @@ from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedE
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
+from beatup_common import dds, realtime
 from beatup_common.schema import ParameterError
 
-__all__ = ['EXECUTORS', 'make_executor', 'spin', 'run_node']
+__all__ = ['EXECUTORS', 'make_executor', 'spin', 'run_node', 'apply_realtime']
 
 #: Executor kinds a user can choose with ``BEATUP_EXECUTOR`` (default: events).
 EXECUTORS = ('events', 'single')
@@ -71,11 +77,33 @@ def spin(executor: Executor, context: Context | None = None, *,
             raise
 
 
+def apply_realtime(node: Node) -> list[realtime.Outcome]:
+    """Apply the node's real-time parameters to its process; log each outcome.
+
+    A node without the parameters (``thread_priority``, ``cpu_affinity``, ``lock_memory``)
+    changes nothing. Applied settings are logged at info level, refused ones as warnings
+    (the node runs on without them).
+    """
+    names = ('thread_priority', 'cpu_affinity', 'lock_memory')
+    if not all(node.has_parameter(n) for n in names):
+        return []
+    values = {n: node.get_parameter(n).value for n in names}
+    request = realtime.RealtimeRequest(values['thread_priority'], values['cpu_affinity'],
+                                       values['lock_memory'])
+    outcomes = realtime.apply(request)
+    logger = node.get_logger()
+    for outcome in outcomes:
+        (logger.info if outcome.applied else logger.warning)(f'real time: {outcome.message}')
+    return outcomes
+
+
 def run_node(make_node: Callable[[], Node], args: list[str] | None = None, *,
              name: str) -> int:
     """Run a node as an executable's ``main()``: init, build the node, spin, clean up.
 
-    ``make_node`` is called after ``rclpy.init(args=args)``. Returns the exit status: 0, or 1
+    ``make_node`` is called after ``rclpy.init(args=args)``; the DDS transports are chosen
+    before it (:func:`beatup_common.dds.configure`) and the node's real-time parameters are
+    applied after it (:func:`apply_realtime`). Returns the exit status: 0, or 1
     when the node refuses its parameters at start-up (the reason is logged as ``name``).
     Jazzy idiom: ``rclpy.init`` with try/finally and ``rclpy.try_shutdown`` (``with
     rclpy.init()`` is Rolling-only).
@@ -83,7 +111,9 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, *,
     # Our own SIGINT/SIGTERM handler ends the loop between callbacks, so that no callback
     # ever runs against a context that rclpy's handler already shut down (which makes the
     # EventsExecutor log errors from publishers of a dead context at every Ctrl-C).
+    transports = dds.configure()  # before the process's first DDS participant
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    rclpy.logging.get_logger(name).info(transports)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set())
                 for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -91,6 +121,7 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, *,
     try:
         executor = make_executor()  # EventsExecutor unless BEATUP_EXECUTOR=single
         node = make_node()
+        apply_realtime(node)
         executor.add_node(node)
         spin(executor, stop=stop)
     except ParameterError as err:

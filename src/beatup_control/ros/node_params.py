@@ -13,6 +13,11 @@ from __future__ import annotations
 
 import dataclasses
 
+from beatup_common.realtime import (
+    cpu_affinity_param,
+    lock_memory_param,
+    thread_priority_param,
+)
 from beatup_common.schema import param, validate
 
 __all__ = ['ControllerNodeParams']
@@ -51,6 +56,9 @@ class ControllerNodeParams:
     timing_window: int = param(
         2000, 'periods', 'Number of recent control periods the latency percentiles cover',
         low=10, high=1_000_000)
+    thread_priority: int = thread_priority_param()
+    cpu_affinity: int = cpu_affinity_param()
+    lock_memory: bool = lock_memory_param()
 
     def __post_init__(self) -> None:  # noqa: D105
         validate(self)

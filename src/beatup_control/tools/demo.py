@@ -32,6 +32,7 @@ from rclpy.context import Context
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
+from beatup_common import dds
 from beatup_common.config import config_file
 from beatup_common.interfaces import IMPACT, JOINT_STATES, QOS
 from beatup_common.ros.executors import make_executor
@@ -247,6 +248,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.picks < 1:
         parser().error('--picks must be at least 1')
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    dds.configure()  # the transports of every beatup executable (docs/realtime.md)
     stamp = datetime.datetime.now().strftime('%Y%m%d-%H%M%S')
     out = args.output or Path('runs') / stamp
     out.mkdir(parents=True, exist_ok=True)

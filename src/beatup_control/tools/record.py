@@ -80,6 +80,7 @@ from rosbags.interfaces import (
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
+from beatup_common import dds
 from beatup_common import interfaces as contract
 from beatup_common.ros.executors import make_executor
 from beatup_control.tools.bagrepair import BagRepairError, ReindexResult, lock_recording, reindex
@@ -574,6 +575,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # rclpy's own handlers would shut the context down at once, before the queued messages
     # are taken: install ours instead and keep the context alive until the bag is closed.
     context = Context()
+    dds.configure()  # the transports of every beatup executable (docs/realtime.md)
     rclpy.init(args=argv, context=context, signal_handler_options=SignalHandlerOptions.NO)
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     node = rclpy.create_node('beatup_record', context=context)

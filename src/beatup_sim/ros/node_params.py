@@ -15,6 +15,11 @@ import dataclasses
 from fractions import Fraction
 from typing import Any
 
+from beatup_common.realtime import (
+    cpu_affinity_param,
+    lock_memory_param,
+    thread_priority_param,
+)
 from beatup_common.schema import ParameterError, markdown_table, param, validate
 from beatup_sim.model import BeaterParams, ShaftParams
 
@@ -85,6 +90,9 @@ class LoomNodeParams:
     lockstep_resend: float = param(
         0.5, 's', 'Lockstep: the awaited state and /clock are published again after waiting '
         'this long (for late subscribers)', low=0.01, high=60.0)
+    thread_priority: int = thread_priority_param()
+    cpu_affinity: int = cpu_affinity_param()
+    lock_memory: bool = lock_memory_param()
 
     def __post_init__(self) -> None:  # noqa: D105
         validate(self)
