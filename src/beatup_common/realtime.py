@@ -20,13 +20,14 @@ import ctypes
 import dataclasses
 import errno
 import os
+import threading
 from typing import Any, Callable
 
 from beatup_common.schema import param
 
 __all__ = ['MCL_CURRENT', 'MCL_FUTURE', 'MAX_PRIORITY', 'MAX_CPU', 'RealtimeRequest', 'Outcome',
            'Syscalls', 'thread_priority_param', 'cpu_affinity_param', 'lock_memory_param',
-           'threads', 'apply', 'current']
+           'threads', 'apply', 'fifo_permitted', 'current']
 
 MCL_CURRENT, MCL_FUTURE = 1, 2  # <sys/mman.h> on Linux
 
@@ -178,6 +179,23 @@ def apply(request: RealtimeRequest, tids: list[int] | None = None,
 
 def _cpus_text(cpus: Any) -> str:
     return ','.join(map(str, sorted(cpus)))
+
+
+def fifo_permitted(priority: int = 1) -> bool:
+    """Return whether this process may use SCHED_FIFO ``priority`` (tried on a new thread)."""
+    result: list[bool] = []
+
+    def probe() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            result.append(True)
+        except OSError:
+            result.append(False)
+
+    thread = threading.Thread(target=probe, daemon=True)
+    thread.start()
+    thread.join()
+    return result == [True]
 
 
 def current(tid: int = 0) -> dict[str, Any]:

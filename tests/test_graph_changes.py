@@ -1,0 +1,78 @@
+"""Participants joining and leaving beside the realtime loop: the loop must not notice.
+
+The realtime loom (``loom_sim``) and the controller (``beatup_controller``) run as
+executables while a busy-loop process keeps a core busy and participants join the graph one
+after the other, each a fresh process with the stock transports (shared memory and UDP), as
+a ``ros2`` command does. The run is ``bench/graph_changes.py``'s (the same harness, fewer
+joins): the loom's trace gives the stamp of every state it sent, its /diagnostics the
+periods it skipped and its watchdog trips, the controller's log its new time lines.
+
+- ``udp``, the transports every beatup executable uses (``beatup_common.dds``): no gap of
+  more than 5 periods between consecutive ``joint_states`` stamps, no skipped period, no
+  watchdog trip, no new time line.
+- ``stock`` (``BEATUP_DDS_PROFILE=off``): the same checks, expected to fail. Fast DDS's
+  shared-memory transport stalls a process for about 1/3 s when it first sends to a
+  newcomer whose port fails the health check, which happens for some joins, not all (on
+  this 2-core machine most runs of 12 joins show it; docs/realtime.md). So this half is an
+  ``xfail(strict=False)``: it documents the failure and its reason, and a lucky run that
+  shows no stall is reported as XPASS, not as an error. ``bench/graph_changes.py`` counts
+  the stalls over many joins.
+
+Where the process may use SCHED_FIFO, both nodes run with ``thread_priority:=50`` so that
+other users of the machine cannot starve them (which would make gaps of their own, with any
+transport); elsewhere they run at the default priority and the udp half needs an idle core.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+import sys
+
+import pytest
+
+from beatup_common.realtime import fifo_permitted
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / 'bench'))
+import graph_changes  # noqa: E402  (bench/graph_changes.py: the harness)
+
+pytestmark = pytest.mark.slow
+
+JOINS = 12
+MAX_GAP = 5  # periods
+STOCK_STALLS = ('Fast DDS shared-memory transport: the health check of a newcomer\'s port '
+                'sleeps ~333 ms holding the send lock for some joins (eProsima Fast-DDS '
+                'SharedMemGlobal::open_port_internal); not every run of joins hits it')
+
+
+def problems(r: dict) -> list[str]:
+    """What went wrong in one run of :func:`graph_changes.run` (empty: the loop was smooth)."""
+    found = []
+    if r['max_stamp_gap'] > MAX_GAP:
+        found.append(f'a gap of {r["max_stamp_gap"]:.0f} periods between joint_states stamps '
+                     f'({r["stamp_gaps_over_5"]} gaps over {MAX_GAP})')
+    for key in ('loom_sim.skipped_periods', 'loom_sim.overruns', 'loom_sim.watchdog_trips',
+                'beatup_controller.resyncs'):
+        if r['diagnostics'][key] != 0:
+            found.append(f'{key} rose by {r["diagnostics"][key]}')
+    if r['new_time_lines']:
+        found.append(f'{r["new_time_lines"]} new time line(s) in the controller log')
+    return found
+
+
+@pytest.mark.parametrize('variant', [
+    'udp', pytest.param('stock', marks=pytest.mark.xfail(strict=False, reason=STOCK_STALLS))])
+def test_joins_leave_the_realtime_loop_alone(variant, tmp_path):
+    env_extra, _ = graph_changes.VARIANTS[variant]
+    params = {'thread_priority': 50} if fifo_permitted(50) else {}
+    r = graph_changes.run(variant, JOINS, env_extra=env_extra, params=params,
+                          folder=tmp_path, progress=False)
+    # The run itself worked: every joiner met both nodes, /diagnostics came before and after.
+    assert all(m is not None for m in r['met']), r['met']
+    assert min(r['diagnostics_before'].values()) >= 0, r['diagnostics_before']
+    assert r['periods'] > 1000 * r['seconds'] * 0.9
+    transports = [line for line in r['realtime_log'] if 'DDS transports' in line]
+    assert len(transports) == 2
+    assert all(('UDPv4 on 127.0.0.1' in line) == (variant == 'udp') for line in transports)
+    found = problems(r)
+    assert not found, f'{variant}: {"; ".join(found)} (logs and traces: {tmp_path})'

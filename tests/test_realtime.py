@@ -1,0 +1,291 @@
+"""Real-time settings (beatup_common.realtime) and the DDS transport choice (beatup_common.dds).
+
+Both modules are pure: the system calls and the environment are passed in, so the logic is
+tested without privileges; one test per setting applies it for real to a child process where
+the system allows it (root or CAP_SYS_NICE / CAP_IPC_LOCK), and skips where it does not.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+from pathlib import Path
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+
+import pytest
+
+from beatup_common import dds
+from beatup_common.realtime import (
+    MCL_CURRENT,
+    MCL_FUTURE,
+    Outcome,
+    RealtimeRequest,
+    Syscalls,
+    apply,
+    current,
+    fifo_permitted,
+    threads,
+)
+from beatup_common.schema import ParameterError, replace, specs
+from beatup_control.ros.node_params import ControllerNodeParams
+from beatup_sim.ros.node_params import LoomNodeParams
+
+ROOT = Path(__file__).resolve().parents[1]
+NAMES = ('thread_priority', 'cpu_affinity', 'lock_memory')
+
+
+class FakeCalls:
+    """Records the calls; raises ``errors[name]`` (an errno) for the named call."""
+
+    def __init__(self, **errors: int) -> None:
+        self.errors = errors
+        self.calls: list[tuple] = []
+
+    def _call(self, name: str, *args) -> None:
+        self.calls.append((name, *args))
+        err = self.errors.get(name)
+        if err is not None:
+            raise OSError(err, os.strerror(err))
+
+    def syscalls(self) -> Syscalls:
+        return Syscalls(lambda tid, prio: self._call('fifo', tid, prio),
+                        lambda tid, cpus: self._call('affinity', tid, cpus),
+                        lambda flags: self._call('mlockall', flags))
+
+
+# -- the parameters ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize('cls', [LoomNodeParams, ControllerNodeParams])
+def test_both_nodes_declare_the_settings_off_by_default(cls):
+    by_name = {s.name: s for s in specs(cls)}
+    assert [by_name[n].default for n in NAMES] == [0, -1, False]
+    assert not any(by_name[n].live for n in NAMES)  # read-only: applied once, at start
+    assert RealtimeRequest.of(cls()).empty
+    assert RealtimeRequest.of(replace(cls(), thread_priority=50, cpu_affinity=1,
+                                      lock_memory=True)) == RealtimeRequest(50, 1, True)
+
+
+@pytest.mark.parametrize('cls', [LoomNodeParams, ControllerNodeParams])
+@pytest.mark.parametrize('name, value', [('thread_priority', 100), ('thread_priority', -1),
+                                         ('cpu_affinity', -2), ('cpu_affinity', 1024)])
+def test_out_of_range_settings_are_refused(cls, name, value):
+    with pytest.raises(ParameterError, match=name):
+        replace(cls(), **{name: value})
+
+
+# -- apply, with fake system calls ------------------------------------------------------------
+
+
+def test_a_default_request_makes_no_call():
+    fake = FakeCalls()
+    assert apply(RealtimeRequest(), tids=[1, 2], calls=fake.syscalls()) == []
+    assert fake.calls == []
+
+
+def test_every_thread_gets_the_priority_and_the_cpu_and_memory_is_locked_once():
+    fake = FakeCalls()
+    out = apply(RealtimeRequest(50, 1, True), tids=[11, 12, 13], calls=fake.syscalls())
+    assert fake.calls == ([('affinity', t, (1,)) for t in (11, 12, 13)]
+                          + [('fifo', t, 50) for t in (11, 12, 13)]
+                          + [('mlockall', MCL_CURRENT | MCL_FUTURE)])
+    assert MCL_CURRENT | MCL_FUTURE == 3  # <sys/mman.h> on Linux
+    assert [(o.setting, o.applied) for o in out] == [
+        ('cpu_affinity', True), ('thread_priority', True), ('lock_memory', True)]
+    assert out[1].message == 'thread_priority: SCHED_FIFO priority 50 on 3 thread(s)'
+
+
+def test_a_refusal_is_reported_with_its_errno_and_the_rest_still_applied():
+    fake = FakeCalls(fifo=errno.EPERM, mlockall=errno.ENOMEM)
+    out = apply(RealtimeRequest(50, 0, True), tids=[5, 6], calls=fake.syscalls())
+    by = {o.setting: o for o in out}
+    assert by['cpu_affinity'].applied
+    assert not by['thread_priority'].applied and not by['lock_memory'].applied
+    assert 'EPERM' in by['thread_priority'].message
+    assert 'CAP_SYS_NICE' in by['thread_priority'].message
+    assert 'ENOMEM' in by['lock_memory'].message and 'memlock' in by['lock_memory'].message
+    # The first refused thread ends the attempt: the others are not tried.
+    assert [c for c in fake.calls if c[0] == 'fifo'] == [('fifo', 5, 50)]
+
+
+def test_a_thread_that_ended_meanwhile_is_skipped():
+    calls = []
+
+    def fifo(tid, prio):
+        calls.append(tid)
+        if tid == 2:
+            raise OSError(errno.ESRCH, 'No such process')
+
+    out = apply(RealtimeRequest(thread_priority=10), tids=[1, 2, 3],
+                calls=Syscalls(fifo, lambda *a: None, lambda f: None))
+    assert calls == [1, 2, 3]
+    assert out == [Outcome('thread_priority', True,
+                           'thread_priority: SCHED_FIFO priority 10 on 2 thread(s)')]
+
+
+def test_threads_lists_this_process_including_a_new_thread():
+    import threading
+    started, release = threading.Event(), threading.Event()
+    ids = []
+
+    def body():
+        ids.append(threading.get_native_id())
+        started.set()
+        release.wait()
+
+    t = threading.Thread(target=body)
+    t.start()
+    started.wait()
+    try:
+        tids = threads()
+        assert os.getpid() in tids and ids[0] in tids
+    finally:
+        release.set()
+        t.join()
+
+
+# -- apply, for real, in a child process ---------------------------------------------------
+
+
+CHILD = """
+import json, sys, threading
+from beatup_common.realtime import RealtimeRequest, apply, current, threads
+t = threading.Thread(target=threading.Event().wait, args=(5,), daemon=True); t.start()
+out = apply(RealtimeRequest(*json.loads(sys.argv[1])))
+print(json.dumps({'outcomes': [[o.setting, o.applied, o.message] for o in out],
+                  'threads': [current(tid) for tid in threads()], 'main': current()}))
+"""
+
+
+def _child(request: list) -> dict:
+    import json
+    env = {**os.environ, 'PYTHONPATH': str(ROOT / 'src')}
+    done = subprocess.run([sys.executable, '-c', CHILD, json.dumps(request)], env=env,
+                          capture_output=True, text=True, timeout=60, check=True)
+    return json.loads(done.stdout)
+
+
+def test_affinity_pins_every_thread_of_the_process():
+    cpu = max(os.sched_getaffinity(0))
+    got = _child([0, cpu, False])
+    assert got['outcomes'] == [['cpu_affinity', True,
+                                f'cpu_affinity: pinned to CPU {cpu} on 2 thread(s)']]
+    assert [t['cpus'] for t in got['threads']] == [str(cpu)] * 2
+
+
+@pytest.mark.skipif(not fifo_permitted(), reason='SCHED_FIFO is not permitted here')
+def test_fifo_priority_is_set_on_every_thread_where_permitted():
+    got = _child([50, -1, False])
+    assert got['outcomes'][0][:2] == ['thread_priority', True]
+    assert [(t['policy'], t['priority']) for t in got['threads']] == [('SCHED_FIFO', 50)] * 2
+    assert current()['policy'] == 'SCHED_OTHER'  # this process is untouched
+
+
+def test_memory_locking_locks_the_resident_pages_or_says_why_not():
+    got = _child([0, -1, True])
+    setting, applied, message = got['outcomes'][0]
+    assert setting == 'lock_memory'
+    if applied:
+        assert got['main']['locked_kb'] > 1000  # the interpreter alone is more than 1 MB
+    else:
+        assert 'refused' in message and 'memlock' in message
+
+
+# -- the DDS transports ----------------------------------------------------------------------
+
+
+def _env(**values: str) -> dict[str, str]:
+    return dict(values)
+
+
+def test_localhost_gets_the_udp_profile_and_the_system_default_range(tmp_path):
+    env = _env(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    text = dds.configure(env, cwd=tmp_path)
+    assert 'UDPv4 on 127.0.0.1' in text
+    assert Path(env['FASTRTPS_DEFAULT_PROFILES_FILE']).name == dds.PROFILE
+    assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'SYSTEM_DEFAULT'
+    assert 'FASTDDS_BUILTIN_TRANSPORTS' not in env
+
+
+def test_the_deprecated_localhost_only_counts_as_localhost(tmp_path):
+    env = _env(ROS_LOCALHOST_ONLY='1')
+    dds.configure(env, cwd=tmp_path)
+    assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'SYSTEM_DEFAULT'
+    assert 'ROS_LOCALHOST_ONLY' not in env
+
+
+@pytest.mark.parametrize('scope', ['', 'SUBNET', 'SYSTEM_DEFAULT'])
+def test_other_ranges_keep_their_discovery_and_lose_shared_memory(scope, tmp_path):
+    env = _env(ROS_AUTOMATIC_DISCOVERY_RANGE=scope, ROS_STATIC_PEERS='10.77.0.2')
+    before = dict(env)
+    dds.configure(env, cwd=tmp_path)
+    assert env == {**before, 'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'}
+
+
+@pytest.mark.parametrize('env, says', [
+    ({'BEATUP_DDS_PROFILE': 'off', 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}, 'stock'),
+    ({'FASTRTPS_DEFAULT_PROFILES_FILE': '/x.xml'}, '/x.xml'),
+    ({'FASTDDS_DEFAULT_PROFILES_FILE': '/y.xml'}, '/y.xml'),
+    ({'RMW_IMPLEMENTATION': 'rmw_cyclonedds_cpp'}, 'rmw_cyclonedds_cpp'),
+    ({'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST', 'ROS_STATIC_PEERS': 'h2'}, 'shared memory'),
+    ({'FASTDDS_BUILTIN_TRANSPORTS': 'DEFAULT'}, 'as set'),
+])
+def test_the_user_s_choice_is_left_alone(env, says, tmp_path):
+    before = dict(env)
+    assert says in dds.configure(env, cwd=tmp_path)
+    assert env == before
+
+
+def test_a_profile_in_the_working_directory_is_the_user_s(tmp_path):
+    (tmp_path / 'DEFAULT_FASTRTPS_PROFILES.xml').write_text('<profiles/>')
+    env = _env(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    assert 'working directory' in dds.configure(env, cwd=tmp_path)
+    assert env == {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
+
+
+def test_the_profile_is_udp_on_loopback_with_unicast_discovery():
+    ns = {'p': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}
+    root = ET.parse(ROOT / 'config' / dds.PROFILE).getroot()
+    transports = root.findall('p:transport_descriptors/p:transport_descriptor', ns)
+    assert [t.findtext('p:type', namespaces=ns) for t in transports] == ['UDPv4']
+    assert [a.text for a in transports[0].findall('p:interfaceWhiteList/p:address', ns)] == [
+        '127.0.0.1']
+    (part,) = root.findall('p:participant', ns)
+    assert part.get('is_default_profile') == 'true'
+    rtps = part.find('p:rtps', ns)
+    assert rtps.findtext('p:useBuiltinTransports', namespaces=ns) == 'false'
+    builtin = rtps.find('p:builtin', ns)
+    assert builtin.find('p:metatrafficMulticastLocatorList', ns) is None
+    for tag in ('metatrafficUnicastLocatorList', 'initialPeersList'):
+        addresses = [a.text for a in builtin.findall(f'p:{tag}/p:locator/p:udpv4/p:address', ns)]
+        assert addresses == ['127.0.0.1'], tag
+
+
+def test_setup_installs_the_profile_beside_the_parameter_files():
+    text = (ROOT / 'setup.py').read_text()
+    assert "glob('config/*.xml')" in text
+
+
+SHM_CHILD = """
+import rclpy
+from beatup_common import dds
+print(dds.configure())
+rclpy.init()
+node = rclpy.create_node('shm_probe')
+maps = open('/proc/self/maps').read()
+print('fastrtps segments:', sum('/dev/shm/fastrtps' in line for line in maps.splitlines()))
+node.destroy_node()
+rclpy.shutdown()
+"""
+
+
+@pytest.mark.parametrize('choice, segments', [('auto', False), ('off', True)])
+def test_a_participant_with_the_profile_maps_no_shared_memory(choice, segments):
+    env = {**os.environ, 'PYTHONPATH': str(ROOT / 'src'), 'BEATUP_DDS_PROFILE': choice,
+           'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
+    done = subprocess.run([sys.executable, '-c', SHM_CHILD], env=env, capture_output=True,
+                          text=True, timeout=60, check=True)
+    count = int(done.stdout.split('fastrtps segments:')[1].split()[0])
+    assert (count > 0) == segments, done.stdout
