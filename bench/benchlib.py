@@ -29,7 +29,9 @@ import numpy as np
 import psutil
 
 REPO = Path(__file__).resolve().parent.parent
-CONFIG = [str(REPO / 'config' / 'loom.yaml'), str(REPO / 'config' / 'controller.yaml')]
+#: The controller's file first, so that ``-p`` wins over both (see config/controller.yaml:
+#: rcl applies the node blocks in file order, and ``-p`` joins the ``/**`` block of loom.yaml).
+CONFIG = [str(REPO / 'config' / 'controller.yaml'), str(REPO / 'config' / 'loom.yaml')]
 SIM_MODULE = 'beatup_sim.ros.node'
 CONTROLLER_MODULE = 'beatup_control.ros.node'
 PERIOD_NS = 1_000_000  # 1 kHz
@@ -52,7 +54,7 @@ def ros_env(domain: int | None = None, **extra: str) -> dict[str, str]:
 
 def node_command(module: str, params: dict[str, Any] | None = None,
                  namespace: str | None = None) -> list[str]:
-    """``python -m module --ros-args --params-file loom.yaml --params-file controller.yaml``."""
+    """``python -m module --ros-args --params-file controller.yaml --params-file loom.yaml``."""
     cmd = [sys.executable, '-m', module, '--ros-args']
     for path in CONFIG:
         cmd += ['--params-file', path]
