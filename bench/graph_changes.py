@@ -64,6 +64,8 @@ VARIANTS = {
     'stock+rt': ({'BEATUP_DDS_PROFILE': 'off'}, {'thread_priority': 50}),
     'udp+rt': ({}, {'thread_priority': 50}),
 }
+#: Variants whose joiners start a process like the others but create no participant.
+CONTROLS = {'udp/no-dds': 'udp', 'udp+rt/no-dds': 'udp+rt'}
 #: /diagnostics counters compared before and after the joins: (node, key).
 COUNTERS = (('loom_sim', 'watchdog_trips'), ('loom_sim', 'overruns'),
             ('loom_sim', 'skipped_periods'), ('beatup_controller', 'resyncs'),
@@ -73,14 +75,20 @@ READY = 'active: DRRD starts'
 BUSY = 'while True: pass'
 
 
-def joiner_main(stay: float, timeout: float = 20.0) -> int:
+def joiner_main(stay: float, timeout: float = 20.0, participant: bool = True) -> int:
     """Join the graph with the stock transports, wait for both nodes, stay, leave.
 
     Prints ``met <seconds>`` (time from init to discovering both nodes) and returns 0, or 1
-    when the nodes were not discovered within ``timeout``.
+    when the nodes were not discovered within ``timeout``. Without ``participant`` (the
+    control: the CPU a join costs, without the graph change) it imports rclpy, stays and
+    prints ``met 0``.
     """
     import rclpy
 
+    if not participant:
+        time.sleep(stay)
+        print('met 0', flush=True)
+        return 0
     t0 = time.monotonic()
     rclpy.init()
     node = rclpy.create_node('graph_joiner')
@@ -103,9 +111,10 @@ def joiner_main(stay: float, timeout: float = 20.0) -> int:
     return 0 if met is not None else 1
 
 
-def joiner_command(stay: float) -> list[str]:
-    """Return the command line of one joining participant."""
-    return [sys.executable, str(Path(__file__).resolve()), '--joiner', '--stay', str(stay)]
+def joiner_command(stay: float, participant: bool = True) -> list[str]:
+    """Return the command line of one joining participant (or of the no-DDS control)."""
+    return [sys.executable, str(Path(__file__).resolve()), '--joiner', '--stay', str(stay)
+            ] + ([] if participant else ['--no-participant'])
 
 
 def wait_for(path: Path, text: str, timeout: float, procs: list) -> None:
@@ -180,7 +189,7 @@ def stamp_gaps(states: np.ndarray) -> np.ndarray:
 def run(label: str, joins: int, *, env_extra: dict[str, str] | None = None,
         params: dict[str, Any] | None = None, stay: float = 0.5, pause: float = 0.5,
         busy: bool = True, warmup: float = 3.0, folder: Path | None = None,
-        progress: bool = True) -> dict[str, Any]:
+        progress: bool = True, participant: bool = True) -> dict[str, Any]:
     """Run the loom and the controller while ``joins`` participants join; return the numbers.
 
     ``folder`` keeps the logs and traces (default: a temporary folder, removed).
@@ -189,17 +198,17 @@ def run(label: str, joins: int, *, env_extra: dict[str, str] | None = None,
         out = Path(folder or tmp)
         out.mkdir(parents=True, exist_ok=True)
         return _run(label, joins, out, env_extra or {}, params or {}, stay, pause, busy,
-                    warmup, progress)
+                    warmup, progress, participant)
 
 
 def _run(label: str, joins: int, out: Path, env_extra: dict[str, str],
          params: dict[str, Any], stay: float, pause: float, busy: bool, warmup: float,
-         progress: bool) -> dict[str, Any]:
-    trace = out / f'trace-{label}'
+         progress: bool, participant: bool) -> dict[str, Any]:
+    trace = out / f'trace-{label.replace("/", "-")}'
     domain = random_domain()
     env = ros_env(domain, BEATUP_TRACE=str(trace), **env_extra)
     joiner_env = {k: v for k, v in env.items() if k not in ('BEATUP_TRACE', 'BEATUP_DDS_PROFILE')}
-    logs = {name: out / f'{label}-{name}.log' for name in NODES}
+    logs = {name: out / f'{label.replace("/", "-")}-{name}.log' for name in NODES}
     met: list[float | None] = []
     watch = DiagnosticsWatch(domain)
     with Processes() as procs:
@@ -221,7 +230,7 @@ def _run(label: str, joins: int, out: Path, env_extra: dict[str, str],
             for i in range(joins):
                 if any(p.poll() is not None for p in started):
                     raise RuntimeError(f'{label}: a node ended (see {out})')
-                done = subprocess.run(joiner_command(stay), env=joiner_env,
+                done = subprocess.run(joiner_command(stay, participant), env=joiner_env,
                                       capture_output=True, text=True, timeout=60)
                 words = done.stdout.split()
                 met.append(float(words[1]) if words[:1] == ['met'] and words[1] != 'none'
@@ -302,10 +311,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--joiner', action='store_true', help='run one joining participant')
     ap.add_argument('--stay', type=float, default=0.5, help='seconds a joiner stays')
+    ap.add_argument('--no-participant', action='store_true',
+                    help='with --joiner: the control, no participant')
     ap.add_argument('--joins', type=int, default=20, help='joins per variant')
     ap.add_argument('--pause', type=float, default=0.5, help='seconds between joins')
     ap.add_argument('--variants', default='stock,udp', help='comma-separated, of: '
-                    + ', '.join(VARIANTS))
+                    + ', '.join([*VARIANTS, *CONTROLS]))
     ap.add_argument('--realtime', action='store_true',
                     help='add the stock+rt and udp+rt variants (SCHED_FIFO 50)')
     ap.add_argument('--no-busy', action='store_true', help='no busy-loop process')
@@ -313,16 +324,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--name', default='graph_changes', help='results file stem')
     args = ap.parse_args(argv)
     if args.joiner:
-        return joiner_main(args.stay)
+        return joiner_main(args.stay, participant=not args.no_participant)
     variants = args.variants.split(',') + (['stock+rt', 'udp+rt'] if args.realtime else [])
     command = 'python bench/graph_changes.py ' + ' '.join(sys.argv[1:] if argv is None
                                                           else argv)
     results = []
     for label in variants:
-        env_extra, params = VARIANTS[label]
+        env_extra, params = VARIANTS[CONTROLS.get(label, label)]
         log(f'{label}: {args.joins} joins')
         r = run(label, args.joins, env_extra=env_extra, params=params, stay=args.stay,
-                pause=args.pause, busy=not args.no_busy)
+                pause=args.pause, busy=not args.no_busy, participant=label not in CONTROLS)
         log(f'{label}: max stamp gap {r["max_stamp_gap"]:.0f} periods, '
             f'{r["new_time_lines"]} new time lines, served {100 * r["served_rate"]:.3f} %')
         results.append(r)
