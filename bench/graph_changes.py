@@ -8,8 +8,12 @@ config/controller.yaml, once per variant, each variant on its own fresh ROS doma
   and UDPv4), as any ROS 2 node has them;
 - ``udp``: the default of every beatup executable (:mod:`beatup_common.dds`): UDPv4 bound to
   127.0.0.1, no shared memory, discovery on this host (config/fastdds_localhost.xml);
-- ``udp+rt`` (with ``--realtime``): ``udp`` plus ``thread_priority:=50`` and
-  ``lock_memory:=true`` on both nodes (needs root or CAP_SYS_NICE and CAP_IPC_LOCK).
+- ``stock+rt``, ``udp+rt`` (with ``--realtime``): the same with ``thread_priority:=50`` on
+  both nodes (SCHED_FIFO: needs root or CAP_SYS_NICE; refused, the nodes log it and run at
+  the default priority);
+- ``udp/no-dds``, ``udp+rt/no-dds``: the controls: ``udp`` and ``udp+rt`` with joiners that
+  start the same Python process and import rclpy but create no participant, so that what a
+  join costs in CPU is told apart from what the graph change does.
 
 While the loop runs, a busy-loop process keeps one core busy and ``--joins`` participants
 join the graph one after the other, each in a fresh process with the stock transports, as a
@@ -22,8 +26,9 @@ each state to the command answering it, and the periods served (the command arri
 the next state). The controller's log gives its stale-state events and new time lines, the
 loom's log its watchdog trips after the start.
 
-    .venv/bin/python bench/graph_changes.py                     # 20 joins per variant
-    .venv/bin/python bench/graph_changes.py --joins 30 --realtime --markdown
+    .venv/bin/python bench/graph_changes.py                     # stock and udp, 20 joins
+    .venv/bin/python bench/graph_changes.py --joins 12 --variants stock,udp,udp/no-dds \
+        --realtime --markdown                                   # bench/results/graph_changes.md
 
 ``--joiner`` runs one joining participant (used by this script and tests/test_graph_changes.py).
 """

@@ -70,7 +70,9 @@ def test_colcon_build_puts_executables_where_ros2_run_looks(colcon_workspace):
     for name in EXECUTABLES:
         exe = prefix / 'lib' / 'beatup' / name
         assert exe.is_file() and os.access(exe, os.X_OK), name
-    for cfg in (ROOT / 'config').glob('*.yaml'):
+    configs = [*(ROOT / 'config').glob('*.yaml'), *(ROOT / 'config').glob('*.xml')]
+    assert any(cfg.name == 'fastdds_localhost.xml' for cfg in configs)
+    for cfg in configs:
         assert (prefix / 'share/beatup/config' / cfg.name).is_file()
     # The installed script runs from the install space alone.
     site = next(prefix.glob('lib/python3*/site-packages'))

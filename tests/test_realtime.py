@@ -263,11 +263,6 @@ def test_the_profile_is_udp_on_loopback_with_unicast_discovery():
         assert addresses == ['127.0.0.1'], tag
 
 
-def test_setup_installs_the_profile_beside_the_parameter_files():
-    text = (ROOT / 'setup.py').read_text()
-    assert "glob('config/*.xml')" in text
-
-
 SHM_CHILD = """
 import rclpy
 from beatup_common import dds
