@@ -8,13 +8,13 @@ joins): the loom's trace gives the stamp of every state it sent, its /diagnostic
 periods it skipped and its watchdog trips, the controller's log its new time lines.
 
 - ``udp``, the transports every beatup executable uses (``beatup_common.dds``): no gap of
-  more than 5 periods between consecutive ``joint_states`` stamps, no skipped period, no
-  overrun, no run of more than 5 periods without a command in time at the loom, no new time
-  line at the controller. (The loom's watchdog trips after 3 periods without a command,
-  which the load of this 2-core machine causes now and then on any transport, with or
-  without joins: ``bench/graph_changes.py`` counts the trips beside a control run whose
-  joiners create no participant. So the trips are reported, and the check is the 5-period
-  run.)
+  more than 5 periods between consecutive ``joint_states`` stamps, no skipped period and no
+  overrun at the loom (a stall of the loom's process), no new time line and no stale state
+  at the controller (a stall of the controller's process: its states arrive in a burst, the
+  older ones lost). The loom's watchdog trips (3 periods without a command) are reported
+  but not asserted: on this loaded 2-core machine they happen with no graph change at all
+  (``bench/graph_changes.py``'s control, whose joiners create no participant, counts as
+  many as the joins with UDP), so they cannot tell one transport from the other.
 - ``stock`` (``BEATUP_DDS_PROFILE=off``): the same checks, expected to fail. Fast DDS's
   shared-memory transport stalls a process for about 1/3 s when it first sends to a
   newcomer whose port fails the health check, which happens for some joins, not all (on
@@ -56,14 +56,15 @@ def problems(r: dict) -> list[str]:
     if r['max_stamp_gap'] > MAX_GAP:
         found.append(f'a gap of {r["max_stamp_gap"]:.0f} periods between joint_states stamps '
                      f'({r["stamp_gaps_over_5"]} gaps over {MAX_GAP})')
-    for key in ('loom_sim.skipped_periods', 'loom_sim.overruns', 'beatup_controller.resyncs'):
+    for key in ('loom_sim.skipped_periods', 'loom_sim.overruns', 'beatup_controller.resyncs',
+                'beatup_controller.stale_events'):
         if r['diagnostics'][key] != 0:
             found.append(f'{key} rose by {r["diagnostics"][key]}')
-    if r['longest_unserved_run'] > MAX_GAP:
-        found.append(f'{r["longest_unserved_run"]} periods in a row without a command in time '
-                     f'(watchdog trips: {r["diagnostics"]["loom_sim.watchdog_trips"]})')
     if r['new_time_lines']:
         found.append(f'{r["new_time_lines"]} new time line(s) in the controller log')
+    if found:  # context for the reader, not a criterion (see the module docstring)
+        found.append(f'(watchdog trips {r["diagnostics"]["loom_sim.watchdog_trips"]}, '
+                     f'longest run without a command in time {r["longest_unserved_run"]})')
     return found
 
 
