@@ -12,13 +12,15 @@ periods it skipped and its watchdog trips, the controller's log its new time lin
   overrun at the loom (a stall of the loom's process), no new time line and no stale state
   at the controller (a stall of the controller's process: its states arrive in a burst, the
   older ones lost). The loom's watchdog trips (3 periods without a command) are reported
-  but not asserted: on this loaded 2-core machine they happen with no graph change at all
-  (``bench/graph_changes.py``'s control, whose joiners create no participant, counts as
-  many as the joins with UDP), so they cannot tell one transport from the other.
+  but not asserted: on this shared 2-core machine they happen with no graph change at all
+  (``bench/graph_changes.py``'s control, whose joiners create no participant: 7 in 98 s),
+  and with UDP a join delays a command by a few milliseconds now and then (78 trips in
+  24 joins, none longer than 9 periods), where a stall of shared memory costs 333 periods.
 - ``stock`` (``BEATUP_DDS_PROFILE=off``): the same checks, expected to fail. Fast DDS's
   shared-memory transport stalls a process for about 1/3 s when it first sends to a
-  newcomer whose port fails the health check, which happens for some joins, not all (on
-  this 2-core machine most runs of 12 joins show it; docs/realtime.md). So this half is an
+  newcomer whose port fails the health check, which happens for some joins, not all (at
+  SCHED_FIFO here the 24-join run of bench/results showed it, its 12-join run did not;
+  docs/realtime.md). So this half is an
   ``xfail(strict=False)``: it documents the failure and its reason, and a lucky run that
   shows no stall is reported as XPASS, not as an error. ``bench/graph_changes.py`` counts
   the stalls over many joins.
