@@ -209,6 +209,16 @@ def test_localhost_gets_the_udp_profile_and_the_system_default_range(tmp_path):
     assert 'FASTDDS_BUILTIN_TRANSPORTS' not in env
 
 
+def test_without_the_profile_file_the_stock_transports_stay(tmp_path, monkeypatch):
+    def missing(name):
+        raise FileNotFoundError(f'{name} not found')
+
+    monkeypatch.setattr(dds, 'config_file', missing)
+    env = _env(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    assert 'stock' in dds.configure(env, cwd=tmp_path)
+    assert env == {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
+
+
 def test_the_deprecated_localhost_only_counts_as_localhost(tmp_path):
     env = _env(ROS_LOCALHOST_ONLY='1')
     dds.configure(env, cwd=tmp_path)

@@ -80,7 +80,10 @@ def configure(environ: MutableMapping[str, str] | None = None,
         return f'DDS transports: the profile {_CWD_PROFILE} of the working directory'
     scope = discovery_range(environ)
     if scope == 'LOCALHOST' and not environ.get('ROS_STATIC_PEERS', '').strip():
-        profile = config_file(PROFILE)
+        try:
+            profile = config_file(PROFILE)
+        except FileNotFoundError as err:
+            return f'DDS transports: stock, with shared memory ({err})'
         environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(profile)
         environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'SYSTEM_DEFAULT'
         environ.pop('ROS_LOCALHOST_ONLY', None)
