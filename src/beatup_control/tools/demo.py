@@ -42,6 +42,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 import yaml
 
+from beatup_common import dds
 from beatup_common.config import config_file
 from beatup_common.interfaces import IMPACT, JOINT_STATES, QOS
 from beatup_common.ros.executors import make_executor
@@ -341,6 +342,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         parser().error(str(err))
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    dds.configure()  # the transports of every beatup executable (docs/realtime.md)
     stamp = datetime.datetime.now().strftime('%Y%m%d-%H%M%S')
     out = args.output or Path('runs') / stamp
     out.mkdir(parents=True, exist_ok=True)
