@@ -67,9 +67,8 @@ CONTROLLER_YAML = ROOT / 'config' / 'controller.yaml'
 #: controller's own block would come after ``/**`` and override ``-p``.
 PARAMS_FILES = ['--ros-args', '--params-file', str(CONTROLLER_YAML),
                 '--params-file', str(LOOM_YAML)]
-CONTROL_GROUPS = (ProfileParams, FeedbackParams, ControllerNodeParams)
-#: ... and the learning, in controller.yaml too (its README table is not rendered yet).
-YAML_GROUPS = (ProfileParams, FeedbackParams, LearningParams, ControllerNodeParams)
+CONTROL_GROUPS = (ProfileParams, FeedbackParams, LearningParams, ControllerNodeParams)
+YAML_GROUPS = CONTROL_GROUPS
 T_NS = 1_000_000  # control period at the default 1 kHz [ns]
 PICKS = 100  # closed-loop run
 SKIP = 10  # start-up picks of issue 4
@@ -732,7 +731,7 @@ def test_nodes_doc_holds_the_rendered_controller_parameter_table():
     readme = (ROOT / 'docs' / 'nodes.md').read_text()
     assert table in readme, ('docs/nodes.md controller parameter table is out of date: paste '
                              'markdown_table(ProfileParams, FeedbackParams, '
-                             'ControllerNodeParams)')
+                             'LearningParams, ControllerNodeParams)')
     section = readme[readme.index('\n## beatup_controller'):]
     # the learning's keys are documented with the learning, in docs/control.md
     control = (ROOT / 'docs' / 'control.md').read_text()
