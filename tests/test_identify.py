@@ -285,7 +285,7 @@ def test_commissioning_of_far_plants(name):
     if plant.impact_model == 'newton':
         assert b.restitution == pytest.approx(plant.restitution, rel=0.01)
     text = parameter_yaml(result, ShaftParams())
-    values = yaml.safe_load(text)['beatup_controller']['ros__parameters']
+    values = yaml.safe_load(text)['/beatup_controller']['ros__parameters']
     assert BeaterParams(**{f.name: values[f.name]
                            for f in dataclasses.fields(BeaterParams)}) == b
 
@@ -328,7 +328,7 @@ def test_the_parameter_file_names_only_parameters_the_controller_declares():
     declared = {s.name for g in _groups().values() for s in specs(g)}
     run = simulate(FAR_PLANTS['K x1.6'], PRIOR, IdentifyParams(beatups=3))
     values = yaml.safe_load(parameter_yaml(run.result, ShaftParams()))
-    names = set(values['beatup_controller']['ros__parameters'])
+    names = set(values['/beatup_controller']['ros__parameters'])
     assert names <= declared
     assert {'beater_inertia', 'shaft_stiffness', 'damping', 'fell_position',
             'impact_model'} <= names
@@ -372,17 +372,17 @@ def test_identify_over_ros_then_the_controller_runs_on_the_file(tmp_path):
         assert proc.returncode == 0, log
         assert sim.impacts_published > 0
     assert 'accepted' in log and f'wrote {out}' in log
-    values = yaml.safe_load(out.read_text())['beatup_controller']['ros__parameters']
+    values = yaml.safe_load(out.read_text())['/beatup_controller']['ros__parameters']
     J = values['shaft_inertia'] + values['beater_inertia']
     assert J == pytest.approx(plant.inertia, rel=0.02)
     assert values['shaft_stiffness'] == pytest.approx(plant.shaft_stiffness, rel=0.02)
     assert values['damping'] == pytest.approx(plant.damping, rel=0.02)
     assert values['fell_position'] == pytest.approx(plant.fell_position, abs=1e-4)
 
-    # 2. The controller started with the file (after controller.yaml, no loom.yaml: the file
-    # holds every physical parameter) closes the loop on the same loom.
+    # 2. The controller started with the file closes the loop on the same loom. The file
+    # holds every physical parameter; given after loom.yaml it wins over its /** block.
     args = ['--ros-args', '--params-file', str(ROOT / 'config' / 'controller.yaml'),
-            '--params-file', str(out)]
+            '--params-file', str(ROOT / 'config' / 'loom.yaml'), '--params-file', str(out)]
     with rosutil.ros_session(args, executor='events') as ros:
         impacts = []
         probe = ros.add(rclpy.create_node('probe', context=ros.context))

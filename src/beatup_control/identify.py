@@ -700,7 +700,7 @@ def _yaml_float(value: float) -> str:
     return text
 
 
-def parameter_yaml(result: Result, shaft: ShaftParams, node: str = 'beatup_controller') -> str:
+def parameter_yaml(result: Result, shaft: ShaftParams, node: str = '/beatup_controller') -> str:
     """Return the parameter file of an accepted result (every BeaterParams and ShaftParams).
 
     Only the total inertia ``J = J_s + J_b`` is identifiable: it is split in the proportion of
@@ -727,7 +727,7 @@ def parameter_yaml(result: Result, shaft: ShaftParams, node: str = 'beatup_contr
     lines = [
         '# Commissioning result of beatup_identify: the controller\'s model of this loom.',
         '# Use: beatup_controller --ros-args --params-file config/controller.yaml',
-        '#      --params-file <this file>  (this file holds every physical parameter)',
+        '#      --params-file <this file>  (every physical parameter; last, it wins over /**)',
         f'{node}:', '  ros__parameters:',
     ]
 
