@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     print(markdown_table(results, beater.torque_limit))
     if marks:
         print('\nStarting mark (closed loop) for other run-up times:\n')
-        print('| ppm | run-up [s] | impact velocity CV [%] | max dev. from steady state [%] |')
+        print('| ppm | run-up [s] | impact velocity CV [%] | starting mark: max dev. from the set velocity [%] |')
         print('|---|---|---|---|')
         for ppm, run_up, s in marks:
             print(f'| {ppm:g} | {run_up:g} | {100 * s.impact_velocity_cv:.3f} | '
