@@ -1,4 +1,4 @@
-"""The controller node spun in-process with the simulated loom: the node tests of issue 4.
+"""The controller node spun in-process with the simulated loom: the node tests of the goals.
 
 Each test owns an ``rclpy.context.Context`` and one executor (the EventsExecutor the
 executables spin, for the long lockstep runs) that spins ``loom_sim``, ``beatup_controller``
@@ -8,7 +8,7 @@ internals. Nothing asserts on wall-clock speed: the bounds only stop a test that
 DDS is isolated per run by tests/conftest.py.
 
 The closed-loop run (300 ppm, :data:`PICKS` picks, default parameters) is shared by several
-tests through a module-scoped fixture; the bounds of issue 4 are scaled to its length: the
+tests through a module-scoped fixture; the goals' bounds are scaled to its length: the
 growth windows are picks 11 to 10 + :data:`WINDOW` and the last :data:`WINDOW` picks.
 """
 
@@ -71,8 +71,8 @@ CONTROL_GROUPS = (ProfileParams, FeedbackParams, LearningParams, ControllerNodeP
 YAML_GROUPS = CONTROL_GROUPS
 T_NS = 1_000_000  # control period at the default 1 kHz [ns]
 PICKS = 100  # closed-loop run
-SKIP = 10  # start-up picks of issue 4
-WINDOW = 40  # growth windows, scaled from issue 4's 100 picks of 1000
+SKIP = 10  # start-up picks the goals leave out
+WINDOW = 40  # growth windows, scaled from the 100 picks of 1000 of the goals
 BASELINE_PICKS = 30
 #: Loom settings of every lockstep run here: resend quickly when the first state is lost.
 LOCKSTEP = dict(mode='lockstep', lockstep_resend=0.05)

@@ -1,4 +1,4 @@
-"""Deployment (issue 7, "two hosts"): the loop across a network link, and looms that never cross.
+"""Deployment ("two hosts"): the loop across a network link, and looms that never cross.
 
 1. ``loom_sim`` (lockstep) and ``beatup_controller`` (sim time) as two executables in two
    network namespaces joined by a veth pair, DDS over UDP only, discovery on the subnet: the

@@ -1,4 +1,4 @@
-"""Faults (issue 7): a silent controller, a dead loom, lost states and clock jumps.
+"""Faults: a silent controller, a dead loom, lost states and clock jumps.
 
 The pure part holds the analysis behind the defaults (``beatup_control.loss``: losing the
 controller at every phase of a pick) and the loop under seeded state losses

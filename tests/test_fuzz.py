@@ -1,4 +1,4 @@
-"""Bad input thrown at both nodes (issue 7): property-based fuzzing over real DDS.
+"""Bad input thrown at both nodes: property-based fuzzing over real DDS.
 
 Hypothesis generates malformed ``joint_commands`` (against ``loom_sim``), malformed
 ``joint_states`` (against ``beatup_controller``) and ``set_parameters`` calls (against both:
@@ -683,7 +683,7 @@ def send_command(rig: Rig, msg: Msg) -> str | Accepted:
 nan, inf = math.nan, math.inf
 
 
-#: The cases issue 7 names, sent first.
+#: The named cases (NaN, inf, wrong sizes, unknown joints, stale), sent first.
 COMMAND_CASES = [
     Msg([BEATER_JOINT], [], [], [nan], ('awaited', 0)),
     Msg([BEATER_JOINT], [], [], [-inf], ('awaited', 0)),
@@ -877,7 +877,7 @@ def revive(rig: Rig) -> None:
     assert send_state(rig, (None, good)) is None
 
 
-#: The cases issue 7 names, sent first (stamps: one period on unless said otherwise).
+#: The named cases, sent first (stamps: one period on unless said otherwise).
 _next = ('next', 1)
 STATE_CASES = [
     Msg([BEATER_JOINT, SHAFT_JOINT], [0.0, 0.0], [0.0, 31.4], [], _next),  # good

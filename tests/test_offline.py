@@ -1,4 +1,4 @@
-"""The offline closed loop meets the bounds of issue 4 (on shorter runs than the bench)."""
+"""The offline closed loop meets the goals (on shorter runs than the bench)."""
 
 import math
 

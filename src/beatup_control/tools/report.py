@@ -208,7 +208,7 @@ class MetricsTable:
     """The side-by-side metrics table: one row per metric, one column per bag.
 
     The rows are those of ``beatup_offline`` (:data:`beatup_control.offline.ROWS`), then the
-    goals of issue 4 (:data:`beatup_control.metrics.GOALS`) checked against each bag's torque
+    goals (:data:`beatup_control.metrics.GOALS`) checked against each bag's torque
     limit.
     """
 
