@@ -23,6 +23,8 @@ loom_sim:
     lockstep_resend: 0.5            # s
     drop_states: 0.0                # - (live)
     drop_seed: 1                    # -
+    drop_commands: 0                # periods (live)
+    drop_commands_every: 211        # periods (live)
 /**:
   ros__parameters:
     # beater and fell (beatup_sim.model.BeaterParams)

@@ -50,6 +50,11 @@ API
     Feasibility of the profile in force at a loom speed (raises ``InfeasibleProfile``).
 ``nominal(stamp)``
     The nominal DRRD at any instant of the current schedule (no re-plan).
+``forecast(periods) -> tuple``
+    After an update: the commands it predicts for the next ``periods`` states (the
+    feedforward of the schedule in force and the feedback on the estimate propagated
+    without measurement), which the drive applies in turn when the next commands are late
+    or lost (docs/CONTRACT.md). Changes nothing; impacts and re-plans ahead are not foreseen.
 ``report``, ``counters``, ``beater``, ``profile``, ``feedback``, ``state``
     The design report; counts of impacts, re-plans, detections, re-locks, late segments and
     saturated periods; the parameters in force; ``idle | running | stopping | stopped``.
@@ -195,6 +200,7 @@ class BeatupController:
         self._impacts: list[ImpactLike] = []
         self._last_replan = -math.inf
         self._redesigned = False
+        self._stamp = math.nan  # stamp of the last update [s]
         self._cache: tuple[int, float, RefPoint, float, RefPoint] = (
             -1, math.nan, RefPoint(0.0, 0.0, 0.0), math.nan, RefPoint(0.0, 0.0, 0.0))
         self.counters = {'impacts': 0, 'replans': 0, 'detected': 0, 'duplicates': 0,
@@ -376,6 +382,7 @@ class BeatupController:
         T = self._period
         counters = self.counters
         counters['updates'] += 1
+        self._stamp = stamp
         th, om = law.observe(theta, omega)
         # Impact records due at this state (taken in every state and mode: none piles up).
         impacts = self._impacts
@@ -462,6 +469,38 @@ class BeatupController:
         return _tuple_new(Command, (
             torque, _tuple_new(ReferencePoint, (rp, rv, ra, ff)),
             _tuple_new(ReferencePoint, (np_, nv, na, J * na + c * nv + K * np_)), flags))
+
+    def forecast(self, periods: int) -> tuple[float, ...]:
+        """Return the commands predicted for the ``periods`` states after the last update.
+
+        Entry ``i`` (from 0) is the command for state ``k + 1 + i`` (applied over the period
+        from state ``k + 2 + i``), what :meth:`update` would return there if the beater moved
+        as the model predicts under the commands in turn and the schedule in force went on
+        (no impact, re-plan or re-lock foreseen). Nothing changes.
+        """
+        if periods <= 0:
+            return ()
+        state = self._state
+        if state == 'idle' or state == 'stopped' or math.isnan(self._stamp):
+            return (0.0,) * periods
+        T = self._period
+        J, c, K = self._J, self._c, self._K
+        tracked = self._generator.tracked
+        stamp = self._stamp
+        _, c_t1, r1, c_t2, r2 = self._cache  # the reference at t + T and t + 2T of the update
+        refs = []
+        ffs = []
+        for i in range(1, periods + 1):
+            # State k + i: reference at its stamp, feedforward over the period it is held.
+            ref = r1
+            start = r2
+            mid = tracked(stamp + (i + 1.5) * T)
+            end = tracked(stamp + (i + 2) * T)
+            refs.append((ref[0], ref[1]))
+            ffs.append(held_feedforward(J, c, K, T, start[0], start[1], mid[0], end[0],
+                                        end[1]))
+            r1, r2 = start, end
+        return tuple(self._law.forecast(refs, ffs))
 
     def _take_impact(self, recorded: bool, stamp: float, th: float, om: float, theta: float,
                      omega: float) -> int:

@@ -214,6 +214,53 @@ class ControlLaw:
         self.omega_hat = pw + self._m21 * rt + self._m22 * rw
         return self.theta_hat, self.omega_hat
 
+    def forecast(self, references, feedforwards):  # noqa: ANN001, ANN201
+        """Return the commands the law would give over the next periods, if nothing surprised it.
+
+        Called after :meth:`command` of state k: entry ``i`` (from 0) is the command the law
+        predicts for state ``k + 1 + i``, computed from the estimate propagated without
+        measurement (the prior, then ``Φ x̂ + Γ u`` with the commands applied in turn), the
+        delay state, the integral and the anti-windup exactly as :meth:`command` would.
+        ``references`` holds ``(position, velocity)`` of the reference at those states and
+        ``feedforwards`` the feedforward over the period each command is held. Nothing of the
+        law's state changes. A command that carries these ``forecast`` entries lets the drive
+        keep applying what the controller intended when the next commands are late or lost
+        (docs/CONTRACT.md, "Late commands").
+        """
+        limit = self._limit
+        mode = self._mode
+        out = []
+        if mode == 'off':
+            return [0.0] * len(feedforwards)
+        if mode == 'feedforward_only':
+            for ff in feedforwards:
+                out.append(limit if ff > limit else -limit if ff < -limit else ff)
+            return out
+        p11, p12, p21, p22, g1, g2 = (self._p11, self._p12, self._p21, self._p22, self._g1,
+                                      self._g2)
+        kt, kw, ku, kq = self._kt, self._kw, self._ku, self._kq
+        step_t, bound = self._period, self._int_limit
+        th, om = self.prior_theta, self.prior_omega  # x̂[k+1|k]: under the torque applied now
+        applied = self.applied  # u[k], applied over the next period
+        fb_prev, integral = self.feedback_prev, self.integral
+        for (rp, rv), ff in zip(references, feedforwards):
+            et = th - rp
+            ew = om - rv
+            raw = ff - (kt * et + kw * ew + ku * fb_prev) + integral
+            u = limit if raw > limit else -limit if raw < -limit else raw
+            step = -kq * step_t * et
+            if (raw > limit and step > 0.0) or (raw < -limit and step < 0.0):
+                step = 0.0
+            new = integral + step
+            if (new > bound or new < -bound) and abs(new) > abs(integral):
+                new = integral if abs(integral) > bound else (bound if new > 0.0 else -bound)
+            integral = new
+            fb_prev = u - ff
+            th, om = p11 * th + p12 * om + g1 * applied, p21 * th + p22 * om + g2 * applied
+            applied = u
+            out.append(u)
+        return out
+
     def command(self, ref_position: float, ref_velocity: float, feedforward: float) -> float:
         """Return the saturated command [N·m] for the period after this one.
 

@@ -34,6 +34,7 @@ from beatup_common.schema import replace
 from beatup_control.controller import BeatupController
 from beatup_control.metrics import GOALS, PickMetrics, Summary, goals, pick_metrics, summarize
 from beatup_control.params import FeedbackParams, ProfileParams
+from beatup_sim.faults import brake_torque, drive_torque, hold_limit
 from beatup_sim.model import TWO_PI, BeaterParams, ImpactRecord, LoomModel, ShaftParams
 
 __all__ = ['Run', 'run', 'model_substeps', 'compare', 'markdown_table', 'main', 'SensorLike',
@@ -114,7 +115,9 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
         impacts_first: bool = True, time_updates: bool = False,
         update_clock: Callable[[], float] = time.perf_counter,
         progress: Callable[[int, int], None] | None = None,
-        drop: Callable[[], bool] | None = None) -> Run:
+        drop: Callable[[], bool] | None = None, horizon: int = 0,
+        lose: Callable[[int], bool] | None = None, command_timeout: float = 0.003,
+        safe_torque: float = 0.0, safe_damping: float = 5.0) -> Run:
     """Run the loop until the shaft has completed ``picks`` picks.
 
     The last sample recorded is the first state of pick ``picks``, so the metrics see
@@ -148,6 +151,16 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
         it: no update, the command held for one more period, and the next state that gets
         through is preceded by :meth:`BeatupController.skip`, as the controller node does.
         The row of a lost state holds the references at its stamp and the held command.
+    horizon : int
+        Forecast entries each command carries (:meth:`BeatupController.forecast`), as the
+        controller node's ``command_horizon``.
+    lose : callable, optional
+        Lost commands: called with ``k`` for every command; True loses command k (the
+        controller does not know). The drive applies what it holds as the loom node does
+        (:func:`beatup_sim.faults.drive_torque`): the forecast entry for the period, then the
+        last entry while ``command_timeout`` [s] allows, then the brake (``safe_torque``,
+        ``safe_damping``) at every model step; a lockstep loom with ``drop_commands`` runs
+        the same. The ``torque`` row of a braked period holds its first step's torque.
 
     """
     beater = beater or BeaterParams()
@@ -167,7 +180,12 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
     ut_ = ut.append
     impacts: list[ImpactRecord] = []
     pending: list[ImpactRecord] = []
-    held = 0.0
+    held: float | None = 0.0
+    entries: tuple[float, ...] = (0.0,)
+    offset = 0
+    hold = hold_limit(round(command_timeout * 1e9), round(T * 1e9))
+    limit = beater.torque_limit
+    forecast = ctrl.forecast
     lost = 0
     k = 0
     shown = -1
@@ -189,9 +207,11 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
             # Lost: no answer; the period passes with the command held, and the impacts of
             # the periods before wait for the next state that gets through.
             lost += 1
-            torque, flags = held, 0
+            dropped = True
+            torque, flags = (0.0 if held is None else held), 0
             ref, nom = ctrl.generator.tracked(stamp), ctrl.nominal(stamp)
         else:
+            dropped = False
             if lost:
                 ctrl.skip(lost)
                 lost = 0
@@ -209,16 +229,30 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
                     on_impact(record)
             pending = []
             torque, ref, nom, flags = cmd
-        row_((stamp, true_theta, true_omega, ref[0], ref[1], nom[0], nom[1], held, torque,
+        if held is None:
+            applied = brake_torque(model.omega, safe_torque, safe_damping, limit)
+        else:
+            applied = held
+        row_((stamp, true_theta, true_omega, ref[0], ref[1], nom[0], nom[1], applied, torque,
               angle, speed, flags))
         if shaft_.angle // TWO_PI >= picks:  # shaft_.pick, inlined
             break  # this first sample of pick `picks` completes the last pick
         for _ in steps:
-            records = step(held)
+            if held is None:
+                applied = brake_torque(model.omega, safe_torque, safe_damping, limit)
+            records = step(applied)
             if records:
                 pending.extend(records)
                 impacts.extend(records)
-        held = torque
+        if lose is None:
+            held = torque
+        else:
+            if dropped or lose(k):
+                offset += 1
+            else:
+                entries = (torque, *forecast(horizon)) if horizon else (torque,)
+                offset = 0
+            held = drive_torque(entries, offset, hold)
         k += 1
         if progress is not None and shaft_.pick != shown:
             shown = shaft_.pick

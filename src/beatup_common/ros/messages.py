@@ -45,7 +45,7 @@ from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from beatup_common.interfaces import BEATER_JOINT, COMMAND_JOINTS, SHAFT_JOINT, STATE_JOINTS
+from beatup_common.interfaces import BEATER_JOINT, SHAFT_JOINT, STATE_JOINTS
 
 __all__ = [
     'UNKNOWN_JOINT', 'DUPLICATE_JOINT', 'MISSING_JOINT', 'LENGTH_MISMATCH', 'NON_FINITE',
@@ -57,7 +57,7 @@ __all__ = [
     'new_state_message', 'fill_state', 'new_command_message', 'fill_command',
     'new_reference_message', 'fill_reference',
     'RejectionCounter', 'Watchdog', 'LEVELS', 'diagnostic_status', 'format_value',
-    'MAX_SHAFT_ANGLE', 'check_plausible_state',
+    'MAX_SHAFT_ANGLE', 'check_plausible_state', 'MAX_HORIZON', 'horizon_joint',
 ]
 
 UNKNOWN_JOINT = 'unknown_joint'
@@ -72,6 +72,8 @@ DUPLICATE = 'duplicate'
 #: Largest plausible |unwrapped shaft angle| [rad]: beyond it a double resolves the shaft
 #: phase to worse than 1.2e-4 rad (its spacing at 1e12 rad), so a pick cannot be located.
 MAX_SHAFT_ANGLE = 1e12
+#: Most forecast entries a command may carry (``beater_joint/+1`` ... ``/+MAX_HORIZON``).
+MAX_HORIZON = 100
 #: Every rejection reason, in the order the checks run.
 REASONS = (UNKNOWN_JOINT, DUPLICATE_JOINT, MISSING_JOINT, LENGTH_MISMATCH, NON_FINITE, HUGE,
            FUTURE_STAMP, STALE, DUPLICATE)
@@ -97,7 +99,11 @@ class Command(NamedTuple):
     stamp_ns: int
     """``header.stamp`` [ns]: the stamp of the state the command answers."""
     clamped: bool
-    """True when ``requested`` exceeded the torque limit and was saturated."""
+    """True when ``requested`` exceeded the torque limit or a forecast entry did, saturated."""
+    horizon: tuple[float, ...] = ()
+    """Forecast torques [N*m] for the periods after the command's own, in order (entries
+    ``beater_joint/+1``, ``/+2``, ...), saturated like ``torque``; empty for a plain command
+    (docs/CONTRACT.md, "Late commands")."""
 
 
 class LoomState(NamedTuple):
@@ -255,6 +261,24 @@ def limit_effort(effort: float, *, torque_limit: float,
     return effort, False
 
 
+def horizon_joint(joint: str, offset: int) -> str:
+    """Return the name of forecast entry ``offset`` (>= 1) of ``joint``: ``joint/+offset``."""
+    return f'{joint}/+{offset}'
+
+
+_OFFSETS: dict[str, dict[str, int]] = {}
+
+
+def _offsets(joint: str) -> dict[str, int]:
+    """Name -> period offset of a command for ``joint``: 0 for the joint, i for ``joint/+i``."""
+    table = _OFFSETS.get(joint)
+    if table is None:
+        table = {joint: 0}
+        table.update((horizon_joint(joint, i), i) for i in range(1, MAX_HORIZON + 1))
+        _OFFSETS[joint] = table
+    return table
+
+
 def command_from_arrays(
         names: Sequence[str], position: Sequence[float], velocity: Sequence[float],
         effort: Sequence[float], stamp_ns: int, *, torque_limit: float,
@@ -268,12 +292,22 @@ def command_from_arrays(
     stamp: against ``awaited_ns``/``previous_ns`` in lockstep (:func:`check_awaited_stamp`),
     otherwise against ``now_ns`` with :func:`check_stamp` when ``now_ns`` is given.
     ``position`` and ``velocity`` may be empty or one per name; their values are ignored.
+
+    Besides ``joint`` a command may name its forecast entries ``joint/+1`` ... ``joint/+H``
+    (:func:`horizon_joint`, H <= :data:`MAX_HORIZON`), each once and without a gap, each
+    effort the torque for that many periods after the command's own; they are checked and
+    saturated like the command and returned as :attr:`Command.horizon`.
     """
-    allowed = COMMAND_JOINTS if joint == BEATER_JOINT else (joint,)
-    index = check_joint_names(names, required=(joint,), allowed=allowed)
+    offsets = _offsets(joint)
+    for name in names:
+        if name not in offsets:
+            return Rejection(UNKNOWN_JOINT, f'unknown joint {name!r}; expected {joint} (and '
+                             f'its forecast entries {horizon_joint(joint, 1)}, ...)')
+    index = check_joint_names(names, required=(joint,))
     if isinstance(index, Rejection):
         return index
-    bad = check_lengths(len(names), position=len(position), velocity=len(velocity),
+    n = len(names)
+    bad = check_lengths(n, position=len(position), velocity=len(velocity),
                         effort=len(effort), required=('effort',))
     if bad is None:
         bad = check_finite(effort, 'effort')
@@ -283,6 +317,25 @@ def command_from_arrays(
     limited = limit_effort(requested, torque_limit=torque_limit, max_effort=max_effort)
     if isinstance(limited, Rejection):
         return limited
+    horizon: tuple[float, ...] = ()
+    clamped = limited[1]
+    if n > 1:
+        order = [0.0] * n
+        for name, value in zip(names, effort):
+            i = offsets[name]
+            if i >= n:
+                return Rejection(MISSING_JOINT, f'forecast entry {name!r} without the '
+                                 f'entries before it ({n - 1} given)')
+            order[i] = value
+        out = []
+        for value in order[1:]:
+            entry = limit_effort(float(value), torque_limit=torque_limit,
+                                 max_effort=max_effort)
+            if isinstance(entry, Rejection):
+                return entry
+            out.append(entry[0])
+            clamped = clamped or entry[1]
+        horizon = tuple(out)
     if awaited_ns is not None:
         bad = check_awaited_stamp(stamp_ns, awaited_ns, previous_ns)
     elif now_ns is not None:
@@ -291,7 +344,7 @@ def command_from_arrays(
     if bad is not None:
         return bad
     return Command(torque=limited[0], requested=requested, stamp_ns=stamp_ns,
-                   clamped=limited[1])
+                   clamped=clamped, horizon=horizon)
 
 
 def state_from_arrays(
@@ -390,11 +443,15 @@ def fill_state(msg: JointState, stamp_ns: int, beater_position: float,
     return msg
 
 
-def new_command_message(joint: str = BEATER_JOINT) -> JointState:
-    """Return a ``joint_commands`` message (one name, one effort, no position or velocity)."""
+def new_command_message(joint: str = BEATER_JOINT, horizon: int = 0) -> JointState:
+    """Return a ``joint_commands`` message: one name and effort, no position or velocity.
+
+    With ``horizon`` > 0 the names ``joint/+1`` ... ``joint/+horizon`` follow, one effort
+    each (the forecast entries, docs/CONTRACT.md).
+    """
     msg = JointState()
-    msg.name = [joint]
-    msg.effort = [0.0]
+    msg.name = [joint] + [horizon_joint(joint, i) for i in range(1, horizon + 1)]
+    msg.effort = [0.0] * (1 + horizon)
     return msg
 
 
@@ -466,8 +523,9 @@ class RejectionCounter:
 
     def key_values(self, prefix: str = 'rejected_') -> dict[str, int]:
         """Return ``{prefix + reason: count}`` and ``{prefix + 'total': total}``."""
-        out = {prefix + r: n for r, n in self._counts.items()}
-        out[prefix + 'total'] = self.total
+        counts = dict(self._counts)  # one copy: another thread may count meanwhile
+        out = {prefix + r: n for r, n in counts.items()}
+        out[prefix + 'total'] = sum(counts.values())
         return out
 
 
@@ -485,16 +543,20 @@ class Watchdog:
         self.last_ns: int | None = None
         self.tripped = True
         self.trips = 0
+        self.covered_ns = 0
+        """How long after its stamp the last good message still covers the drive (its
+        forecast's end); the watchdog trips only past ``max(timeout_ns, covered_ns)``."""
 
     @property
     def fed(self) -> bool:
         """Return True once a good message has been seen."""
         return self.last_ns is not None
 
-    def feed(self, stamp_ns: int) -> None:
-        """Record a good message stamped ``stamp_ns``."""
+    def feed(self, stamp_ns: int, covered_ns: int = 0) -> None:
+        """Record a good message stamped ``stamp_ns`` covering ``covered_ns`` after it."""
         if self.last_ns is None or stamp_ns > self.last_ns:
             self.last_ns = stamp_ns
+            self.covered_ns = covered_ns
 
     def age_ns(self, now_ns: int) -> int | None:
         """Return ``now_ns`` minus the last good stamp, or None before the first."""
@@ -503,7 +565,7 @@ class Watchdog:
     def update(self, now_ns: int) -> bool:
         """Return True when tripped at ``now_ns`` (age > timeout, or nothing yet)."""
         age = self.age_ns(now_ns)
-        tripped = age is None or age > self.timeout_ns
+        tripped = age is None or age > max(self.timeout_ns, self.covered_ns)
         if tripped and not self.tripped:
             self.trips += 1
         self.tripped = tripped

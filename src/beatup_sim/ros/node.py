@@ -10,14 +10,21 @@ Two clock modes (parameter ``mode``):
 
 ``realtime``
     A steady-clock timer at ``state_rate`` advances the model by every control period that
-    is due (``sim_rate / state_rate`` model steps each), catching up at most
-    ``max_catch_up`` periods in one tick; a longer lag is skipped and counted as an overrun.
-    ``header.stamp`` = start stamp (node clock) + k T. The torque over the period that
-    starts at state k+1 is the latest good command received by then (one-period delay),
-    or the drive's brake while the watchdog is tripped: before the first command, and while
-    the last good command is more than ``command_timeout`` older than the state being
-    produced. The brake is ``safe_torque - safe_damping θ'`` clipped to the torque limit,
-    recomputed at every model step (:func:`beatup_sim.faults.brake_torque`).
+    is due (``sim_rate / state_rate`` model steps each), publishing each state. When the
+    loom is late by more than ``max_catch_up`` periods (a stall of the process), the whole
+    elapsed time is still integrated, period by period, with what the drive applies, and
+    only the state where the loom really is now is published: the stamps jump, the physics
+    does not stand still (the unpublished states are counted as ``skipped_periods``, the
+    stall as an overrun). ``header.stamp`` = start stamp (node clock) + k T. The torque over
+    the period that starts at state s is taken from the latest good command received by
+    the end of the period before (one-period delay): its own torque when it answers state
+    s - 1; when it answers an earlier state L (the next commands are late or lost), its
+    forecast entry ``s - 1 - L`` (``beater_joint/+i``, docs/CONTRACT.md), past its forecast
+    the last entry; or the drive's brake while the watchdog is tripped: before the first
+    command, and while the last good command is older than the state being produced by more
+    than ``command_timeout`` and than its forecast covers. The brake is ``safe_torque -
+    safe_damping θ'`` clipped to the torque limit, recomputed at every model step
+    (:func:`beatup_sim.faults.brake_torque`).
 ``lockstep``
     State k is published with ``/clock`` = k T (sim time from 0); the node then waits for
     the command stamped k and steps k -> k+1 with the command answering state k-1 (for
@@ -25,11 +32,21 @@ Two clock modes (parameter ``mode``):
     it waits; the awaited state is published again every ``lockstep_resend`` seconds, and
     ``/diagnostics`` says that it waits.
 
+The control path (the timer tick in realtime, the command callback in lockstep) does only
+the period's work: step the model, publish the state and the impacts, take the commands.
+Diagnostics composition and the parameter services run in the node's off-path thread
+(:class:`beatup_common.ros.offpath.OffPath`); an accepted parameter change is applied by
+the node's executor between two callbacks, at a period boundary.
+
 Fault injection: ``drop_states`` > 0 leaves that share of the ``joint_states`` messages
 unpublished (seeded, :class:`beatup_sim.faults.DropInjector`; the first state is always sent).
 In realtime the period then passes with the command held; in lockstep the loom steps past
 a dropped state at once with the command held, which is what the realtime loom does at the
-deadline, so a lockstep run with losses is deterministic.
+deadline, so a lockstep run with losses is deterministic. ``drop_commands`` > 0 loses runs
+of that many consecutive commands, one run every ``drop_commands_every`` periods
+(:class:`beatup_sim.faults.GapInjector`, counted as ``commands_dropped``): the drive goes on
+with what it holds, as with a late command; in lockstep the lost command is awaited as usual
+and then ignored, so such a run equals ``beatup_control.offline.run(lose=...)``.
 
 Live parameters (loom speed, fell position, impact law, encoder, noise) take effect at the
 start of the next pick (:meth:`LoomModel.schedule`), with no jump in θ or θ'; the watchdog's
@@ -62,6 +79,7 @@ from beatup_common.interfaces import (
     encode_impact,
 )
 from beatup_common.ros.executors import run_node
+from beatup_common.ros.offpath import OffPath
 from beatup_common.ros.messages import (
     Command,
     Rejection,
@@ -75,7 +93,7 @@ from beatup_common.ros.messages import (
 )
 from beatup_common.ros.params import ParameterBinding
 from beatup_common.ros.trace import LoopTrace
-from beatup_sim.faults import DropInjector, brake_torque
+from beatup_sim.faults import DropInjector, GapInjector, brake_torque, hold_limit
 from beatup_sim.model import BeaterParams, ImpactRecord, LoomModel, ShaftParams
 from beatup_sim.ros.node_params import LoomNodeParams, check_groups, offset_ns, period_ns
 from beatup_sim.sensor import Sensor
@@ -106,6 +124,7 @@ class LoomSimNode(Node):
 
     def __init__(self, node_name: str = NODE_NAME, *,
                  qos: Mapping[str, QoSProfile] | None = None, **kwargs: Any) -> None:
+        kwargs.setdefault('start_parameter_services', False)  # served off the path
         super().__init__(node_name, **kwargs)
         profiles = {**QOS, **(qos or {})}
         self._params = ParameterBinding(
@@ -123,6 +142,10 @@ class LoomSimNode(Node):
         self._safe_damping = p.safe_damping
         self._drop = DropInjector(p.drop_states, p.drop_seed) if p.drop_states > 0 else None
         self.states_dropped = 0
+        self._gaps = (GapInjector(p.drop_commands, p.drop_commands_every)
+                      if p.drop_commands > 0 else None)
+        self.commands_dropped = 0
+        self.forecast_periods = 0
         self._max_command = p.max_command
         self._max_catch_up = p.max_catch_up
 
@@ -133,7 +156,9 @@ class LoomSimNode(Node):
         self._held_for_good = False
         self._stamp_base_ns = 0 if self._lockstep else self.get_clock().now().nanoseconds
         self._wall_base_ns = time.monotonic_ns()
-        self._held = p.safe_torque  # torque for the next period (command answering k-1)
+        self._held = p.safe_torque  # lockstep: torque before the first command
+        self._held_cmd: Command | None = None  # command in force for the next period
+        self._hold = hold_limit(round(p.command_timeout * 1e9), round(float(self._period)))
         self._latest: Command | None = None  # realtime: latest good command
         self._previous_ns: int | None = None  # lockstep: stamp of the state stepped last
         self.state_stamp_ns = self._stamp_ns()
@@ -177,8 +202,10 @@ class LoomSimNode(Node):
         self.command_subscription = self.create_subscription(
             JointState, JOINT_COMMANDS, on_command, profiles[JOINT_COMMANDS])
         steady = RclpyClock(clock_type=ClockType.STEADY_TIME)
-        self._diagnostics_timer = self.create_timer(
-            1.0 / p.diagnostics_rate, self._on_diagnostics, clock=steady)
+        self._changes: list[tuple[dict[str, Any], dict[str, Any]]] = []
+        self.offpath = OffPath(self)
+        self._diagnostics_timer = self.offpath.create_timer(
+            1.0 / p.diagnostics_rate, self._on_diagnostics)
         if self._lockstep:
             self._resend_timer = self.create_timer(
                 p.lockstep_resend, self._on_resend, clock=steady)
@@ -217,6 +244,14 @@ class LoomSimNode(Node):
         """
         self._held_for_good = True
 
+    def destroy_node(self) -> None:
+        """Stop the off-path thread, then destroy the node."""
+        offpath = getattr(self, 'offpath', None)
+        if offpath is not None:
+            offpath.close()
+            self.offpath = None
+        super().destroy_node()
+
     # -- stepping -------------------------------------------------------------------------
 
     def _stamp_ns(self) -> int:
@@ -240,6 +275,24 @@ class LoomSimNode(Node):
         if self._pending_sensor is not None and model.shaft.pick != pick:
             self._sensor.configure(*self._pending_sensor)
             self._pending_sensor = None
+
+    def _drive(self, start_ns: int) -> float:
+        """Torque over the period starting at the state stamped ``start_ns`` (not tripped).
+
+        The held command's own torque when it answers the state before; its forecast entry
+        for the period when it answers an earlier one; past its forecast, the last entry.
+        """
+        cmd = self._held_cmd
+        if cmd is None:
+            return self._safe_torque
+        horizon = cmd.horizon
+        if not horizon:
+            return cmd.torque
+        offset = round((start_ns - cmd.stamp_ns) / self._period) - 1
+        if offset <= 0:
+            return cmd.torque
+        self.forecast_periods += 1
+        return horizon[offset - 1] if offset <= len(horizon) else horizon[-1]
 
     def _publish_state(self) -> bool:
         """Publish the state (and /clock); False when drop_states dropped it."""
@@ -269,6 +322,8 @@ class LoomSimNode(Node):
         """Realtime: step every control period that is due on the steady clock."""
         if self._held_for_good:
             return
+        if self._changes:
+            self._apply_changes()
         elapsed = time.monotonic_ns() - self._wall_base_ns
         due = elapsed * self._period.denominator // self._period.numerator
         lag = due - self._j
@@ -279,18 +334,25 @@ class LoomSimNode(Node):
             # timeline now instead of catching up on periods no one was spinning for.
             self._j += lag - 1
             lag = 1
-        elif lag > self._max_catch_up:
+        quiet = 0
+        if lag > self._max_catch_up:
+            # A stall: the beater kept moving. Integrate every period, publish the last.
             self.overruns += 1
-            self.skipped_periods += lag - 1
-            self._j += lag - 1
-            lag = 1
-        for _ in range(lag):
+            quiet = lag - 1
+            self.skipped_periods += quiet
+        watchdog = self.watchdog
+        for n in range(lag):
+            start_ns = self._stamp_ns()
             now = self._stamp_base_ns + offset_ns(self._j + 1, self._period)
-            tripped = self.watchdog.update(now)
-            self._advance(self._safe_torque if tripped else self._held, brake=tripped)
-            self._publish_state()
-            latest = self._latest
-            self._held = self._safe_torque if latest is None else latest.torque
+            if watchdog.update(now):
+                self._advance(self._safe_torque, brake=True)
+            else:
+                self._advance(self._drive(start_ns))
+            if n >= quiet:
+                self._publish_state()
+            else:
+                self.state_stamp_ns = self._stamp_ns()
+            self._held_cmd = self._latest
         self._last_step_wall_ns = time.monotonic_ns()
 
     def _on_command(self, msg: JointState) -> None:
@@ -309,22 +371,51 @@ class LoomSimNode(Node):
             self.rejections.add(result)
             self.get_logger().warning(f'command refused: {result}', throttle_duration_sec=1.0)
             return
-        self.commands_accepted += 1
-        self.commands_clamped += result.clamped
-        self.watchdog.feed(result.stamp_ns)
+        gaps = self._gaps
+        if gaps is not None and gaps(round((result.stamp_ns - self._stamp_base_ns)
+                                           / self._period)):
+            self.commands_dropped += 1  # fault injection: as if it never arrived
+            if not self._lockstep:
+                return
+            result = None
+        else:
+            self.commands_accepted += 1
+            self.commands_clamped += result.clamped
+            covered = round((len(result.horizon) + 2) * self._period)
+            self.watchdog.feed(result.stamp_ns, covered if result.horizon else 0)
         self._last_command_wall_ns = time.monotonic_ns()
         if not self._lockstep:
             self._latest = result
             return
         # Lockstep: step k -> k+1 with the command answering k-1; keep this one for next.
-        torque, self._held = self._held, result.torque
-        self._previous_ns = result.stamp_ns
-        self.watchdog.update(result.stamp_ns)
-        self._advance(torque)
+        if self._changes:
+            self._apply_changes()
+        self._previous_ns = self.state_stamp_ns
+        if result is not None:
+            self.watchdog.update(result.stamp_ns)
+        self._step_lockstep()
+        if result is not None:
+            self._held_cmd = result
         while not self._publish_state():
             # A dropped state gets no answer: its period passes with the command held.
-            self._advance(self._held)
+            self._step_lockstep()
         self._last_step_wall_ns = self._last_command_wall_ns
+
+    def _step_lockstep(self) -> None:
+        """Lockstep: step one period with what the drive holds (or its brake)."""
+        cmd = self._held_cmd
+        if cmd is None:
+            self._advance(self._held)
+            return
+        start_ns = self.state_stamp_ns
+        offset = round((start_ns - cmd.stamp_ns) / self._period) - 1
+        # The realtime watchdog's rule, for a command with a forecast or under drop_commands
+        # (a plain command is held over dropped states, as the lockstep loom always did).
+        if ((cmd.horizon or self._gaps is not None)
+                and offset > max(len(cmd.horizon), self._hold)):
+            self._advance(self._safe_torque, brake=True)
+        else:
+            self._advance(self._drive(start_ns))
 
     def _on_resend(self) -> None:
         """Lockstep: publish the awaited state again when nothing stepped for a while."""
@@ -339,6 +430,26 @@ class LoomSimNode(Node):
     # -- parameters -----------------------------------------------------------------------
 
     def _on_parameters(self, old: dict[str, Any], new: dict[str, Any]) -> None:
+        """Take an accepted change: applied now, or at the next period when set off the path.
+
+        A change through the parameter services (the off-path thread) is queued and applied
+        by the control path at its next period (or by the node's executor between two
+        callbacks, when no period comes), so that it never lands inside a period; a change
+        made from the thread that spins the node applies at once.
+        """
+        offpath = getattr(self, 'offpath', None)
+        if offpath is None or not offpath.in_thread():
+            self._apply(old, new)
+            return
+        self._changes.append((old, new))
+        offpath.call_soon(self._apply_changes)
+
+    def _apply_changes(self) -> None:
+        changes, self._changes = self._changes, []
+        for old, new in changes:
+            self._apply(old, new)
+
+    def _apply(self, old: dict[str, Any], new: dict[str, Any]) -> None:
         """Apply an accepted change: physics and sensor at the next pick, watchdog at once."""
         beater = new['beater'] if new['beater'] != old['beater'] else None
         shaft = new['shaft'] if new['shaft'] != old['shaft'] else None
@@ -349,11 +460,16 @@ class LoomSimNode(Node):
         if (p.encoder_counts, p.velocity_noise) != (q.encoder_counts, q.velocity_noise):
             self._pending_sensor = (p.encoder_counts, p.velocity_noise)
         self.watchdog.timeout_ns = round(p.command_timeout * 1e9)
+        self._hold = hold_limit(self.watchdog.timeout_ns, round(float(self._period)))
         self._safe_torque = p.safe_torque
         self._safe_damping = p.safe_damping
         if (p.drop_states, p.drop_seed) != (q.drop_states, q.drop_seed):
             self._drop = (DropInjector(p.drop_states, p.drop_seed) if p.drop_states > 0
                           else None)
+        if (p.drop_commands, p.drop_commands_every) != (q.drop_commands,
+                                                         q.drop_commands_every):
+            self._gaps = (GapInjector(p.drop_commands, p.drop_commands_every)
+                          if p.drop_commands > 0 else None)
         if not self.watchdog.fed and self._k == 0:
             self._held = p.safe_torque
         changed = [f.name for g in new for f in dataclasses.fields(new[g])
@@ -422,7 +538,8 @@ class LoomSimNode(Node):
             'impacts': model.impact_count, 'impacts_published': self.impacts_published,
             'real_time_factor': self.real_time_factor,
             'overruns': self.overruns, 'skipped_periods': self.skipped_periods,
-            'states_dropped': self.states_dropped,
+            'states_dropped': self.states_dropped, 'commands_dropped': self.commands_dropped,
+            'forecast_periods': self.forecast_periods,
         })
         return diagnostic_status(self.get_fully_qualified_name(), level, message, values,
                                  hardware_id=_HARDWARE_ID)

@@ -80,8 +80,17 @@ class LoomNodeParams:
     diagnostics_rate: float = param(
         1.0, 'Hz', 'Rate of the /diagnostics status', low=0.1, high=100.0)
     max_catch_up: int = param(
-        10, 'periods', 'Realtime: control periods stepped in one timer tick to catch up a late '
-        'tick; a larger lag is skipped and counted as an overrun', low=1, high=10000)
+        10, 'periods', 'Realtime: control periods stepped and published in one timer tick to '
+        'catch up a late tick; a larger lag (a stall) is integrated in full with what the '
+        'drive applies, and only its last state is published (an overrun; the unpublished '
+        'states count as skipped_periods)', low=1, high=10000)
+    drop_commands: int = param(
+        0, 'periods', 'Fault injection: lose runs of this many consecutive commands, one run '
+        'every drop_commands_every periods (0: none); the drive goes on with what it holds',
+        low=0, high=1000, live=True)
+    drop_commands_every: int = param(
+        211, 'periods', 'Period of the drop_commands runs (not a multiple of the pick, so that '
+        'the runs try every phase)', low=2, high=10**9, live=True)
     lockstep_resend: float = param(
         0.5, 's', 'Lockstep: the awaited state and /clock are published again after waiting '
         'this long (for late subscribers)', low=0.01, high=60.0)
@@ -90,6 +99,10 @@ class LoomNodeParams:
         validate(self)
 
     def _check(self) -> None:
+        if self.drop_commands >= self.drop_commands_every:
+            raise ParameterError(
+                'drop_commands', f'{self.drop_commands!r} periods is not below '
+                f'drop_commands_every {self.drop_commands_every!r}')
         if substeps(self.sim_rate, self.state_rate) is None:
             raise ParameterError(
                 'sim_rate', f'{self.sim_rate!r} Hz is not an integer multiple of state_rate '
