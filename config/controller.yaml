@@ -45,4 +45,6 @@ beatup_controller:
     mirror_effort_commands: false   # -
     publish_reference: true         # - (live)
     diagnostics_rate: 1.0           # Hz
+    command_horizon: 5              # periods
+    design_worker: process          # process | thread
     timing_window: 2000             # periods

@@ -119,7 +119,11 @@ class Recorder:
                             s.shaft_position, s.shaft_velocity))
 
     def _on_command(self, m: JointState) -> None:
-        assert list(m.name) == [BEATER_JOINT] and not m.position and not m.velocity
+        # The command, then its forecast entries beater_joint/+1 ... (docs/CONTRACT.md).
+        horizon = [ros_io.horizon_joint(BEATER_JOINT, i)
+                   for i in range(1, ControllerNodeParams().command_horizon + 1)]
+        assert list(m.name) == [BEATER_JOINT, *horizon] and not m.position and not m.velocity
+        assert len(m.effort) == len(m.name)
         self.commands.append((ros_io.stamp_to_ns(m.header.stamp), m.effort[0]))
 
     def _on_reference(self, m: JointTrajectory) -> None:

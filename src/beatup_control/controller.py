@@ -54,7 +54,8 @@ API
     After an update: the commands it predicts for the next ``periods`` states (the
     feedforward of the schedule in force and the feedback on the estimate propagated
     without measurement), which the drive applies in turn when the next commands are late
-    or lost (docs/CONTRACT.md). Changes nothing; impacts and re-plans ahead are not foreseen.
+    or lost (docs/CONTRACT.md); :meth:`skip` then coasts the estimate with them. Impacts and
+    re-plans ahead are not foreseen.
 ``report``, ``counters``, ``beater``, ``profile``, ``feedback``, ``state``
     The design report; counts of impacts, re-plans, detections, re-locks, late segments and
     saturated periods; the parameters in force; ``idle | running | stopping | stopped``.
@@ -201,6 +202,7 @@ class BeatupController:
         self._last_replan = -math.inf
         self._redesigned = False
         self._stamp = math.nan  # stamp of the last update [s]
+        self._forecast: tuple[float, ...] = ()  # the last forecast (what the drive goes on with)
         self._cache: tuple[int, float, RefPoint, float, RefPoint] = (
             -1, math.nan, RefPoint(0.0, 0.0, 0.0), math.nan, RefPoint(0.0, 0.0, 0.0))
         self.counters = {'impacts': 0, 'replans': 0, 'detected': 0, 'duplicates': 0,
@@ -330,7 +332,7 @@ class BeatupController:
     def skip(self, periods: int) -> None:
         """Account for ``periods`` >= 1 control periods whose states never arrived."""
         if periods > 0:
-            self._law.coast(periods)
+            self._law.coast(periods, self._forecast)
             self.counters['skipped'] += periods
 
     def restart(self) -> None:
@@ -383,6 +385,7 @@ class BeatupController:
         counters = self.counters
         counters['updates'] += 1
         self._stamp = stamp
+        self._forecast = ()
         th, om = law.observe(theta, omega)
         # Impact records due at this state (taken in every state and mode: none piles up).
         impacts = self._impacts
@@ -476,13 +479,15 @@ class BeatupController:
         Entry ``i`` (from 0) is the command for state ``k + 1 + i`` (applied over the period
         from state ``k + 2 + i``), what :meth:`update` would return there if the beater moved
         as the model predicts under the commands in turn and the schedule in force went on
-        (no impact, re-plan or re-lock foreseen). Nothing changes.
+        (no impact, re-plan or re-lock foreseen). Only kept for :meth:`skip`: states that
+        never arrive are bridged with these torques, which the drive applied meanwhile.
         """
         if periods <= 0:
             return ()
         state = self._state
         if state == 'idle' or state == 'stopped' or math.isnan(self._stamp):
-            return (0.0,) * periods
+            self._forecast = (0.0,) * periods
+            return self._forecast
         T = self._period
         J, c, K = self._J, self._c, self._K
         tracked = self._generator.tracked
@@ -500,7 +505,8 @@ class BeatupController:
             ffs.append(held_feedforward(J, c, K, T, start[0], start[1], mid[0], end[0],
                                         end[1]))
             r1, r2 = start, end
-        return tuple(self._law.forecast(refs, ffs))
+        self._forecast = tuple(self._law.forecast(refs, ffs))
+        return self._forecast
 
     def _take_impact(self, recorded: bool, stamp: float, th: float, om: float, theta: float,
                      omega: float) -> int:

@@ -172,19 +172,25 @@ class ControlLaw:
         """
         self.feedback_prev = 0.0
 
-    def coast(self, periods: int) -> None:
+    def coast(self, periods: int, forecast: tuple[float, ...] = ()) -> None:
         """Carry the prior over ``periods`` control periods whose states never arrived.
 
         A lost state is answered by no command, so the drive holds the last one
-        (:attr:`applied` after :meth:`command`) through the gap: the prior is propagated
-        with it, and the next :meth:`observe` fuses a measurement ``periods + 1`` periods
-        after the last one into a prediction of that instant, not of one period after.
+        (:attr:`applied` after :meth:`command`) through the gap, or, when that command
+        carried ``forecast`` entries (:meth:`forecast`), applies them in turn: the prior is
+        propagated with what the drive applied, and the next :meth:`observe` fuses a
+        measurement ``periods + 1`` periods after the last one into a prediction of that
+        instant, not of one period after.
         """
         th, om, a = self.prior_theta, self.prior_omega, self.applied
-        for _ in range(periods):
+        last = len(forecast) - 1
+        for p in range(periods):
             th, om = (self._p11 * th + self._p12 * om + self._g1 * a,
                       self._p21 * th + self._p22 * om + self._g2 * a)
+            if last >= 0:
+                a = forecast[p if p < last else last]
         self.prior_theta, self.prior_omega = th, om
+        self.applied = a
 
     def predict(self) -> tuple[float, float]:
         """Return the state predicted at the next period from the estimate and applied torque."""

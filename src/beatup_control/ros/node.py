@@ -16,8 +16,21 @@ With ``autostart`` (default) the node configures and activates itself at start.
 
 Every ``joint_states`` message is answered on arrival with one ``joint_commands`` message
 stamped with the state's stamp (the topic_based_ros2_control convention), optionally mirrored
-to ``effort_controller/commands``; the tracked and nominal references go to
-``beater/reference``. A state sent again with the stamp of the state answered last (the
+to ``effort_controller/commands``; with ``command_horizon`` > 0 it also carries the torques
+the controller predicts for the next periods (entries ``beater_joint/+1`` ...,
+:meth:`BeatupController.forecast`, docs/CONTRACT.md), which the loom applies when the next
+commands are late or lost. The tracked and nominal references go to ``beater/reference``.
+
+The control path (the ``joint_states`` callback) does only the period's work: decode the
+state, update the controller, publish the command. Everything else runs in the node's
+off-path thread (:class:`beatup_common.ros.offpath.OffPath`), handed values through a
+lock-free :class:`~beatup_common.ros.offpath.Handoff`: the reference publication, the
+per-pick log and metrics, the timing statistics, the diagnostics composition, the parameter
+services and their validation. A live feedback re-design (50 to 70 ms of python-control)
+runs in a worker process (``design_worker``) while the parameter service waits for it; the
+accepted change is then swapped in by the node's executor between two callbacks, at a period
+boundary (bumplessly, :meth:`ControlLaw.swap`), so ``ros2 param set`` never holds up a
+period. A change made from the thread that spins the node applies at once. A state sent again with the stamp of the state answered last (the
 lockstep loom resends the state it waits on) is answered again with the same command and is
 not handed to the controller a second time. Impacts from ``beater/impact`` trigger the
 re-plan. Malformed, non-finite, implausible or stale states are refused and counted; on a
@@ -78,7 +91,9 @@ from beatup_common.ros.messages import (
     fill_reference,
     new_command_message,
     new_reference_message,
+    ns_to_stamp,
 )
+from beatup_common.ros.offpath import Handoff, OffPath
 from beatup_common.ros.params import ParameterBinding
 from beatup_common.ros.trace import LoopTrace
 from beatup_common.schema import ParameterError
@@ -96,6 +111,37 @@ NODE_NAME = 'beatup_controller'
 _HARDWARE_ID = 'beatup beatup_controller'
 _SUCCESS = TransitionCallbackReturn.SUCCESS
 _FAILURE = TransitionCallbackReturn.FAILURE
+_RUNNING = int(Flags.RUNNING)
+#: Handoff markers: forget the per-pick log (a new time line), or the log and the timing.
+_RESET_LOG, _RESET_ALL = 'reset_log', 'reset_all'
+#: How often the off-path thread drains the handoff [s].
+_DRAIN_PERIOD = 0.005
+_POOL: Any = None
+
+
+def _design_pool() -> Any:
+    """The worker process live re-designs run in (one for the process, made at first use)."""
+    global _POOL
+    if _POOL is None:
+        import concurrent.futures
+        import multiprocessing
+        # forkserver: the worker never inherits the DDS threads of this process.
+        _POOL = concurrent.futures.ProcessPoolExecutor(
+            max_workers=1, mp_context=multiprocessing.get_context('forkserver'))
+    return _POOL
+
+
+def _design_in_worker(beater: BeaterParams, feedback: FeedbackParams) -> tuple[bool, Any]:
+    """Run in the worker: ``(True, design)`` or ``(False, report)`` (a refusal, picklable)."""
+    try:
+        return True, design(beater, feedback)
+    except DesignRefused as err:
+        return False, err.report
+
+
+def _warm() -> bool:
+    import beatup_control.design  # noqa: F401 - the import is the warm-up
+    return True
 
 
 def _groups() -> dict[str, Any]:
@@ -117,6 +163,7 @@ class BeatupControllerNode(LifecycleNode):
     """
 
     def __init__(self, node_name: str = NODE_NAME, **kwargs: Any) -> None:
+        kwargs.setdefault('start_parameter_services', False)  # served off the path
         super().__init__(node_name, **kwargs)
         self.controller: BeatupController | None = None
         self.rejections = RejectionCounter()
@@ -142,13 +189,24 @@ class BeatupControllerNode(LifecycleNode):
         self._pubs: list[Any] = []
         self._subs: list[Any] = []
         self._timer = None
+        self._drain_timer = None
         self._watch = None
+        self._ref_pub = None
+        self._diag_pub = None
+        self._changes: list[tuple[dict[str, Any], dict[str, Any], Any]] = []
+        self._handoff = Handoff()
+        self._horizon = 0
+        self._last_horizon: tuple[float, ...] = ()
         # Opt-in timing (BEATUP_TRACE, bench/loop_latency.py); nothing is wrapped when off.
         self._trace = LoopTrace.from_env(self.get_fully_qualified_name())
         self._designed: tuple[Any, Any, Any] | None = None
+        self.offpath: OffPath | None = None
         self._params = ParameterBinding(self, _groups(), validator=self._validate,
                                         on_change=self._on_parameters)
+        self.offpath = OffPath(self)
         p: ControllerNodeParams = self._params['node']
+        if p.design_worker == 'process':
+            _design_pool().submit(_warm)  # start the worker now, not at the first retune
         self._compute = RingStats(p.timing_window)
         self._latency = RingStats(p.timing_window)
         self._log = PickLog()
@@ -184,7 +242,7 @@ class BeatupControllerNode(LifecycleNode):
         try:
             if not unchanged:
                 # Kept for _on_parameters, so an accepted change is designed only once.
-                self._designed = (beater, feedback, design(beater, feedback))
+                self._designed = (beater, feedback, self._design(beater, feedback))
         except DesignRefused as err:
             raise ParameterError('feedback', str(err)) from None
         try:
@@ -192,15 +250,40 @@ class BeatupControllerNode(LifecycleNode):
         except InfeasibleProfile as err:
             raise ParameterError('profile', str(err)) from None
 
+    def _design(self, beater: BeaterParams, feedback: FeedbackParams) -> Any:
+        """Design the feedback: in the worker process when asked off the control path."""
+        offpath = self.offpath
+        if (offpath is not None and offpath.in_thread()
+                and self._params['node'].design_worker == 'process'):
+            ok, result = _design_pool().submit(_design_in_worker, beater, feedback).result()
+            if not ok:
+                raise DesignRefused(result)
+            return result
+        return design(beater, feedback)
+
     def _on_parameters(self, old: dict[str, Any], new: dict[str, Any]) -> None:
+        """Take an accepted change: at once, or at a period boundary when set off the path."""
+        cached = self._designed
+        self._designed = None
+        offpath = self.offpath
+        if offpath is None or not offpath.in_thread():
+            self._apply(old, new, cached)
+            return
+        self._changes.append((old, new, cached))
+        offpath.call_soon(self._apply_changes)
+
+    def _apply_changes(self) -> None:
+        changes, self._changes = self._changes, []
+        for change in changes:
+            self._apply(*change)
+
+    def _apply(self, old: dict[str, Any], new: dict[str, Any], cached: Any) -> None:
         ctl = self.controller
         if ctl is None:
             return
         speed = self._check_speed(new['shaft'])
         beater, feedback = new['beater'], new['feedback']
-        cached = self._designed
         designed = cached[2] if cached is not None and cached[:2] == (beater, feedback) else None
-        self._designed = None
         beater_changed = beater != old['beater']
         feedback_changed = feedback != old['feedback']
         # Install the set that was validated as a whole (_validate designed the new beater
@@ -224,15 +307,11 @@ class BeatupControllerNode(LifecycleNode):
 
     def _reset_run(self) -> None:
         """Forget the time base and the loop bookkeeping of a previous configuration."""
-        p: ControllerNodeParams = self._params['node']
         self._t0_ns = self._last_state_ns = None
         self._last_torque = 0.0
         self._shaft_speed = self._last_state_wall = math.nan
         self._stale = self._quiet = False
-        self._compute = RingStats(p.timing_window)
-        self._latency = RingStats(p.timing_window)
-        self._log = PickLog()
-        self.last_metrics = None
+        self._handoff.append(_RESET_ALL)  # the log and the timing, in the off-path thread
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Design the feedback, check the profile, create the ROS interfaces."""
@@ -246,6 +325,8 @@ class BeatupControllerNode(LifecycleNode):
             return _FAILURE
         self._log_report(self.controller.report, 'designed')
         p: ControllerNodeParams = g['node']
+        self._horizon = p.command_horizon
+        self._cmd = new_command_message(horizon=p.command_horizon)
         self._cmd_pub = self.create_publisher(JointState, JOINT_COMMANDS, QOS[JOINT_COMMANDS])
         self._send_command = self._cmd_pub.publish
         on_state = self._on_state
@@ -264,8 +345,9 @@ class BeatupControllerNode(LifecycleNode):
             self.create_subscription(Float64MultiArray, IMPACT, self._on_impact,
                                      QOS[IMPACT])]
         steady = RclpyClock(clock_type=ClockType.STEADY_TIME)
-        self._timer = self.create_timer(1.0 / p.diagnostics_rate, self._on_diagnostics,
-                                        clock=steady)
+        assert self.offpath is not None
+        self._timer = self.offpath.create_timer(1.0 / p.diagnostics_rate, self._on_diagnostics)
+        self._drain_timer = self.offpath.create_timer(_DRAIN_PERIOD, self._drain)
         self._watch = self.create_timer(min(max(p.state_timeout / 2, 0.005), 0.5),
                                         self._on_supervise, clock=steady)
         self.lifecycle_state = 'inactive'
@@ -292,12 +374,16 @@ class BeatupControllerNode(LifecycleNode):
     def _destroy_interfaces(self) -> None:
         for sub in self._subs:
             self.destroy_subscription(sub)
+        for timer in (self._timer, self._drain_timer):
+            if timer is not None and self.offpath is not None:
+                self.offpath.destroy_timer(timer)
+        self._timer = self._drain_timer = None
+        self._ref_pub = self._diag_pub = None
         for pub in self._pubs:
             self.destroy_publisher(pub)
-        for timer in (self._timer, self._watch):
-            if timer is not None:
-                self.destroy_timer(timer)
-        self._subs, self._pubs, self._timer, self._watch = [], [], None, None
+        if self._watch is not None:
+            self.destroy_timer(self._watch)
+        self._subs, self._pubs, self._watch = [], [], None
         self._effort_pub = None
         self.controller = None
         self._active = False
@@ -314,6 +400,16 @@ class BeatupControllerNode(LifecycleNode):
         self.lifecycle_state = 'finalized'
         return _SUCCESS
 
+    def destroy_node(self) -> None:
+        """Stop the off-path thread, then destroy the node."""
+        offpath = self.offpath
+        if offpath is not None:
+            self._timer = self._drain_timer = None
+            self._ref_pub = self._diag_pub = None
+            offpath.close()
+            self.offpath = None
+        super().destroy_node()
+
     # -- the control loop ---------------------------------------------------------------
 
     def _on_state(self, msg: JointState) -> None:
@@ -321,8 +417,11 @@ class BeatupControllerNode(LifecycleNode):
         ctl = self.controller
         if ctl is None:
             return
+        if self._changes:
+            self._apply_changes()  # a change set off the path, at this period boundary
         p: ControllerNodeParams = self._params['node']
-        now_ns = self.get_clock().now().nanoseconds
+        clock = self.get_clock()
+        now_ns = clock.now().nanoseconds
         timeout_ns = round(p.state_timeout * 1e9)
         last = self._last_state_ns
         # After state_timeout without a state an earlier stamp is a new time line (a restarted
@@ -347,7 +446,7 @@ class BeatupControllerNode(LifecycleNode):
             # The state answered last, sent again (lockstep resend): answer it again with the
             # same command; the controller must see each state once.
             self.resent_states += 1
-            self._publish_command(msg.header.stamp, self._last_torque)
+            self._publish_command(msg.header.stamp, self._last_torque, self._last_horizon)
             return
         self._stale = self._quiet = False
         if last is not None:
@@ -367,18 +466,47 @@ class BeatupControllerNode(LifecycleNode):
         t = (stamp_ns - self._t0_ns) / 1e9
         cmd = ctl.update(t, state.beater_position, state.beater_velocity,
                          state.shaft_position, state.shaft_velocity)
+        horizon = ctl.forecast(self._horizon) if self._horizon else ()
         self._last_torque = cmd.torque
-        self._publish_command(msg.header.stamp, cmd.torque)
-        if p.publish_reference:
-            self._ref_pub.publish(
-                fill_reference(self._ref, msg.header.stamp, cmd.reference, cmd.nominal))
-        if cmd.flags & Flags.RUNNING:
-            self._log.append(t, state.beater_position, state.beater_velocity,
-                             cmd.nominal.position, cmd.nominal.velocity, cmd.torque,
-                             state.shaft_position)
-        self._compute.add((time.perf_counter() - t_in) * 1e6)
-        if not self._use_sim_time():
-            self._latency.add((self.get_clock().now().nanoseconds - stamp_ns) * 1e-3)
+        self._last_horizon = horizon
+        self._publish_command(msg.header.stamp, cmd.torque, horizon)
+        # Everything else off the path: reference, per-pick log, timing (RealtimePublisher).
+        self._handoff.append((stamp_ns, t, state.beater_position, state.beater_velocity,
+                              state.shaft_position, cmd, t_in, time.perf_counter(),
+                              0 if clock.ros_time_is_active else time.time_ns()))
+
+    def _drain(self) -> None:
+        """Off the path: publish the references, keep the log and the timing statistics."""
+        items = self._handoff.drain()
+        if not items:
+            return
+        p: ControllerNodeParams = self._params['node']
+        pub = self._ref_pub if p.publish_reference else None
+        ref, stamp = self._ref, self._ref.header.stamp
+        for item in items:
+            if isinstance(item, str):
+                if item == _RESET_ALL:
+                    self._compute = RingStats(p.timing_window)
+                    self._latency = RingStats(p.timing_window)
+                self._log = PickLog()
+                self.last_metrics = None if item == _RESET_ALL else self.last_metrics
+                continue
+            if isinstance(item, tuple) and len(item) == 1:
+                self._log.add_impact(item[0])
+                continue
+            stamp_ns, t, theta, omega, shaft, cmd, t_in, t_out, wall_ns = item
+            if pub is not None:
+                ns_to_stamp(stamp_ns, stamp)
+                try:
+                    pub.publish(fill_reference(ref, stamp, cmd.reference, cmd.nominal))
+                except Exception:  # noqa: BLE001 - destroyed by a cleanup meanwhile
+                    pub = None
+            if cmd.flags & _RUNNING:
+                self._log.append(t, theta, omega, cmd.nominal.position, cmd.nominal.velocity,
+                                 cmd.torque, shaft)
+            self._compute.add((t_out - t_in) * 1e6)
+            if wall_ns:
+                self._latency.add((wall_ns - stamp_ns) * 1e-3)
 
     def _resync(self, last_ns: int, stamp_ns: int) -> None:
         """Restart the controller on a new time line, with a new time base."""
@@ -389,7 +517,7 @@ class BeatupControllerNode(LifecycleNode):
             f'{last_ns * 1e-9:.6f} s; controller restarted, DRRD from the next pick')
         self.controller.restart()
         self._t0_ns = None
-        self._log = PickLog()
+        self._handoff.append(_RESET_LOG)
 
     def _on_supervise(self) -> None:
         """Mark the state stale when none was accepted for state_timeout (steady clock).
@@ -416,10 +544,16 @@ class BeatupControllerNode(LifecycleNode):
     def _use_sim_time(self) -> bool:
         return bool(self.get_parameter('use_sim_time').value)
 
-    def _publish_command(self, stamp: Any, torque: float) -> None:
+    def _publish_command(self, stamp: Any, torque: float,
+                         horizon: tuple[float, ...] | None = None) -> None:
+        """Publish one command; its forecast entries are ``horizon`` (the torque if None)."""
         cmd = self._cmd
         cmd.header.stamp = stamp
-        cmd.effort[0] = torque
+        if self._horizon:
+            # A safe or stale answer forecasts its own torque: the drive holds it.
+            cmd.effort = [torque, *(horizon if horizon else (torque,) * self._horizon)]
+        else:
+            cmd.effort[0] = torque
         self._send_command(cmd)
         if self._effort_pub is not None:
             self._effort.data[0] = torque
@@ -440,7 +574,7 @@ class BeatupControllerNode(LifecycleNode):
             return  # before the first state: no time base yet, nothing to re-plan
         record = record._replace(time=record.time - self._t0_ns / 1e9)
         ctl.on_impact(record)
-        self._log.add_impact(record)
+        self._handoff.append((record,))
 
     # -- diagnostics --------------------------------------------------------------------
 
@@ -508,11 +642,20 @@ class BeatupControllerNode(LifecycleNode):
                                  hardware_id=_HARDWARE_ID)
 
     def _on_diagnostics(self) -> None:
-        if self._timer is None:
-            return  # a tick the executor had queued before cleanup destroyed the timer
-        array = DiagnosticArray(status=[self.diagnostics()])
+        """Off the path: compose and publish the status."""
+        pub = self._diag_pub
+        if self._timer is None or pub is None:
+            return  # a tick queued before cleanup destroyed the timer
+        self._drain()  # the log and timing up to now
+        try:
+            array = DiagnosticArray(status=[self.diagnostics()])
+        except RuntimeError:  # a dict resized by the control path meanwhile: next tick
+            return
         array.header.stamp = self.get_clock().now().to_msg()
-        self._diag_pub.publish(array)
+        try:
+            pub.publish(array)
+        except Exception:  # noqa: BLE001 - destroyed by a cleanup meanwhile
+            pass
 
 
 def main(args: list[str] | None = None) -> int:

@@ -48,6 +48,15 @@ class ControllerNodeParams:
         True, '', 'Publish the tracked and nominal reference on beater/reference', live=True)
     diagnostics_rate: float = param(
         1.0, 'Hz', 'Rate of /diagnostics', low=0.1, high=50.0)
+    command_horizon: int = param(
+        5, 'periods', 'Forecast entries each joint_commands message carries (beater_joint/+1 '
+        '...): the torques the controller predicts for the next periods, which the loom '
+        'applies in turn when the next commands are late or lost (0: a plain command)',
+        low=0, high=100)
+    design_worker: str = param(
+        'process', '', 'Where a live feedback re-design runs: process (a worker process, the '
+        'GIL stays free for the control path) or thread (the parameter-service thread)',
+        choices=('process', 'thread'))
     timing_window: int = param(
         2000, 'periods', 'Number of recent control periods the latency percentiles cover',
         low=10, high=1_000_000)
