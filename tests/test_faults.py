@@ -45,6 +45,7 @@ from beatup_control.loss import controller_loss, held_periods
 from beatup_control.offline import run as offline_run
 from beatup_control.params import FeedbackParams, ProfileParams
 from beatup_control.ros.node import BeatupControllerNode
+from beatup_control.ros.node_params import ControllerNodeParams
 from beatup_sim.faults import DropInjector, brake_torque
 from beatup_sim.model import TWO_PI, BeaterParams, ShaftParams
 from beatup_sim.ros.node import LoomSimNode
@@ -163,7 +164,10 @@ def test_lockstep_ros_run_with_dropped_states_equals_the_offline_loop(fraction):
         ros.spin_for(0.2)
         dropped, missed = sim.states_dropped, ctl.missed_periods
         skipped = ctl.controller.counters['skipped']
-    off = offline_run(picks=picks, drop=DropInjector(fraction, seed))
+    # (each command carries the controller's forecast, which the drive applies over a lost
+    # state: the offline loop's drive does the same)
+    off = offline_run(picks=picks, drop=DropInjector(fraction, seed),
+                      horizon=ControllerNodeParams().command_horizon)
     n = off.t.size
     states = {s[0]: s for s in rec.states}
     answers = {s: u for s, u, _ in rec.commands}

@@ -153,7 +153,8 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
         The row of a lost state holds the references at its stamp and the held command.
     horizon : int
         Forecast entries each command carries (:meth:`BeatupController.forecast`), as the
-        controller node's ``command_horizon``.
+        controller node's ``command_horizon``: over a lost state or command the drive applies
+        them in turn (with none it holds the last command).
     lose : callable, optional
         Lost commands: called with ``k`` for every command; True loses command k (the
         controller does not know). The drive applies what it holds as the loom node does
@@ -244,10 +245,10 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
             if records:
                 pending.extend(records)
                 impacts.extend(records)
-        if lose is None:
+        if lose is None and not horizon:
             held = torque
         else:
-            if dropped or lose(k):
+            if dropped or (lose is not None and lose(k)):
                 offset += 1
             else:
                 entries = (torque, *forecast(horizon)) if horizon else (torque,)
