@@ -1,0 +1,235 @@
+"""The control path at a diagnostics tick and during a live retune, against the other periods.
+
+Runs, on one fresh ROS domain, the realtime loom and the controller (config/loom.yaml,
+config/controller.yaml, 1 kHz, ``BEATUP_TRACE`` on) for ``--seconds``, while this process
+
+- listens to ``/diagnostics`` (both nodes publish once a second) and keeps the monotonic
+  time each status arrives;
+- every ``--retune-every`` seconds calls the controller's ``set_parameters`` service with a
+  new ``weight_position`` (alternating 2e6 and 4e6: each a full python-control re-design),
+  keeping the monotonic time of the request and of the response.
+
+From the loom's trace (every state it sends, every command it receives) each period's round
+trip (state sent to command received) and whether it was served (the command arrived
+before the next state). Periods are classed by the state's send time: *diagnostics tick*
+(from 5 ms before to 1 ms after a status arrived), *retune* (between a request and its
+response, plus 5 ms), and *other*. For each class: periods, p50 / p99 / max round trip, the
+controller callback's p99 / max, the share served, and the ratios of the class's p99 and max
+to those of the other periods in the same run.
+
+Variants, each its own pair of processes: ``design_worker:=process`` (the default) and
+``design_worker:=thread``; with ``--baseline DIR`` also the nodes of another source tree
+(e.g. the previous release's ``src``, run with ``PYTHONPATH=DIR``), whose parameter
+services and diagnostics run on the control path.
+
+    .venv/bin/python bench/control_path.py --seconds 30 [--baseline /path/to/old/src]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from typing import Any
+
+from benchlib import (
+    CONTROLLER_MODULE,
+    REPO,
+    SIM_MODULE,
+    Processes,
+    load_traces,
+    log,
+    machine,
+    match,
+    node_command,
+    pct,
+    random_domain,
+    ros_env,
+)
+import numpy as np
+
+
+def _client(domain: int, seconds: float, retune_every: float, ready: threading.Event,
+            out: dict[str, list]) -> None:
+    """Listen to /diagnostics and retune the controller, in this process."""
+    os.environ['ROS_DOMAIN_ID'] = str(domain)
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rcl_interfaces.msg import Parameter as ParameterMsg
+    from rcl_interfaces.msg import ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node('bench_client', context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    node.create_subscription(DiagnosticArray, '/diagnostics',
+                             lambda m: out['diagnostics'].append(time.monotonic_ns()), 10)
+    client = node.create_client(SetParameters, '/beatup_controller/set_parameters')
+    try:
+        while not client.wait_for_service(timeout_sec=0.5):
+            ex.spin_once(timeout_sec=0.01)
+        ready.wait()
+        end = time.monotonic() + seconds
+        next_call = time.monotonic() + retune_every
+        value = 4e6
+        while time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.01)
+            if time.monotonic() >= next_call:
+                next_call += retune_every
+                req = SetParameters.Request(parameters=[ParameterMsg(
+                    name='weight_position', value=ParameterValue(
+                        type=ParameterType.PARAMETER_DOUBLE, double_value=value))])
+                value = 2e6 if value == 4e6 else 4e6
+                t0 = time.monotonic_ns()
+                future = client.call_async(req)
+                while not future.done() and time.monotonic() < end + 5:
+                    ex.spin_once(timeout_sec=0.001)
+                t1 = time.monotonic_ns()
+                ok = bool(future.done() and future.result().results[0].successful)
+                out['retunes'].append((t0, t1, ok))
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+
+def measure(label: str, seconds: float, retune_every: float, params: dict[str, str],
+            pythonpath: str | None = None, skip: float = 3.0) -> dict[str, Any]:
+    domain = random_domain()
+    out: dict[str, list] = {'diagnostics': [], 'retunes': []}
+    with tempfile.TemporaryDirectory(prefix='beatup-cp-') as tmp:
+        trace = Path(tmp) / 'trace'
+        extra = {'BEATUP_TRACE': str(trace)}
+        if pythonpath:
+            extra['PYTHONPATH'] = pythonpath
+        env = ros_env(domain, **extra)
+        with Processes() as procs:
+            procs.start(node_command(SIM_MODULE, {'mode': 'realtime'}), env)
+            errlog = Path(tmp) / 'controller.log'
+            with open(errlog, 'w') as err:
+                ctl = subprocess.Popen(node_command(CONTROLLER_MODULE, params), env=env,
+                                       stdout=subprocess.DEVNULL, stderr=err)
+            procs.procs.append(ctl)
+            deadline = time.monotonic() + 60
+            while 'DRRD starts' not in errlog.read_text(errors='replace'):
+                if time.monotonic() > deadline or ctl.poll() is not None:
+                    raise RuntimeError(f'{label}: the controller did not start')
+                time.sleep(0.1)
+            ready = threading.Event()
+            thread = threading.Thread(target=_client, args=(domain, seconds + skip,
+                                                           retune_every, ready, out))
+            thread.start()
+            time.sleep(skip)
+            ready.set()
+            t_start = time.monotonic_ns()
+            thread.join()
+            t_end = time.monotonic_ns()
+            procs.stop()
+        traces = load_traces(trace)
+    sim, resp = traces['loom_sim'], traces['beatup_controller']
+    states, commands = sim['state'], sim['command']
+    sel = (states[:, 1] >= t_start) & (states[:, 1] < t_end)
+    idx = np.nonzero(sel)[0]
+    idx = idx[idx + 1 < len(states)]
+    st, nxt = states[idx], states[idx + 1]
+    pos, found = match(st[:, 0], commands[:, 0])
+    arrival = commands[pos, 1]
+    rt = np.where(found, (arrival - st[:, 1]) * 1e-3, np.inf)
+    served = found & (arrival < nxt[:, 1])
+    sent = st[:, 1]
+    diag = np.zeros(sent.size, bool)
+    for t in out['diagnostics']:
+        diag |= (sent >= t - 5_000_000) & (sent <= t + 1_000_000)
+    retune = np.zeros(sent.size, bool)
+    for t0, t1, _ in out['retunes']:
+        retune |= (sent >= t0) & (sent <= t1 + 5_000_000)
+    other = ~diag & ~retune
+    rs = resp['state']
+    cpos, cfound = match(st[:, 0], rs[:, 0])
+    cb = np.where(cfound, (rs[cpos, 2] - rs[cpos, 1]) * 1e-3, np.nan)
+    result: dict[str, Any] = {'label': label, 'params': params, 'periods': int(sent.size),
+                              'retunes': out['retunes'],
+                              'retune_ms': [(b - a) * 1e-6 for a, b, _ in out['retunes']],
+                              'diagnostics_ticks': len(out['diagnostics'])}
+    for name, mask in (('other', other), ('diagnostics', diag), ('retune', retune)):
+        r = rt[mask]
+        finite = r[np.isfinite(r)]
+        p50, p99, _, mx = pct(finite)
+        c = cb[mask]
+        c = c[np.isfinite(c)]
+        cp50, cp99, _, cmx = pct(c)
+        result[name] = {'periods': int(mask.sum()), 'served': float(served[mask].mean())
+                        if mask.any() else float('nan'),
+                        'unanswered': int((~np.isfinite(r)).sum()),
+                        'rt_p50': p50, 'rt_p99': p99, 'rt_max': mx,
+                        'cb_p50': cp50, 'cb_p99': cp99, 'cb_max': cmx}
+    return result
+
+
+def markdown(rows: list[dict[str, Any]]) -> str:
+    lines = ['| nodes | class | periods | served % | round trip p50 / p99 / max µs | '
+             'x other p99 | x other max | callback p99 / max µs |',
+             '|---|---|---|---|---|---|---|---|']
+    for r in rows:
+        o = r['other']
+        for name in ('other', 'diagnostics', 'retune'):
+            c = r[name]
+            lines.append(
+                f"| {r['label']} | {name} | {c['periods']} | {100 * c['served']:.2f} | "
+                f"{c['rt_p50']:.0f} / {c['rt_p99']:.0f} / {c['rt_max']:.0f} | "
+                f"{c['rt_p99'] / o['rt_p99']:.2f} | {c['rt_max'] / o['rt_max']:.2f} | "
+                f"{c['cb_p99']:.0f} / {c['cb_max']:.0f} |")
+    return '\n'.join(lines) + '\n'
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--seconds', type=float, default=30.0)
+    parser.add_argument('--retune-every', type=float, default=0.7)
+    parser.add_argument('--baseline', type=Path, default=None,
+                        help='also run the nodes of this source tree (PYTHONPATH)')
+    parser.add_argument('--variants', nargs='+', default=['process', 'thread'])
+    parser.add_argument('--out', type=Path, default=REPO / 'bench' / 'results' /
+                        'control_path')
+    args = parser.parse_args(argv)
+    info = machine()
+    log(f'{info["nproc"]} cores, load {info["loadavg"]}')
+    rows = []
+    if args.baseline is not None:
+        log('baseline ...')
+        rows.append(measure('baseline', args.seconds, args.retune_every, {},
+                            pythonpath=str(args.baseline)))
+    for worker in args.variants:
+        log(f'design_worker {worker} ...')
+        rows.append(measure(f'design_worker {worker}', args.seconds, args.retune_every,
+                            {'design_worker': worker}))
+    for r in rows:
+        log(f"{r['label']}: retunes {len(r['retunes'])} (ms: "
+            f"{', '.join(f'{x:.0f}' for x in r['retune_ms'][:8])} ...), ticks "
+            f"{r['diagnostics_ticks']}")
+    table = markdown(rows)
+    head = (f'Realtime loom + controller, {args.seconds:g} s each, a retune every '
+            f'{args.retune_every:g} s; load1 {info["loadavg"][0]:.2f} at start.\n'
+            f'Command: `.venv/bin/python bench/control_path.py --seconds {args.seconds:g}'
+            f'{" --baseline <previous src>" if args.baseline else ""}`.\n\n')
+    print(head + table)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.with_suffix('.md').write_text(head + table)
+    args.out.with_suffix('.json').write_text(json.dumps(
+        {'machine': info, 'rows': [{k: v for k, v in r.items()} for r in rows]}, indent=1,
+        default=float))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
