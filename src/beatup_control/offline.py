@@ -159,9 +159,13 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
         Lost commands: called with ``k`` for every command; True loses command k (the
         controller does not know). The drive applies what it holds as the loom node does
         (:func:`beatup_sim.faults.drive_torque`): the forecast entry for the period, then the
-        last entry while ``command_timeout`` [s] allows, then the brake (``safe_torque``,
-        ``safe_damping``) at every model step; a lockstep loom with ``drop_commands`` runs
-        the same. The ``torque`` row of a braked period holds its first step's torque.
+        last entry while ``command_timeout`` allows, then the brake at every model step; a
+        lockstep loom with ``drop_commands`` runs the same. The ``torque`` row of a braked
+        period holds its first step's torque.
+    command_timeout : float
+        The loom's watchdog [s] (``LoomNodeParams.command_timeout``).
+    safe_torque, safe_damping : float
+        The drive's brake [N·m, N·m·s/rad] (``LoomNodeParams``).
 
     """
     beater = beater or BeaterParams()

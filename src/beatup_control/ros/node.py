@@ -30,8 +30,9 @@ services and their validation. A live feedback re-design (50 to 70 ms of python-
 runs in a worker process (``design_worker``) while the parameter service waits for it; the
 accepted change is then swapped in by the node's executor between two callbacks, at a period
 boundary (bumplessly, :meth:`ControlLaw.swap`), so ``ros2 param set`` never holds up a
-period. A change made from the thread that spins the node applies at once. A state sent again with the stamp of the state answered last (the
-lockstep loom resends the state it waits on) is answered again with the same command and is
+period. A change made from the thread that spins the node applies at once.
+
+A state sent again with the stamp of the state answered last (the lockstep loom resends the state it waits on) is answered again with the same command and is
 not handed to the controller a second time. Impacts from ``beater/impact`` trigger the
 re-plan. Malformed, non-finite, implausible or stale states are refused and counted; on a
 stale state the node answers with the safe torque and reports ERROR. Per-pick metrics and loop
@@ -120,7 +121,7 @@ _POOL: Any = None
 
 
 def _design_pool() -> Any:
-    """The worker process live re-designs run in (one for the process, made at first use)."""
+    """Return the worker process live re-designs run in (one per process, made when asked)."""
     global _POOL
     if _POOL is None:
         import concurrent.futures

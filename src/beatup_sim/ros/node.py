@@ -79,7 +79,6 @@ from beatup_common.interfaces import (
     encode_impact,
 )
 from beatup_common.ros.executors import run_node
-from beatup_common.ros.offpath import OffPath
 from beatup_common.ros.messages import (
     Command,
     Rejection,
@@ -91,6 +90,7 @@ from beatup_common.ros.messages import (
     new_state_message,
     ns_to_stamp,
 )
+from beatup_common.ros.offpath import OffPath
 from beatup_common.ros.params import ParameterBinding
 from beatup_common.ros.trace import LoopTrace
 from beatup_sim.faults import DropInjector, GapInjector, brake_torque, hold_limit

@@ -1,0 +1,319 @@
+"""The realtime loop: forecast entries for late commands, stalls, work off the control path.
+
+Pure part: the controller's forecast, the drive's rule, the horizon in ``joint_commands``
+and the gap study (``beatup_control.gaps``) on a sample of phases. ROS part: a lockstep loom
+with ``drop_commands`` equals the offline loop with the same losses bit for bit; a realtime
+loom bridges lost commands with the forecast and integrates a stall in full; the
+controller's parameter services run off the control path and the change is swapped in by the
+thread that spins the node.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+import threading
+import time
+
+import numpy as np
+import pytest
+from rcl_interfaces.msg import Parameter as ParameterMsg
+from rcl_interfaces.msg import ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
+import rclpy
+from rclpy.parameter import Parameter
+import rosutil
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from beatup_common.interfaces import BEATER_JOINT, IMPACT, JOINT_COMMANDS, JOINT_STATES
+from beatup_common.ros import messages as ros_io
+from beatup_control.controller import BeatupController
+from beatup_control.gaps import command_gaps
+from beatup_control.offline import run as offline_run
+from beatup_control.params import FeedbackParams, ProfileParams
+import beatup_control.ros.node as node_module
+from beatup_control.ros.node import BeatupControllerNode
+from beatup_control.ros.node_params import ControllerNodeParams
+from beatup_sim.faults import GapInjector, drive_torque, hold_limit
+from beatup_sim.model import BeaterParams, ShaftParams
+from beatup_sim.ros.node import LoomSimNode
+
+ROOT = Path(__file__).resolve().parents[1]
+PARAMS_FILES = ['--ros-args', '--params-file', str(ROOT / 'config' / 'controller.yaml'),
+                '--params-file', str(ROOT / 'config' / 'loom.yaml')]
+T = 1e-3
+MS = 1_000_000
+H = ControllerNodeParams().command_horizon
+
+
+# -- the forecast -------------------------------------------------------------------------
+
+
+def _steady_loop(periods: int):
+    """The offline loop replayed through a fresh controller, forecasting after each update."""
+    ref = offline_run(picks=4)
+    ctl = BeatupController(BeaterParams(), ProfileParams(), FeedbackParams(),
+                           shaft_speed=ShaftParams().speed)
+    ctl.start()
+    impacts = {}
+    for rec in ref.impacts:
+        impacts.setdefault(math.ceil(rec.time / T - 1e-9), []).append(rec)
+    commands, forecasts = [], []
+    for k in range(periods):
+        for rec in impacts.get(k, ()):
+            ctl.on_impact(rec)
+        cmd = ctl.update(ref.t[k], ref.theta[k], ref.omega[k], ref.shaft_angle[k],
+                         ref.shaft_speed[k])
+        law = ctl._law
+        before = (law.theta_hat, law.prior_theta, law.integral, law.applied)
+        forecasts.append(ctl.forecast(10))
+        assert (law.theta_hat, law.prior_theta, law.integral, law.applied) == before
+        commands.append(cmd.torque)
+    return ref, np.array(commands), np.array(forecasts)
+
+
+def test_forecast_predicts_the_next_commands_and_changes_nothing():
+    ref, commands, forecasts = _steady_loop(800)
+    # The forecast leaves the loop's commands as they were: the offline loop's, bit for bit.
+    np.testing.assert_array_equal(commands, ref.command[:800])
+    # Entry 0 is the next command exactly, but where the next state surprises the model: the
+    # periods of an impact (100 ms into each pick) and of a rise's start (26 ms, planned
+    # two periods ahead only). Elsewhere it agrees to rounding.
+    k = np.arange(799)
+    phase = k % 200
+    surprise = ((phase >= 95) & (phase <= 100)) | ((phase >= 20) & (phase <= 28))
+    err = np.abs(forecasts[:-1, 0] - commands[1:])
+    assert err[~surprise & (k > 250)].max() < 1e-9
+    # Deeper entries drift from the commands only by what the model cannot know: entry i
+    # of state k is command k + 1 + i to rounding when no surprise lies in between.
+    for i in range(1, 10):
+        e = np.abs(forecasts[:-1 - i, i] - commands[1 + i:])
+        quiet = np.array([j > 250 and not surprise[j:j + i + 2].any() for j in range(e.size)])
+        assert e[quiet].max() < 1e-9, i
+
+
+def test_drive_rule_forecast_then_hold_then_brake():
+    entries = (1.0, 2.0, 3.0)
+    assert hold_limit(3 * MS, MS) == 1 and hold_limit(5 * MS, MS) == 3
+    assert [drive_torque(entries, i, 1) for i in range(5)] == [1.0, 2.0, 3.0, None, None]
+    # A plain command: held for its own period and one more at 3 ms, then the brake.
+    assert [drive_torque((5.0,), i, 1) for i in range(3)] == [5.0, 5.0, None]
+    # Past the forecast the last entry is held while command_timeout still allows.
+    assert [drive_torque(entries, i, 4) for i in range(6)] == [1, 2, 3, 3, 3, None]
+    gaps = GapInjector(2, 7, start=3)
+    assert [k for k in range(20) if gaps(k)] == [3, 4, 10, 11, 17, 18] and gaps.lost == 6
+    with pytest.raises(ValueError):
+        GapInjector(7, 7)
+
+
+def test_horizon_entries_decode_in_order_saturated_and_refused_when_broken():
+    limits = dict(torque_limit=40.0, max_effort=1000.0)
+    plus = [ros_io.horizon_joint(BEATER_JOINT, i) for i in (1, 2, 3)]
+    cmd = ros_io.command_from_arrays([BEATER_JOINT, plus[1], plus[0], plus[2]], [], [],
+                                     [1.0, 3.0, 2.0, 50.0], 7 * MS, **limits)
+    assert cmd.torque == 1.0 and cmd.horizon == (2.0, 3.0, 40.0) and cmd.clamped
+    msg = ros_io.new_command_message(horizon=3)
+    assert list(msg.name) == [BEATER_JOINT, *plus] and len(msg.effort) == 4
+    gap = ros_io.command_from_arrays([BEATER_JOINT, plus[1]], [], [], [1.0, 2.0], 0, **limits)
+    assert gap.reason == ros_io.MISSING_JOINT and 'without the entries before' in gap.detail
+    nan = ros_io.command_from_arrays([BEATER_JOINT, plus[0]], [], [], [1.0, math.nan], 0,
+                                     **limits)
+    assert nan.reason == ros_io.NON_FINITE
+    huge = ros_io.command_from_arrays([BEATER_JOINT, plus[0]], [], [], [1.0, 2e3], 0, **limits)
+    assert huge.reason == ros_io.HUGE
+    alone = ros_io.command_from_arrays([plus[0]], [], [], [1.0], 0, **limits)
+    assert alone.reason == ros_io.MISSING_JOINT
+    other = ros_io.command_from_arrays(['beater_joint/+x'], [], [], [1.0], 0, **limits)
+    assert other.reason == ros_io.UNKNOWN_JOINT
+    # A plain command is what it always was.
+    assert ros_io.command_from_arrays([BEATER_JOINT], [], [], [1.0], 0, **limits) == \
+        ros_io.Command(1.0, 1.0, 0, False)
+
+
+@pytest.mark.parametrize('gap', [1, 2, 5, 10])
+def test_gaps_inside_the_horizon_keep_the_pick_on_target(gap):
+    """Every 20th phase of a pick (bench/command_gaps.py tries them all)."""
+    with_forecast = command_gaps(gap, H, phases=slice(0, None, 20))
+    plain = command_gaps(gap, 0, phases=slice(0, None, 20))
+    if gap <= H:
+        assert not with_forecast.braked
+        assert with_forecast.worst_error <= 0.01, with_forecast.impact_error
+    else:
+        assert with_forecast.braked  # beyond the forecast and the timeout: the brake
+    if gap >= 2:
+        # The plain command is braked after two periods; the forecast does better.
+        assert plain.braked and plain.worst_error > 0.05
+        assert with_forecast.worst_error < plain.worst_error
+    assert np.isfinite(with_forecast.settling_time).all()
+
+
+# -- ROS ----------------------------------------------------------------------------------
+
+
+class Listener:
+    def __init__(self, ros: rosutil.Ros, sim_time: bool = False) -> None:
+        self.node = ros.add(rclpy.create_node('listener', context=ros.context,
+                                              parameter_overrides=[
+                                                  Parameter('use_sim_time', value=sim_time)]))
+        self.states: list[tuple[int, float, float, float]] = []
+        self.commands: list[tuple[int, tuple[float, ...]]] = []
+        self.impacts: list[float] = []
+        deep = rclpy.qos.QoSProfile(depth=100_000)
+        self.node.create_subscription(JointState, JOINT_STATES, self._on_state, deep)
+        self.node.create_subscription(JointState, JOINT_COMMANDS, self._on_command, deep)
+        self.node.create_subscription(Float64MultiArray, IMPACT, self._on_impact, deep)
+
+    def _on_state(self, m: JointState) -> None:
+        self.states.append((ros_io.stamp_to_ns(m.header.stamp), m.position[0], m.velocity[0],
+                            m.effort[0]))
+
+    def _on_command(self, m: JointState) -> None:
+        self.commands.append((ros_io.stamp_to_ns(m.header.stamp), tuple(m.effort)))
+
+    def _on_impact(self, m: Float64MultiArray) -> None:
+        self.impacts.append(abs(m.data[3]))
+
+
+def session():
+    return rosutil.ros_session(PARAMS_FILES, executor='events')
+
+
+def test_lockstep_loom_with_lost_commands_equals_the_offline_loop():
+    """drop_commands over ROS: the drive's forecast, hold and brake, bit for bit."""
+    gap, every, picks = 3, 97, 5
+    with session() as ros:
+        rec = Listener(ros, sim_time=True)
+        ctl = ros.add(BeatupControllerNode(context=ros.context, parameter_overrides=[
+            Parameter('use_sim_time', value=True)]))
+        sim = ros.add(LoomSimNode(context=ros.context, parameter_overrides=[
+            Parameter('mode', value='lockstep'), Parameter('lockstep_resend', value=0.05),
+            Parameter('drop_commands', value=gap),
+            Parameter('drop_commands_every', value=every)]))
+        period = round(60.0 / ShaftParams().picks_per_minute / T)
+        assert ros.spin_until(lambda: sim.step_index >= picks * period + 5, 120.0)
+        sim.hold()
+        ros.spin_for(0.2)
+        dropped = sim.commands_dropped
+        assert ctl.missed_periods == 0  # the controller saw every state
+    off = offline_run(picks=picks, horizon=H, lose=GapInjector(gap, every))
+    states = {s[0]: s for s in rec.states}
+    n = min(off.t.size, len(states))
+    for k in range(n):
+        stamp, theta, omega, effort = states[k * MS]
+        assert (theta, omega) == (off.theta[k], off.omega[k]), k
+        if k:  # the torque the drive applied over the period that ended in state k
+            assert effort == off.torque[k - 1], k
+    assert dropped >= gap * (n // every)
+    # Three lost commands sit inside the forecast: every pick on target.
+    v = np.array(rec.impacts[1:])
+    assert np.abs(v / ProfileParams().beat_up_velocity - 1).max() < 0.01, v
+
+
+@pytest.fixture
+def frozen_heap():
+    """Freeze the heap, as every executable does before it spins (see tests/test_faults.py)."""
+    import gc
+    gc.collect()
+    gc.freeze()
+    yield
+    gc.unfreeze()
+
+
+def test_realtime_loom_bridges_lost_commands_with_the_forecast(frozen_heap):
+    with session() as ros:
+        rec = Listener(ros)
+        ros.add(BeatupControllerNode(context=ros.context, parameter_overrides=[
+            Parameter('use_sim_time', value=False)]))
+        sim = ros.add(LoomSimNode(context=ros.context, parameter_overrides=[
+            Parameter('drop_commands', value=3), Parameter('drop_commands_every', value=97)]))
+        assert ros.spin_until(lambda: len(rec.impacts) >= 8, 180.0)
+        dropped, bridged = sim.commands_dropped, sim.forecast_periods
+        status = rosutil.values_of(sim.diagnostics())
+    # Every lost command was bridged by a forecast entry (late ones from ordinary jitter
+    # too); the diagnostics count both.
+    assert dropped >= 3 * 10 and bridged >= dropped
+    assert status['commands_dropped'] == str(dropped)
+    # The picks stay served: on a quiet machine all within 0.1 %; a loaded one delays some
+    # commands past the whole horizon, so only the median is held to 1 % here.
+    v = np.array(rec.impacts[2:])
+    assert np.median(np.abs(v / ProfileParams().beat_up_velocity - 1)) < 0.01, v
+
+
+def test_a_stall_is_integrated_in_full_and_published_where_the_loom_is(frozen_heap):
+    with session() as ros:
+        rec = Listener(ros)
+        sim = ros.add(LoomSimNode(context=ros.context))
+        assert ros.spin_until(lambda: len(rec.states) > 50, 10.0)
+        k0, overruns, skipped = sim.step_index, sim.overruns, sim.skipped_periods
+        time.sleep(0.3)  # nothing spins: the loom's process stalls for 300 ms
+        ros.spin_for(0.05)
+        k1 = sim.step_index
+        stall = sim.skipped_periods - skipped
+        assert sim.overruns >= overruns + 1 and stall >= 290
+        # Every period of the stall was stepped: the model's time is the stamps' time.
+        assert k1 - k0 >= 340
+        assert sim.model.time == pytest.approx(k1 * T, abs=1e-9)
+        # ... and the stamps are the model's time: base + k T, no period left out.
+        assert sim.state_stamp_ns - sim._stamp_base_ns == (sim._j) * MS
+        assert sim._j == k1 + (sim._j - sim._k) and sim._j - sim._k == sim._j - k1
+        stamps = [s[0] for s in rec.states]
+        jump = max(np.diff(stamps))
+        assert jump >= 290 * MS  # the state published after the stall, where the loom is
+        assert rosutil.values_of(sim.diagnostics())['skipped_periods'] == \
+            str(sim.skipped_periods)
+
+
+def test_parameter_services_run_off_the_path_and_swap_in_at_a_period_boundary(monkeypatch):
+    threads: dict[str, int] = {}
+    real_apply = BeatupControllerNode._apply
+
+    def apply(self, *args):
+        threads['apply'] = threading.get_ident()
+        return real_apply(self, *args)
+
+    monkeypatch.setattr(BeatupControllerNode, '_apply', apply)
+    with session() as ros:
+        ctl = ros.add(BeatupControllerNode(context=ros.context, parameter_overrides=[
+            Parameter('use_sim_time', value=False), Parameter('design_worker',
+                                                              value='process')]))
+        real_validate = ctl._validate
+
+        def validate(groups):
+            threads['validate'] = threading.get_ident()
+            return real_validate(groups)
+
+        ctl._params._validator = validate
+        client_node = ros.add(rclpy.create_node('client', context=ros.context))
+        client = client_node.create_client(SetParameters, '/beatup_controller/set_parameters')
+        assert client.wait_for_service(timeout_sec=10.0)
+        gain = ctl.controller.report.gain
+
+        def call(name: str, value: float):
+            req = SetParameters.Request(parameters=[ParameterMsg(
+                name=name, value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
+                                                double_value=value))])
+            future = client.call_async(req)
+            assert ros.spin_until(future.done, 60.0)
+            return future.result().results[0]
+
+        result = call('weight_position', 4e6)
+        assert result.successful, result.reason
+        assert ros.spin_until(lambda: ctl.controller.report.gain != gain, 5.0)
+        # Validated (and designed, in the worker process) in the off-path thread; swapped
+        # in by the thread that spins the node, between two callbacks.
+        assert threads['validate'] == ctl.offpath._thread.ident
+        assert threads['apply'] == threading.get_ident()
+        assert ctl.controller.feedback.weight_position == 4e6
+        # A design refused in the worker is refused with its reason, nothing changes.
+        refused = call('min_gain_margin', 30.0)
+        assert not refused.successful and 'dB < min_gain_margin 30 dB' in refused.reason
+        assert ctl.get_parameter('min_gain_margin').value == 6.0
+
+
+def test_design_in_the_worker_equals_the_design_in_process():
+    from beatup_control.design import design
+    beater, feedback = BeaterParams(), FeedbackParams(weight_position=4e6)
+    ok, remote = node_module._design_pool().submit(node_module._design_in_worker, beater,
+                                                   feedback).result()
+    assert ok and remote == design(beater, feedback)
