@@ -34,9 +34,10 @@ period. A change made from the thread that spins the node applies at once.
 
 A state sent again with the stamp of the state answered last (the lockstep loom resends
 the state it waits on) is answered again with the same command and is not handed to the
-controller a second time. Impacts from ``beater/impact`` trigger the re-plan. Malformed, non-finite, implausible or stale states are refused and counted; on a
-stale state the node answers with the safe torque and reports ERROR. Per-pick metrics and loop
-timing are published on ``/diagnostics``.
+controller a second time. Impacts from ``beater/impact`` trigger the re-plan. Malformed,
+non-finite, implausible or stale states are refused and counted; on a stale state the node
+answers with the safe torque and reports ERROR. Per-pick metrics and loop timing are
+published on ``/diagnostics``.
 
 Faults (README "Faults"):
 
