@@ -7,11 +7,13 @@ record handed to its impact callback first, as the loom sends them. No DDS trans
 timed: the publishers are real, but nobody subscribes. Timed per call (``perf_counter``):
 
 - ``callback``: the whole ``_on_state`` (what the loop pays per period), with the reference
-  publish on and off;
+  publish on and off (it runs off the control path: both should cost the same);
 - its parts, called on the same data in the same order: ``decode_state`` (message to core
   values, validation), ``BeatupController.update`` (the control core, incl. the Ruckig
-  re-plan after each impact), the ``joint_commands`` publish, the ``beater/reference`` fill
-  and publish, and the per-pick log append.
+  re-plan after each impact), ``BeatupController.forecast`` (the ``command_horizon``
+  entries), the ``joint_commands`` publish with them, and the hand-off to the off-path
+  thread; then, off the path, the ``beater/reference`` fill and publish and the per-pick
+  log append (what the callback paid before they moved).
 
 Percentiles over all periods and over the re-plan periods apart.
 
@@ -96,8 +98,12 @@ def main(argv: list[str] | None = None) -> int:
         ctl = BeatupController(beater, ProfileParams(), FeedbackParams(),
                                shaft_speed=shaft.speed)
         ctl.start()
-        parts = {k: np.zeros(n) for k in ('decode_state', 'update', 'publish_command',
-                                           'publish_reference', 'log_append')}
+        parts = {k: np.zeros(n) for k in ('decode_state', 'update', 'forecast',
+                                           'publish_command', 'handoff',
+                                           'off_path_publish_reference',
+                                           'off_path_log_append')}
+        horizon = node._horizon
+        handoff = node._handoff
         base = node.get_clock().now().nanoseconds - 5_000_000_000
         msg = new_state_message()
         cmd_msg, ref_msg, log = node._cmd, node._ref, node._log
@@ -117,18 +123,26 @@ def main(argv: list[str] | None = None) -> int:
             cmd = ctl.update(k / 1000.0, state.beater_position, state.beater_velocity,
                              state.shaft_position, state.shaft_velocity)
             t2 = clock()
-            cmd_msg.header.stamp = msg.header.stamp
-            cmd_msg.effort[0] = cmd.torque
-            cmd_pub.publish(cmd_msg)
+            fc = ctl.forecast(horizon)
             t3 = clock()
+            cmd_msg.header.stamp = msg.header.stamp
+            cmd_msg.effort = [cmd.torque, *fc]
+            cmd_pub.publish(cmd_msg)
+            t4 = clock()
+            handoff.append((stamp, k / 1000.0, state.beater_position, state.beater_velocity,
+                            state.shaft_position, cmd, t0, clock(), 0))
+            t5 = clock()
+            handoff.drain()
+            t6 = clock()
             ref_pub.publish(fill_reference(ref_msg, msg.header.stamp, cmd.reference,
                                            cmd.nominal))
-            t4 = clock()
+            t7 = clock()
             log.append(k / 1000.0, state.beater_position, state.beater_velocity,
                        cmd.nominal.position, cmd.nominal.velocity, cmd.torque,
                        state.shaft_position)
-            t5 = clock()
-            for name, dt in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
+            t8 = clock()
+            for name, dt in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t7 - t6,
+                                        t8 - t7)):
                 parts[name][k] = dt * 1e6
         node.destroy_node()
         out.update(parts)
@@ -139,8 +153,7 @@ def main(argv: list[str] | None = None) -> int:
           f'load {out["load1_start"]:.2f} -> {out["load1_end"]:.2f}.\n')
     print('| part | p50 µs | p99 µs | p99.9 µs | max µs | re-plan periods p50 / p99 / max µs |')
     print('|---|---|---|---|---|---|')
-    keys = ['callback_ref_on', 'callback_ref_off', 'decode_state', 'update',
-            'publish_command', 'publish_reference', 'log_append']
+    keys = ['callback_ref_on', 'callback_ref_off', *parts]
     summary = {}
     for key in keys:
         v = out[key]

@@ -25,6 +25,7 @@ during which other users kept more than ``--max-others`` cores busy is repeated 
 
     .venv/bin/python bench/loop_latency.py                 # 60 s each, table on stdout
     .venv/bin/python bench/loop_latency.py --seconds 20 --variant publish_reference:=false
+    .venv/bin/python bench/loop_latency.py --baseline /path/to/previous/src  # before/after
 """
 
 from __future__ import annotations
@@ -108,12 +109,16 @@ def _wait_for(path: Path, text: str, timeout: float, procs: list) -> float:
 
 
 def measure(kind: str, seconds: float, domain: int, params: dict[str, str] | None = None,
-            skip: float = 3.0, label: str | None = None) -> dict[str, Any]:
+            skip: float = 3.0, label: str | None = None,
+            pythonpath: str | None = None) -> dict[str, Any]:
     """One loom + responder pair for ``skip + seconds``; return the stats and the load."""
     label = label or kind
     with tempfile.TemporaryDirectory(prefix='beatup-trace-') as tmp:
         trace = Path(tmp) / 'trace'
-        env = ros_env(domain, BEATUP_TRACE=str(trace))
+        extra = {'BEATUP_TRACE': str(trace)}
+        if pythonpath:
+            extra['PYTHONPATH'] = pythonpath
+        env = ros_env(domain, **extra)
         errlog = Path(tmp) / 'responder.log'
         with Processes() as procs:
             sim = procs.start(node_command(SIM_MODULE, {'mode': 'realtime'}), env)
@@ -154,13 +159,14 @@ def measure(kind: str, seconds: float, domain: int, params: dict[str, str] | Non
 
 
 def quiet_measure(kind: str, args: argparse.Namespace, domain: int,
-                  params: dict[str, str] | None = None, label: str | None = None
+                  params: dict[str, str] | None = None, label: str | None = None,
+                  pythonpath: str | None = None
                   ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Measure, repeating while other users kept the machine busy; keep the quietest."""
     attempts = []
     for attempt in range(args.retries + 1):
         log(f'  {label or kind}: attempt {attempt + 1} (load now {_load():.2f})')
-        r = measure(kind, args.seconds, domain, params, label=label)
+        r = measure(kind, args.seconds, domain, params, label=label, pythonpath=pythonpath)
         log(f'  {label or kind}: served {100 * r["served_rate"]:.3f} %, round trip p50 '
             f'{np.median(r["rt_send_us"]):.0f} us, others busy {r["others"]:.2f} cores, '
             f'load {r["load1"]:.2f}')
@@ -257,6 +263,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--json', type=Path, default=REPO / 'bench' / 'results' /
                         'loop_latency.json', help='write the results here')
     parser.add_argument('--plot', type=Path, default=REPO / 'docs' / 'loop_latency_cdf.png')
+    parser.add_argument('--baseline', type=Path, default=None,
+                        help='also run the controller of this source tree (its PYTHONPATH, '
+                        'e.g. a checkout of the previous release\'s src)')
     parser.add_argument('--echo', action='store_true', help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.echo:
@@ -265,15 +274,17 @@ def main(argv: list[str] | None = None) -> int:
     info = machine()
     log(f'ROS_DOMAIN_ID {domain}, {info["nproc"]} cores ({info["cpu"]}), load '
         f'{info["loadavg"]}')
-    plan: list[tuple[str, str, dict[str, str] | None]] = [
-        ('echo', 'echo', None), ('controller', 'controller', None)]
+    plan: list[tuple[str, str, dict[str, str] | None, str | None]] = [
+        ('echo', 'echo', None, None), ('controller', 'controller', None, None)]
+    if args.baseline is not None:
+        plan.append(('controller', 'baseline controller', None, str(args.baseline)))
     for v in args.variant:
         params = dict(item.split(':=', 1) for item in v.split(','))
-        plan.append(('controller', f'controller {v}', params))
+        plan.append(('controller', f'controller {v}', params, None))
     kept, everything = [], []
-    for i, (kind, label, params) in enumerate(plan, 1):
+    for i, (kind, label, params, path) in enumerate(plan, 1):
         log(f'[{i}/{len(plan)}] {label}, {args.seconds:g} s')
-        best, attempts = quiet_measure(kind, args, domain, params, label)
+        best, attempts = quiet_measure(kind, args, domain, params, label, path)
         kept.append(best)
         everything.append([summary(a) for a in attempts])
     rows = [summary(r) for r in kept]
