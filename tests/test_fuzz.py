@@ -227,12 +227,17 @@ class Fuzzer:
         self.loom_impacts.append(record)
 
     def _on_command(self, m: JointState) -> None:
-        if list(m.name) != [BEATER_JOINT] or len(m.effort) != 1 or m.position or m.velocity:
+        # The command, then its command_horizon forecast entries (docs/CONTRACT.md).
+        horizon = [ros_io.horizon_joint(BEATER_JOINT, i)
+                   for i in range(1, ControllerNodeParams().command_horizon + 1)]
+        if (list(m.name) != [BEATER_JOINT, *horizon] or len(m.effort) != len(m.name)
+                or m.position or m.velocity):
             self.bad.append(f'malformed command {m}')
             return
         effort = m.effort[0]
-        if not (math.isfinite(effort) and abs(effort) <= LIMIT):
-            self.bad.append(f'command effort {effort!r} N*m')
+        for value in m.effort:
+            if not (math.isfinite(value) and abs(value) <= LIMIT):
+                self.bad.append(f'command effort {value!r} N*m')
         self.commands.append(((m.header.stamp.sec, m.header.stamp.nanosec), effort))
 
     def _on_reference(self, m: JointTrajectory) -> None:

@@ -60,6 +60,7 @@ value of the integer-nanosecond stamps, and impact times are put on the same bas
 
 from __future__ import annotations
 
+import atexit
 import math
 import sys
 import time
@@ -130,6 +131,7 @@ def _design_pool() -> Any:
         # forkserver: the worker never inherits the DDS threads of this process.
         _POOL = concurrent.futures.ProcessPoolExecutor(
             max_workers=1, mp_context=multiprocessing.get_context('forkserver'))
+        atexit.register(_POOL.shutdown, wait=True, cancel_futures=True)
     return _POOL
 
 
