@@ -186,7 +186,7 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
     impacts: list[ImpactRecord] = []
     pending: list[ImpactRecord] = []
     held: float | None = 0.0
-    entries: tuple[float, ...] = (0.0,)
+    entries: tuple[float, ...] | None = None  # no command yet: the safe torque, 0
     offset = 0
     hold = hold_limit(round(command_timeout * 1e9), round(T * 1e9))
     limit = beater.torque_limit
@@ -257,7 +257,7 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
             else:
                 entries = (torque, *forecast(horizon)) if horizon else (torque,)
                 offset = 0
-            held = drive_torque(entries, offset, hold)
+            held = 0.0 if entries is None else drive_torque(entries, offset, hold)
         k += 1
         if progress is not None and shaft_.pick != shown:
             shown = shaft_.pick

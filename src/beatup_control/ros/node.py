@@ -123,11 +123,17 @@ _POOL: Any = None
 
 
 def _design_pool() -> Any:
-    """Return the worker process live re-designs run in (one per process, made when asked)."""
+    """Return the worker process live re-designs run in (one per process), or None.
+
+    None where this process may not start one (a daemonic multiprocessing child): the
+    design then runs in the off-path thread.
+    """
     global _POOL
     if _POOL is None:
         import concurrent.futures
         import multiprocessing
+        if multiprocessing.current_process().daemon:
+            return None
         # forkserver: the worker never inherits the DDS threads of this process.
         _POOL = concurrent.futures.ProcessPoolExecutor(
             max_workers=1, mp_context=multiprocessing.get_context('forkserver'))
@@ -209,8 +215,9 @@ class BeatupControllerNode(LifecycleNode):
                                         on_change=self._on_parameters)
         self.offpath = OffPath(self)
         p: ControllerNodeParams = self._params['node']
-        if p.design_worker == 'process':
-            _design_pool().submit(_warm)  # start the worker now, not at the first retune
+        pool = _design_pool() if p.design_worker == 'process' else None
+        if pool is not None:
+            pool.submit(_warm)  # start the worker now, not at the first retune
         self._compute = RingStats(p.timing_window)
         self._latency = RingStats(p.timing_window)
         self._log = PickLog()
@@ -257,9 +264,10 @@ class BeatupControllerNode(LifecycleNode):
     def _design(self, beater: BeaterParams, feedback: FeedbackParams) -> Any:
         """Design the feedback: in the worker process when asked off the control path."""
         offpath = self.offpath
-        if (offpath is not None and offpath.in_thread()
-                and self._params['node'].design_worker == 'process'):
-            ok, result = _design_pool().submit(_design_in_worker, beater, feedback).result()
+        pool = (_design_pool() if offpath is not None and offpath.in_thread()
+                and self._params['node'].design_worker == 'process' else None)
+        if pool is not None:
+            ok, result = pool.submit(_design_in_worker, beater, feedback).result()
             if not ok:
                 raise DesignRefused(result)
             return result

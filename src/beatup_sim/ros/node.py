@@ -84,6 +84,7 @@ from beatup_common.ros.messages import (
     Rejection,
     RejectionCounter,
     Watchdog,
+    check_stamp,
     decode_command,
     diagnostic_status,
     fill_state,
@@ -365,8 +366,16 @@ class LoomSimNode(Node):
         else:
             result = decode_command(
                 msg, torque_limit=self._model.beater.torque_limit, max_effort=self._max_command,
-                now_ns=self.state_stamp_ns, max_age_ns=self.watchdog.timeout_ns,
+                now_ns=self.state_stamp_ns, max_age_ns=None,
                 max_ahead_ns=0, not_before_ns=self.watchdog.last_ns)
+            if not isinstance(result, Rejection):
+                # Stale when older than command_timeout and than its forecast covers: a late
+                # command with a forecast is still applied from the entry of the period.
+                covered = round((len(result.horizon) + 2) * self._period)
+                limit = self.watchdog.timeout_ns if not result.horizon else max(
+                    self.watchdog.timeout_ns, covered)
+                result = check_stamp(result.stamp_ns, self.state_stamp_ns,
+                                     max_age_ns=limit) or result
         if isinstance(result, Rejection):
             self.rejections.add(result)
             self.get_logger().warning(f'command refused: {result}', throttle_duration_sec=1.0)

@@ -48,9 +48,9 @@ class LoomNodeParams:
         1000.0, 'Hz', 'Control rate: joint_states published and one command applied per '
         'period T = 1/state_rate', low=1.0, high=10000.0)
     command_timeout: float = param(
-        0.003, 's', 'Watchdog: the safe torque is applied when the last good command is older '
-        'than this; older commands are refused as stale (realtime)', low=0.001, high=10.0,
-        live=True)
+        0.003, 's', 'Watchdog: the drive brakes when the last good command is older than this '
+        'and than its forecast entries cover; older commands are refused as stale (realtime)',
+        low=0.001, high=10.0, live=True)
     safe_torque: float = param(
         0.0, 'N*m', 'Torque applied while the watchdog is tripped or before the first command',
         low=-1e4, high=1e4, live=True)
