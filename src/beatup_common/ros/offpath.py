@@ -32,6 +32,7 @@ from collections.abc import Callable
 import threading
 import time
 from typing import Any
+import weakref
 
 from rcl_interfaces.srv import (
     DescribeParameters,
@@ -55,7 +56,6 @@ class _RemoteParameterService(ParameterService):
     """rclpy's parameter service for ``target``, its services created on ``host``."""
 
     def __init__(self, target: Node, host: Node) -> None:  # noqa: D107
-        import weakref
         self._node_weak_ref = weakref.ref(target)
         base = target.get_fully_qualified_name()
         for srv, name, cb in (
@@ -116,7 +116,10 @@ class OffPath:
     """
 
     def __init__(self, node: Node) -> None:
-        self._node = node
+        # Weak: a node dropped without destroy_node must not be kept alive (and publishing)
+        # by its own off-path thread; the thread ends when the node is gone.
+        self._node = weakref.ref(node)
+        self._context = node.context
         self.helper = rclpy.create_node(
             f'_{node.get_name()}_offpath', namespace=node.get_namespace(),
             context=node.context, start_parameter_services=False, enable_rosout=False,
@@ -135,8 +138,18 @@ class OffPath:
         return threading.get_ident() == self._thread.ident
 
     def create_timer(self, period: float, callback: Callable[[], None]) -> Any:
-        """Return a steady-clock timer whose ``callback`` runs in the off-path thread."""
-        return self.helper.create_timer(period, callback, clock=self._steady)
+        """Return a steady-clock timer running ``callback`` (a node's method) off the path."""
+        method = weakref.WeakMethod(callback)  # type: ignore[arg-type]
+        stop = self._stop
+
+        def tick() -> None:
+            fn = method()
+            if fn is None:
+                stop.set()
+                return
+            fn()
+
+        return self.helper.create_timer(period, tick, clock=self._steady)
 
     def destroy_timer(self, timer: Any) -> None:
         """Destroy a timer made by :meth:`create_timer`."""
@@ -144,15 +157,16 @@ class OffPath:
 
     def call_soon(self, fn: Callable[[], None]) -> None:
         """Run ``fn`` in the node's executor between two callbacks (at once without one)."""
-        executor = self._node.executor
+        node = self._node()
+        executor = None if node is None else node.executor
         if executor is None:
             fn()
             return
         executor.create_task(fn)
 
     def _spin(self) -> None:
-        context = self._node.context
-        while not self._stop.is_set() and context.ok():
+        context = self._context
+        while not self._stop.is_set() and context.ok() and self._node() is not None:
             try:
                 self.executor.spin_once(timeout_sec=0.05)
             except Exception:  # noqa: BLE001 - shutdown races, as beatup_common.ros.executors
