@@ -441,7 +441,9 @@ def test_two_domains_on_one_machine_never_see_each_other():
             node = lis.node
             pubs = node.get_publishers_info_by_topic('/' + JOINT_STATES)
             assert [(p.node_name, p.node_namespace) for p in pubs] == [('loom_sim', '/')]
-            names = node.get_node_names_and_namespaces()
+            # (hidden nodes, named _..., are not counted: the loom's off-path helper)
+            names = [n for n in node.get_node_names_and_namespaces()
+                     if not n[0].startswith('_')]
             assert sorted(names) == [('listener', '/'), ('loom_sim', '/')], names
         print(f'\ndomains {domains}: heard {[lis.heard for lis in listeners.values()]} states, '
               'each only from its own loom')
