@@ -61,6 +61,7 @@ value of the integer-nanosecond stamps, and impact times are put on the same bas
 from __future__ import annotations
 
 import atexit
+from collections import deque
 import math
 import sys
 import time
@@ -203,7 +204,9 @@ class BeatupControllerNode(LifecycleNode):
         self._watch = None
         self._ref_pub = None
         self._diag_pub = None
-        self._changes: list[tuple[dict[str, Any], dict[str, Any], Any]] = []
+        # Changes accepted off the path, applied by the control path (append / popleft:
+        # atomic, so neither thread waits for the other).
+        self._changes: deque[tuple[dict[str, Any], dict[str, Any], Any]] = deque()
         self._handoff = Handoff()
         self._horizon = 0
         self._last_horizon: tuple[float, ...] = ()
@@ -285,9 +288,9 @@ class BeatupControllerNode(LifecycleNode):
         offpath.call_soon(self._apply_changes)
 
     def _apply_changes(self) -> None:
-        changes, self._changes = self._changes, []
-        for change in changes:
-            self._apply(*change)
+        changes = self._changes
+        while changes:
+            self._apply(*changes.popleft())
 
     def _apply(self, old: dict[str, Any], new: dict[str, Any], cached: Any) -> None:
         ctl = self.controller

@@ -55,6 +55,7 @@ start of the next pick (:meth:`LoomModel.schedule`), with no jump in θ or θ'; 
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Mapping
 import dataclasses
 import sys
@@ -203,7 +204,9 @@ class LoomSimNode(Node):
         self.command_subscription = self.create_subscription(
             JointState, JOINT_COMMANDS, on_command, profiles[JOINT_COMMANDS])
         steady = RclpyClock(clock_type=ClockType.STEADY_TIME)
-        self._changes: list[tuple[dict[str, Any], dict[str, Any]]] = []
+        # Changes accepted off the path, applied by the control path (append / popleft:
+        # atomic, so neither thread waits for the other).
+        self._changes: deque[tuple[dict[str, Any], dict[str, Any]]] = deque()
         self.offpath = OffPath(self)
         self._diagnostics_timer = self.offpath.create_timer(
             1.0 / p.diagnostics_rate, self._on_diagnostics)
@@ -454,9 +457,9 @@ class LoomSimNode(Node):
         offpath.call_soon(self._apply_changes)
 
     def _apply_changes(self) -> None:
-        changes, self._changes = self._changes, []
-        for old, new in changes:
-            self._apply(old, new)
+        changes = self._changes
+        while changes:
+            self._apply(*changes.popleft())
 
     def _apply(self, old: dict[str, Any], new: dict[str, Any]) -> None:
         """Apply an accepted change: physics and sensor at the next pick, watchdog at once."""
