@@ -66,7 +66,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--seconds', type=float, default=10.0)
     parser.add_argument('--out', type=Path, default=REPO / 'bench' / 'results' /
                         'design_worker')
+    parser.add_argument('--switch-interval', type=float, default=None,
+                        help='sys.setswitchinterval for the run [s] (default: as imported, '
+                        'which the off-path thread lowers to 0.5 ms)')
     args = parser.parse_args(argv)
+    if args.switch_interval is not None:
+        sys.setswitchinterval(args.switch_interval)
     from beatup_control.design import design
     from beatup_control.params import FeedbackParams
     from beatup_control.ros.node import _design_in_worker
@@ -113,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     pool.shutdown()
     lines = [f'A 1 kHz Python loop (~100 µs of work a period) beside back-to-back feedback '
              f're-designs ({1e3 * one:.0f} ms each here), {args.seconds:g} s per condition; '
-             f'load1 {os.getloadavg()[0]:.2f} at the end.',
+             f'load1 {os.getloadavg()[0]:.2f} at the end; GIL switch interval '
+             f'{1e3 * sys.getswitchinterval():g} ms.',
              f'Command: `.venv/bin/python bench/design_worker.py --seconds {args.seconds:g}`.',
              '', '| re-design | designs | lateness p50 / p99 / p99.9 / max µs | x idle p99.9 | '
              'periods > 1 ms | periods > 3 ms |', '|---|---|---|---|---|---|']

@@ -286,9 +286,14 @@ class BeatupController:
             self._law.mode = feedback.mode
         self._redesigned = True
 
-    def set_profile(self, profile: ProfileParams, shaft_speed: float) -> None:
-        """Accept ``profile`` if feasible at ``shaft_speed`` [rad/s] (else InfeasibleProfile)."""
-        nominal_drrd(profile, self._beater, shaft_speed)
+    def set_profile(self, profile: ProfileParams, shaft_speed: float | None) -> None:
+        """Accept ``profile`` if feasible at ``shaft_speed`` [rad/s] (else InfeasibleProfile).
+
+        ``shaft_speed`` None: the caller has checked it (the node validates a change off the
+        control path and installs it at a period boundary without the check's Ruckig plans).
+        """
+        if shaft_speed is not None:
+            nominal_drrd(profile, self._beater, shaft_speed)
         self._profile = profile
         self._generator.set_profile(profile)
 

@@ -12,10 +12,12 @@ global remaps), that serves
 - **timers** for the node's slow work (diagnostics composition, draining the
   :class:`Handoff` of the control path);
 
-and hands work back to the control path with :meth:`OffPath.call_soon`: the function runs in
-the node's own executor between two callbacks (``Executor.create_task``, which both the
-EventsExecutor and the SingleThreadedExecutor take from another thread), that is at a
-period boundary, never inside a period.
+lowers the interpreter's GIL switch interval to :data:`SWITCH_INTERVAL` (a thread that waits
+for the GIL asks the holder to drop it after that long: 5 ms by default, longer than the
+loom's watchdog), and hands work back to the control path with :meth:`OffPath.call_soon`:
+the function runs in the node's own executor between two callbacks
+(``Executor.create_task``, which both the EventsExecutor and the SingleThreadedExecutor take
+from another thread), that is at a period boundary, never inside a period.
 
 :class:`Handoff` is the control path's side: a bounded ``collections.deque``, appended by the
 control path and drained by the off-path thread. ``append`` and ``popleft`` are atomic under
@@ -29,6 +31,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Callable
+import sys
 import threading
 import time
 from typing import Any
@@ -49,7 +52,12 @@ from rclpy.node import Node
 from rclpy.parameter_service import ParameterService
 from rclpy.qos import qos_profile_parameters
 
-__all__ = ['OffPath', 'Handoff']
+__all__ = ['OffPath', 'Handoff', 'SWITCH_INTERVAL']
+
+#: GIL switch interval [s] a process with an off-path thread runs with (CPython's default is
+#: 5 ms, longer than the loom's 3 ms watchdog): a control callback that needs the GIL while
+#: the off-path thread composes diagnostics gets it within this.
+SWITCH_INTERVAL = 5e-4
 
 
 class _RemoteParameterService(ParameterService):
@@ -131,6 +139,8 @@ class OffPath:
         self._thread = threading.Thread(target=self._spin, daemon=True,
                                         name=f'{node.get_name()}-offpath')
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        if sys.getswitchinterval() > SWITCH_INTERVAL:
+            sys.setswitchinterval(SWITCH_INTERVAL)
         self._thread.start()
 
     def in_thread(self) -> bool:

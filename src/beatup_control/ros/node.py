@@ -284,19 +284,23 @@ class BeatupControllerNode(LifecycleNode):
         if offpath is None or not offpath.in_thread():
             self._apply(old, new, cached)
             return
+        if (self.controller is not None and new['feedback'] != old['feedback']
+                and cached is not None):
+            self._log_report(cached[2].report, 're-designed')  # here, not on the path
         self._changes.append((old, new, cached))
         offpath.call_soon(self._apply_changes)
 
     def _apply_changes(self) -> None:
         changes = self._changes
         while changes:
-            self._apply(*changes.popleft())
+            self._apply(*changes.popleft(), log=False)
 
-    def _apply(self, old: dict[str, Any], new: dict[str, Any], cached: Any) -> None:
+    def _apply(self, old: dict[str, Any], new: dict[str, Any], cached: Any,
+               log: bool = True) -> None:
+        """Install a validated change (no design or check repeated: it was validated whole)."""
         ctl = self.controller
         if ctl is None:
             return
-        speed = self._check_speed(new['shaft'])
         beater, feedback = new['beater'], new['feedback']
         designed = cached[2] if cached is not None and cached[:2] == (beater, feedback) else None
         beater_changed = beater != old['beater']
@@ -308,10 +312,11 @@ class BeatupControllerNode(LifecycleNode):
         if beater_changed:
             ctl.set_beater(beater, None, designed)
         if new['profile'] != old['profile']:
-            ctl.set_profile(new['profile'], speed)
+            ctl.set_profile(new['profile'], None)  # checked at speed by _validate
         if feedback_changed:
             report = ctl.redesign(feedback, designed)
-            self._log_report(report, 're-designed')
+            if log:
+                self._log_report(report, 're-designed')
 
     @property
     def parameters(self) -> dict[str, Any]:
