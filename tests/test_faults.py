@@ -220,6 +220,7 @@ class Listener:
                                               parameter_overrides=overrides))
         self.states: list[tuple[int, float, float, float, float]] = []
         self.commands: list[tuple[int, float, float]] = []
+        self.efforts: dict[int, tuple[float, ...]] = {}
         self.impacts: list[tuple[float, float]] = []
         self.diagnostics: list[tuple[str, int, str, dict, float]] = []
         n = self.node
@@ -233,8 +234,9 @@ class Listener:
                             m.effort[0] if len(m.effort) else math.nan, m.position[1]))
 
     def _on_command(self, m: JointState) -> None:
-        self.commands.append((ros_io.stamp_to_ns(m.header.stamp), m.effort[0],
-                              time.monotonic()))
+        stamp = ros_io.stamp_to_ns(m.header.stamp)
+        self.commands.append((stamp, m.effort[0], time.monotonic()))
+        self.efforts[stamp] = tuple(m.effort)  # the command, then its forecast entries
 
     def _on_impact(self, m: Float64MultiArray) -> None:
         r = decode_impact(m)
@@ -332,18 +334,22 @@ def test_killed_controller_the_loom_brakes_and_a_new_controller_takes_over(froze
         finally:
             ctl.kill()
         last_ns = sim.watchdog.last_ns
-        (last_cmd,) = {u for s, u, _ in rec.commands if s == last_ns}
+        (entries,) = {rec.efforts[s] for s, _, _ in rec.commands if s == last_ns}
         period_ns = round(T * 1e9)
-        timeout_ns = round(p.command_timeout * 1e9)
-        # The last command (answering the state stamped last_ns) is applied from the next
-        # period on while the period's end is at most command_timeout after its stamp; the
-        # drive brakes from the period that starts command_timeout after it, and the state at
-        # that period's end (one period later) reports the brake's torque.
+        # The drive goes on with the last command's own torque and then its forecast entries
+        # (docs/CONTRACT.md) while the period's end is at most command_timeout, and at most
+        # the H + 2 periods its forecast covers, after its stamp; it brakes from the period
+        # that starts then, and the state at that period's end (one period later) reports
+        # the brake's torque.
+        timeout_ns = max(round(p.command_timeout * 1e9), (len(entries) + 1) * period_ns)
         after = [s for s in rec.states if s[0] > last_ns + period_ns]
-        first_brake = next(s for s in after if s[3] != last_cmd)
+        held = [s for s in after if s[0] - last_ns <= timeout_ns]
+        first_brake = next(s for s in after if s[0] - last_ns > timeout_ns)
         skipped = sim.skipped_periods - skipped_before
         if skipped == 0:
-            assert first_brake[0] - last_ns == timeout_ns + period_ns
+            # each period from the command's own on applied its entry, in order
+            assert [s[3] for s in held] == list(entries[:len(held)])
+            assert first_brake[3] not in entries
         assert first_brake[0] - last_ns <= timeout_ns + (1 + skipped) * period_ns
         assert sim.watchdog.tripped and sim.watchdog.trips >= 1
         # The status the loom publishes on /diagnostics, and what reached the listener: ERROR

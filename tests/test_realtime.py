@@ -270,9 +270,9 @@ def test_parameter_services_run_off_the_path_and_swap_in_at_a_period_boundary(mo
     threads: dict[str, int] = {}
     real_apply = BeatupControllerNode._apply
 
-    def apply(self, *args):
+    def apply(self, *args, **kwargs):
         threads['apply'] = threading.get_ident()
-        return real_apply(self, *args)
+        return real_apply(self, *args, **kwargs)
 
     monkeypatch.setattr(BeatupControllerNode, '_apply', apply)
     with session() as ros:
