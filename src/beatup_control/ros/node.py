@@ -63,6 +63,7 @@ from __future__ import annotations
 import atexit
 from collections import deque
 import math
+import os
 import sys
 import time
 from typing import Any
@@ -135,9 +136,11 @@ def _design_pool() -> Any:
         import multiprocessing
         if multiprocessing.current_process().daemon:
             return None
-        # forkserver: the worker never inherits the DDS threads of this process.
+        # forkserver: the worker never inherits the DDS threads of this process; nice 10:
+        # on a machine with few cores its work yields to the loop's processes.
         _POOL = concurrent.futures.ProcessPoolExecutor(
-            max_workers=1, mp_context=multiprocessing.get_context('forkserver'))
+            max_workers=1, mp_context=multiprocessing.get_context('forkserver'),
+            initializer=os.nice, initargs=(10,))
         atexit.register(_POOL.shutdown, wait=True, cancel_futures=True)
     return _POOL
 
@@ -150,9 +153,6 @@ def _design_in_worker(beater: BeaterParams, feedback: FeedbackParams) -> tuple[b
         return False, err.report
 
 
-def _warm() -> bool:
-    import beatup_control.design  # noqa: F401 - the import is the warm-up
-    return True
 
 
 def _groups() -> dict[str, Any]:
@@ -218,9 +218,6 @@ class BeatupControllerNode(LifecycleNode):
                                         on_change=self._on_parameters)
         self.offpath = OffPath(self)
         p: ControllerNodeParams = self._params['node']
-        pool = _design_pool() if p.design_worker == 'process' else None
-        if pool is not None:
-            pool.submit(_warm)  # start the worker now, not at the first retune
         self._compute = RingStats(p.timing_window)
         self._latency = RingStats(p.timing_window)
         self._log = PickLog()
