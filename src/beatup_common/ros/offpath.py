@@ -3,7 +3,7 @@
 A node's control path (the loom's timer tick, the controller's ``joint_states`` callback) is
 one callback of the executor the node is spun by; anything else that executor runs between
 two such callbacks delays the next. :class:`OffPath` gives a node a second thread, spinning a
-``SingleThreadedExecutor`` over a hidden helper node (``_<node>_offpath``, no rosout, no
+executor (:func:`~beatup_common.ros.executors.make_executor`) over a hidden helper node (``_<node>_offpath``, no rosout, no
 global remaps), that serves
 
 - the node's **parameter services** (``<node>/set_parameters``, ``get_parameters``, ... under
@@ -47,10 +47,11 @@ from rcl_interfaces.srv import (
 )
 import rclpy
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter_service import ParameterService
 from rclpy.qos import qos_profile_parameters
+
+from beatup_common.ros.executors import make_executor
 
 __all__ = ['OffPath', 'Handoff', 'SWITCH_INTERVAL']
 
@@ -133,7 +134,7 @@ class OffPath:
             context=node.context, start_parameter_services=False, enable_rosout=False,
             use_global_arguments=False)
         self._parameters = _RemoteParameterService(node, self.helper)
-        self.executor = SingleThreadedExecutor(context=node.context)
+        self.executor = make_executor(node.context)  # the EventsExecutor: light to wake
         self.executor.add_node(self.helper)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._spin, daemon=True,

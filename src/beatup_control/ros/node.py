@@ -120,7 +120,7 @@ _RUNNING = int(Flags.RUNNING)
 #: Handoff markers: forget the per-pick log (a new time line), or the log and the timing.
 _RESET_LOG, _RESET_ALL = 'reset_log', 'reset_all'
 #: How often the off-path thread drains the handoff [s].
-_DRAIN_PERIOD = 0.005
+_DRAIN_PERIOD = 0.02
 _POOL: Any = None
 
 
