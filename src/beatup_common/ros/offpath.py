@@ -2,9 +2,9 @@
 
 A node's control path (the loom's timer tick, the controller's ``joint_states`` callback) is
 one callback of the executor the node is spun by; anything else that executor runs between
-two such callbacks delays the next. :class:`OffPath` gives a node a second thread, spinning a
-executor (:func:`~beatup_common.ros.executors.make_executor`) over a hidden helper node (``_<node>_offpath``, no rosout, no
-global remaps), that serves
+two such callbacks delays the next. :class:`OffPath` gives a node a second thread, spinning
+its own executor (:func:`~beatup_common.ros.executors.make_executor`) over a hidden helper
+node (``_<node>_offpath``, no rosout, no global remaps), that serves
 
 - the node's **parameter services** (``<node>/set_parameters``, ``get_parameters``, ... under
   the node's own name, so ``ros2 param`` sees nothing different): a ``set_parameters``
