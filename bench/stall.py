@@ -119,8 +119,13 @@ def measure(label: str, args: argparse.Namespace, pythonpath: str | None) -> dic
         d_skip = later[0][1] - before[-1][1] if before and later else None
         v = [x for _, x in after]
         err = max((abs(x / SET_POINT - 1.0) for x in v), default=float('nan'))
+        picks = [p for p, _ in after]
+        window = [p for t, p, _ in imp if t0 - 0.5 <= t <= t1 + 1.0]
+        missing = ([p for p in range(min(window), max(window) + 1) if p not in window]
+                   if window else [])
         rows.append({'stall_s': t1 - t0, 'overruns': d_over, 'skipped_periods': d_skip,
-                     'impacts': v, 'worst_error': err})
+                     'impacts': v, 'picks': picks, 'picks_without_impact': missing,
+                     'worst_error': err})
     quiet = [v for t, _, v in imp if not any(a - 0.5 <= t <= b + 1.0 for a, b in stalls)]
     return {'label': label, 'stalls': rows,
             'undisturbed_worst_error': max(abs(x / SET_POINT - 1.0) for x in quiet[3:])}
@@ -144,15 +149,16 @@ def main(argv: list[str] | None = None) -> int:
              f'Command: `.venv/bin/python bench/stall.py --stalls {args.stalls}'
              f'{" --baseline <previous src>" if args.baseline else ""}`.', '',
              '| nodes | stall | overruns | skipped periods | impact velocities within 1 s '
-             'after (rad/s) | worst error % |', '|---|---|---|---|---|---|']
+             'after (rad/s) | worst error % | picks without a beat-up |',
+             '|---|---|---|---|---|---|---|']
     for r in runs:
         for i, s in enumerate(r['stalls'], 1):
             v = ', '.join(f'{x:.3f}' for x in s['impacts'])
             lines.append(f"| {r['label']} | {i} ({1e3 * s['stall_s']:.0f} ms) | "
                          f"{s['overruns']} | {s['skipped_periods']} | {v} | "
-                         f"{100 * s['worst_error']:.1f} |")
+                         f"{100 * s['worst_error']:.1f} | {len(s['picks_without_impact'])} |")
         lines.append(f"| {r['label']} | none | | | (the other picks) | "
-                     f"{100 * r['undisturbed_worst_error']:.1f} |")
+                     f"{100 * r['undisturbed_worst_error']:.1f} | |")
     table = '\n'.join(lines) + '\n'
     print(table)
     args.out.parent.mkdir(parents=True, exist_ok=True)
