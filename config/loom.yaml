@@ -26,6 +26,8 @@ loom_sim:
     thread_priority: 0              # - (SCHED_FIFO 1..99; 0: default scheduler)
     cpu_affinity: -1                # - (CPU to pin to; -1: every CPU)
     lock_memory: false              # - (mlockall)
+    drop_commands: 0                # periods (live)
+    drop_commands_every: 211        # periods (live)
 /**:
   ros__parameters:
     # beater and fell (beatup_sim.model.BeaterParams)

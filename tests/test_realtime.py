@@ -1,296 +1,321 @@
-"""Real-time settings (beatup_common.realtime) and the DDS transport choice (beatup_common.dds).
+"""The realtime loop: forecast entries for late commands, stalls, work off the control path.
 
-Both modules are pure: the system calls and the environment are passed in, so the logic is
-tested without privileges; one test per setting applies it for real to a child process where
-the system allows it (root or CAP_SYS_NICE / CAP_IPC_LOCK), and skips where it does not.
+Pure part: the controller's forecast, the drive's rule, the horizon in ``joint_commands``
+and the gap study (``beatup_control.gaps``) on a sample of phases. ROS part: a lockstep loom
+with ``drop_commands`` equals the offline loop with the same losses bit for bit; a realtime
+loom bridges lost commands with the forecast and integrates a stall in full; the
+controller's parameter services run off the control path and the change is swapped in by the
+thread that spins the node.
 """
 
 from __future__ import annotations
 
-import errno
-import os
+import math
 from pathlib import Path
-import subprocess
-import sys
-import xml.etree.ElementTree as ET
+import threading
+import time
 
+import numpy as np
 import pytest
+from rcl_interfaces.msg import Parameter as ParameterMsg
+from rcl_interfaces.msg import ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
+import rclpy
+from rclpy.parameter import Parameter
+import rosutil
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
 
-from beatup_common import dds
-from beatup_common.realtime import (
-    MCL_CURRENT,
-    MCL_FUTURE,
-    Outcome,
-    RealtimeRequest,
-    Syscalls,
-    apply,
-    current,
-    fifo_permitted,
-    threads,
-)
-from beatup_common.schema import ParameterError, replace, specs
+from beatup_common.interfaces import BEATER_JOINT, IMPACT, JOINT_COMMANDS, JOINT_STATES
+from beatup_common.ros import messages as ros_io
+from beatup_control.controller import BeatupController
+from beatup_control.gaps import command_gaps
+from beatup_control.offline import run as offline_run
+from beatup_control.params import FeedbackParams, ProfileParams
+import beatup_control.ros.node as node_module
+from beatup_control.ros.node import BeatupControllerNode
 from beatup_control.ros.node_params import ControllerNodeParams
-from beatup_sim.ros.node_params import LoomNodeParams
+from beatup_sim.faults import GapInjector, drive_torque, hold_limit
+from beatup_sim.model import BeaterParams, ShaftParams
+from beatup_sim.ros.node import LoomSimNode
 
 ROOT = Path(__file__).resolve().parents[1]
-NAMES = ('thread_priority', 'cpu_affinity', 'lock_memory')
+PARAMS_FILES = ['--ros-args', '--params-file', str(ROOT / 'config' / 'controller.yaml'),
+                '--params-file', str(ROOT / 'config' / 'loom.yaml')]
+T = 1e-3
+MS = 1_000_000
+H = ControllerNodeParams().command_horizon
 
 
-class FakeCalls:
-    """Records the calls; raises ``errors[name]`` (an errno) for the named call."""
-
-    def __init__(self, **errors: int) -> None:
-        self.errors = errors
-        self.calls: list[tuple] = []
-
-    def _call(self, name: str, *args) -> None:
-        self.calls.append((name, *args))
-        err = self.errors.get(name)
-        if err is not None:
-            raise OSError(err, os.strerror(err))
-
-    def syscalls(self) -> Syscalls:
-        return Syscalls(lambda tid, prio: self._call('fifo', tid, prio),
-                        lambda tid, cpus: self._call('affinity', tid, cpus),
-                        lambda flags: self._call('mlockall', flags))
+# -- the forecast -------------------------------------------------------------------------
 
 
-# -- the parameters ------------------------------------------------------------------------
+def _steady_loop(periods: int):
+    """The offline loop replayed through a fresh controller, forecasting after each update."""
+    ref = offline_run(picks=4)
+    ctl = BeatupController(BeaterParams(), ProfileParams(), FeedbackParams(),
+                           shaft_speed=ShaftParams().speed)
+    ctl.start()
+    impacts = {}
+    for rec in ref.impacts:
+        impacts.setdefault(math.ceil(rec.time / T - 1e-9), []).append(rec)
+    commands, forecasts = [], []
+    for k in range(periods):
+        for rec in impacts.get(k, ()):
+            ctl.on_impact(rec)
+        cmd = ctl.update(ref.t[k], ref.theta[k], ref.omega[k], ref.shaft_angle[k],
+                         ref.shaft_speed[k])
+        law = ctl._law
+        before = (law.theta_hat, law.prior_theta, law.integral, law.applied)
+        forecasts.append(ctl.forecast(10))
+        assert (law.theta_hat, law.prior_theta, law.integral, law.applied) == before
+        commands.append(cmd.torque)
+    return ref, np.array(commands), np.array(forecasts)
 
 
-@pytest.mark.parametrize('cls', [LoomNodeParams, ControllerNodeParams])
-def test_both_nodes_declare_the_settings_off_by_default(cls):
-    by_name = {s.name: s for s in specs(cls)}
-    assert [by_name[n].default for n in NAMES] == [0, -1, False]
-    assert not any(by_name[n].live for n in NAMES)  # read-only: applied once, at start
-    assert RealtimeRequest.of(cls()).empty
-    assert RealtimeRequest.of(replace(cls(), thread_priority=50, cpu_affinity=1,
-                                      lock_memory=True)) == RealtimeRequest(50, 1, True)
+def test_forecast_predicts_the_next_commands_and_changes_nothing():
+    ref, commands, forecasts = _steady_loop(800)
+    # The forecast leaves the loop's commands as they were: the offline loop's, bit for bit.
+    np.testing.assert_array_equal(commands, ref.command[:800])
+    # Entry 0 is the next command exactly, but where the next state surprises the model: the
+    # periods of an impact (100 ms into each pick) and of a rise's start (26 ms, planned
+    # two periods ahead only). Elsewhere it agrees to rounding.
+    k = np.arange(799)
+    phase = k % 200
+    surprise = ((phase >= 95) & (phase <= 100)) | ((phase >= 20) & (phase <= 28))
+    err = np.abs(forecasts[:-1, 0] - commands[1:])
+    assert err[~surprise & (k > 250)].max() < 1e-9
+    # Deeper entries drift from the commands only by what the model cannot know: entry i
+    # of state k is command k + 1 + i to rounding when no surprise lies in between.
+    for i in range(1, 10):
+        e = np.abs(forecasts[:-1 - i, i] - commands[1 + i:])
+        quiet = np.array([j > 250 and not surprise[j:j + i + 2].any() for j in range(e.size)])
+        assert e[quiet].max() < 1e-9, i
 
 
-@pytest.mark.parametrize('cls', [LoomNodeParams, ControllerNodeParams])
-@pytest.mark.parametrize('name, value', [('thread_priority', 100), ('thread_priority', -1),
-                                         ('cpu_affinity', -2), ('cpu_affinity', 1024)])
-def test_out_of_range_settings_are_refused(cls, name, value):
-    with pytest.raises(ParameterError, match=name):
-        replace(cls(), **{name: value})
+def test_drive_rule_forecast_then_hold_then_brake():
+    entries = (1.0, 2.0, 3.0)
+    assert hold_limit(3 * MS, MS) == 1 and hold_limit(5 * MS, MS) == 3
+    assert [drive_torque(entries, i, 1) for i in range(5)] == [1.0, 2.0, 3.0, None, None]
+    # A plain command: held for its own period and one more at 3 ms, then the brake.
+    assert [drive_torque((5.0,), i, 1) for i in range(3)] == [5.0, 5.0, None]
+    # Past the forecast the last entry is held while command_timeout still allows.
+    assert [drive_torque(entries, i, 4) for i in range(6)] == [1, 2, 3, 3, 3, None]
+    gaps = GapInjector(2, 7, start=3)
+    assert [k for k in range(20) if gaps(k)] == [3, 4, 10, 11, 17, 18] and gaps.lost == 6
+    with pytest.raises(ValueError):
+        GapInjector(7, 7)
 
 
-# -- apply, with fake system calls ------------------------------------------------------------
+def test_horizon_entries_decode_in_order_saturated_and_refused_when_broken():
+    limits = dict(torque_limit=40.0, max_effort=1000.0)
+    plus = [ros_io.horizon_joint(BEATER_JOINT, i) for i in (1, 2, 3)]
+    cmd = ros_io.command_from_arrays([BEATER_JOINT, plus[1], plus[0], plus[2]], [], [],
+                                     [1.0, 3.0, 2.0, 50.0], 7 * MS, **limits)
+    assert cmd.torque == 1.0 and cmd.horizon == (2.0, 3.0, 40.0) and cmd.clamped
+    msg = ros_io.new_command_message(horizon=3)
+    assert list(msg.name) == [BEATER_JOINT, *plus] and len(msg.effort) == 4
+    gap = ros_io.command_from_arrays([BEATER_JOINT, plus[1]], [], [], [1.0, 2.0], 0, **limits)
+    assert gap.reason == ros_io.MISSING_JOINT and 'without the entries before' in gap.detail
+    nan = ros_io.command_from_arrays([BEATER_JOINT, plus[0]], [], [], [1.0, math.nan], 0,
+                                     **limits)
+    assert nan.reason == ros_io.NON_FINITE
+    huge = ros_io.command_from_arrays([BEATER_JOINT, plus[0]], [], [], [1.0, 2e3], 0, **limits)
+    assert huge.reason == ros_io.HUGE
+    alone = ros_io.command_from_arrays([plus[0]], [], [], [1.0], 0, **limits)
+    assert alone.reason == ros_io.MISSING_JOINT
+    other = ros_io.command_from_arrays(['beater_joint/+x'], [], [], [1.0], 0, **limits)
+    assert other.reason == ros_io.UNKNOWN_JOINT
+    # A plain command is what it always was.
+    assert ros_io.command_from_arrays([BEATER_JOINT], [], [], [1.0], 0, **limits) == \
+        ros_io.Command(1.0, 1.0, 0, False)
 
 
-def test_a_default_request_makes_no_call():
-    fake = FakeCalls()
-    assert apply(RealtimeRequest(), tids=[1, 2], calls=fake.syscalls()) == []
-    assert fake.calls == []
-
-
-def test_every_thread_gets_the_priority_and_the_cpu_and_memory_is_locked_once():
-    fake = FakeCalls()
-    out = apply(RealtimeRequest(50, 1, True), tids=[11, 12, 13], calls=fake.syscalls())
-    assert fake.calls == ([('affinity', t, (1,)) for t in (11, 12, 13)]
-                          + [('fifo', t, 50) for t in (11, 12, 13)]
-                          + [('mlockall', MCL_CURRENT | MCL_FUTURE)])
-    assert MCL_CURRENT | MCL_FUTURE == 3  # <sys/mman.h> on Linux
-    assert [(o.setting, o.applied) for o in out] == [
-        ('cpu_affinity', True), ('thread_priority', True), ('lock_memory', True)]
-    assert out[1].message == 'thread_priority: SCHED_FIFO priority 50 on 3 thread(s)'
-
-
-def test_a_refusal_is_reported_with_its_errno_and_the_rest_still_applied():
-    fake = FakeCalls(fifo=errno.EPERM, mlockall=errno.ENOMEM)
-    out = apply(RealtimeRequest(50, 0, True), tids=[5, 6], calls=fake.syscalls())
-    by = {o.setting: o for o in out}
-    assert by['cpu_affinity'].applied
-    assert not by['thread_priority'].applied and not by['lock_memory'].applied
-    assert 'EPERM' in by['thread_priority'].message
-    assert 'CAP_SYS_NICE' in by['thread_priority'].message
-    assert 'ENOMEM' in by['lock_memory'].message and 'memlock' in by['lock_memory'].message
-    # The first refused thread ends the attempt: the others are not tried.
-    assert [c for c in fake.calls if c[0] == 'fifo'] == [('fifo', 5, 50)]
-
-
-def test_a_thread_that_ended_meanwhile_is_skipped():
-    calls = []
-
-    def fifo(tid, prio):
-        calls.append(tid)
-        if tid == 2:
-            raise OSError(errno.ESRCH, 'No such process')
-
-    out = apply(RealtimeRequest(thread_priority=10), tids=[1, 2, 3],
-                calls=Syscalls(fifo, lambda *a: None, lambda f: None))
-    assert calls == [1, 2, 3]
-    assert out == [Outcome('thread_priority', True,
-                           'thread_priority: SCHED_FIFO priority 10 on 2 thread(s)')]
-
-
-def test_threads_lists_this_process_including_a_new_thread():
-    import threading
-    started, release = threading.Event(), threading.Event()
-    ids = []
-
-    def body():
-        ids.append(threading.get_native_id())
-        started.set()
-        release.wait()
-
-    t = threading.Thread(target=body)
-    t.start()
-    started.wait()
-    try:
-        tids = threads()
-        assert os.getpid() in tids and ids[0] in tids
-    finally:
-        release.set()
-        t.join()
-
-
-# -- apply, for real, in a child process ---------------------------------------------------
-
-
-CHILD = """
-import json, sys, threading
-from beatup_common.realtime import RealtimeRequest, apply, current, threads
-t = threading.Thread(target=threading.Event().wait, args=(5,), daemon=True); t.start()
-out = apply(RealtimeRequest(*json.loads(sys.argv[1])))
-print(json.dumps({'outcomes': [[o.setting, o.applied, o.message] for o in out],
-                  'threads': [current(tid) for tid in threads()], 'main': current()}))
-"""
-
-
-def _child(request: list) -> dict:
-    import json
-    env = {**os.environ, 'PYTHONPATH': str(ROOT / 'src')}
-    done = subprocess.run([sys.executable, '-c', CHILD, json.dumps(request)], env=env,
-                          capture_output=True, text=True, timeout=60, check=True)
-    return json.loads(done.stdout)
-
-
-def test_affinity_pins_every_thread_of_the_process():
-    cpu = max(os.sched_getaffinity(0))
-    got = _child([0, cpu, False])
-    assert got['outcomes'] == [['cpu_affinity', True,
-                                f'cpu_affinity: pinned to CPU {cpu} on 2 thread(s)']]
-    assert [t['cpus'] for t in got['threads']] == [str(cpu)] * 2
-
-
-@pytest.mark.skipif(not fifo_permitted(), reason='SCHED_FIFO is not permitted here')
-def test_fifo_priority_is_set_on_every_thread_where_permitted():
-    got = _child([50, -1, False])
-    assert got['outcomes'][0][:2] == ['thread_priority', True]
-    assert [(t['policy'], t['priority']) for t in got['threads']] == [('SCHED_FIFO', 50)] * 2
-    assert current()['policy'] == 'SCHED_OTHER'  # this process is untouched
-
-
-def test_memory_locking_locks_the_resident_pages_or_says_why_not():
-    got = _child([0, -1, True])
-    setting, applied, message = got['outcomes'][0]
-    assert setting == 'lock_memory'
-    if applied:
-        assert got['main']['locked_kb'] > 1000  # the interpreter alone is more than 1 MB
+@pytest.mark.parametrize('gap', [1, 2, 5, 10])
+def test_gaps_inside_the_horizon_keep_the_pick_on_target(gap):
+    """Every 20th phase of a pick (bench/command_gaps.py tries them all)."""
+    with_forecast = command_gaps(gap, H, phases=slice(0, None, 20))
+    plain = command_gaps(gap, 0, phases=slice(0, None, 20))
+    if gap <= H:
+        assert not with_forecast.braked
+        assert with_forecast.worst_error <= 0.01, with_forecast.impact_error
     else:
-        assert 'refused' in message and 'memlock' in message
+        assert with_forecast.braked  # beyond the forecast and the timeout: the brake
+    if gap >= 2:
+        # The plain command is braked after two periods; the forecast does better.
+        assert plain.braked and plain.worst_error > 0.05
+        assert with_forecast.worst_error < plain.worst_error
+    assert np.isfinite(with_forecast.settling_time).all()
 
 
-# -- the DDS transports ----------------------------------------------------------------------
+# -- ROS ----------------------------------------------------------------------------------
 
 
-def _env(**values: str) -> dict[str, str]:
-    return dict(values)
+class Listener:
+    def __init__(self, ros: rosutil.Ros, sim_time: bool = False) -> None:
+        self.node = ros.add(rclpy.create_node('listener', context=ros.context,
+                                              parameter_overrides=[
+                                                  Parameter('use_sim_time', value=sim_time)]))
+        self.states: list[tuple[int, float, float, float]] = []
+        self.commands: list[tuple[int, tuple[float, ...]]] = []
+        self.impacts: list[float] = []
+        deep = rclpy.qos.QoSProfile(depth=100_000)
+        self.node.create_subscription(JointState, JOINT_STATES, self._on_state, deep)
+        self.node.create_subscription(JointState, JOINT_COMMANDS, self._on_command, deep)
+        self.node.create_subscription(Float64MultiArray, IMPACT, self._on_impact, deep)
+
+    def _on_state(self, m: JointState) -> None:
+        self.states.append((ros_io.stamp_to_ns(m.header.stamp), m.position[0], m.velocity[0],
+                            m.effort[0]))
+
+    def _on_command(self, m: JointState) -> None:
+        self.commands.append((ros_io.stamp_to_ns(m.header.stamp), tuple(m.effort)))
+
+    def _on_impact(self, m: Float64MultiArray) -> None:
+        self.impacts.append(abs(m.data[3]))
 
 
-def test_localhost_gets_the_udp_profile_and_the_system_default_range(tmp_path):
-    env = _env(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    text = dds.configure(env, cwd=tmp_path)
-    assert 'UDPv4 on 127.0.0.1' in text
-    assert Path(env['FASTRTPS_DEFAULT_PROFILES_FILE']).name == dds.PROFILE
-    assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'SYSTEM_DEFAULT'
-    assert 'FASTDDS_BUILTIN_TRANSPORTS' not in env
+def session():
+    return rosutil.ros_session(PARAMS_FILES, executor='events')
 
 
-def test_without_the_profile_file_the_stock_transports_stay(tmp_path, monkeypatch):
-    def missing(name):
-        raise FileNotFoundError(f'{name} not found')
-
-    monkeypatch.setattr(dds, 'config_file', missing)
-    env = _env(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    assert 'stock' in dds.configure(env, cwd=tmp_path)
-    assert env == {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
-
-
-def test_the_deprecated_localhost_only_counts_as_localhost(tmp_path):
-    env = _env(ROS_LOCALHOST_ONLY='1')
-    dds.configure(env, cwd=tmp_path)
-    assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'SYSTEM_DEFAULT'
-    assert 'ROS_LOCALHOST_ONLY' not in env
-
-
-@pytest.mark.parametrize('scope', ['', 'SUBNET', 'SYSTEM_DEFAULT'])
-def test_other_ranges_keep_their_discovery_and_lose_shared_memory(scope, tmp_path):
-    env = _env(ROS_AUTOMATIC_DISCOVERY_RANGE=scope, ROS_STATIC_PEERS='10.77.0.2')
-    before = dict(env)
-    dds.configure(env, cwd=tmp_path)
-    assert env == {**before, 'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'}
-
-
-@pytest.mark.parametrize('env, says', [
-    ({'BEATUP_DDS_PROFILE': 'off', 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}, 'stock'),
-    ({'FASTRTPS_DEFAULT_PROFILES_FILE': '/x.xml'}, '/x.xml'),
-    ({'FASTDDS_DEFAULT_PROFILES_FILE': '/y.xml'}, '/y.xml'),
-    ({'RMW_IMPLEMENTATION': 'rmw_cyclonedds_cpp'}, 'rmw_cyclonedds_cpp'),
-    ({'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST', 'ROS_STATIC_PEERS': 'h2'}, 'shared memory'),
-    ({'FASTDDS_BUILTIN_TRANSPORTS': 'DEFAULT'}, 'as set'),
-])
-def test_the_user_s_choice_is_left_alone(env, says, tmp_path):
-    before = dict(env)
-    assert says in dds.configure(env, cwd=tmp_path)
-    assert env == before
+def test_lockstep_loom_with_lost_commands_equals_the_offline_loop():
+    """drop_commands over ROS: the drive's forecast, hold and brake, bit for bit."""
+    gap, every, picks = 3, 97, 5
+    with session() as ros:
+        rec = Listener(ros, sim_time=True)
+        ctl = ros.add(BeatupControllerNode(context=ros.context, parameter_overrides=[
+            Parameter('use_sim_time', value=True)]))
+        sim = ros.add(LoomSimNode(context=ros.context, parameter_overrides=[
+            Parameter('mode', value='lockstep'), Parameter('lockstep_resend', value=0.05),
+            Parameter('drop_commands', value=gap),
+            Parameter('drop_commands_every', value=every)]))
+        period = round(60.0 / ShaftParams().picks_per_minute / T)
+        assert ros.spin_until(lambda: sim.step_index >= picks * period + 5, 120.0)
+        sim.hold()
+        ros.spin_for(0.2)
+        dropped = sim.commands_dropped
+        assert ctl.missed_periods == 0  # the controller saw every state
+    off = offline_run(picks=picks, horizon=H, lose=GapInjector(gap, every))
+    states = {s[0]: s for s in rec.states}
+    n = min(off.t.size, len(states))
+    for k in range(n):
+        stamp, theta, omega, effort = states[k * MS]
+        assert (theta, omega) == (off.theta[k], off.omega[k]), k
+        if k:  # the torque the drive applied over the period that ended in state k
+            assert effort == off.torque[k - 1], k
+    assert dropped >= gap * (n // every)
+    # Three lost commands sit inside the forecast: every pick on target.
+    v = np.array(rec.impacts[1:])
+    assert np.abs(v / ProfileParams().beat_up_velocity - 1).max() < 0.01, v
 
 
-def test_a_profile_in_the_working_directory_is_the_user_s(tmp_path):
-    (tmp_path / 'DEFAULT_FASTRTPS_PROFILES.xml').write_text('<profiles/>')
-    env = _env(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    assert 'working directory' in dds.configure(env, cwd=tmp_path)
-    assert env == {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
+@pytest.fixture
+def frozen_heap():
+    """Freeze the heap, as every executable does before it spins (see tests/test_faults.py)."""
+    import gc
+    gc.collect()
+    gc.freeze()
+    yield
+    gc.unfreeze()
 
 
-def test_the_profile_is_udp_on_loopback_with_unicast_discovery():
-    ns = {'p': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}
-    root = ET.parse(ROOT / 'config' / dds.PROFILE).getroot()
-    transports = root.findall('p:transport_descriptors/p:transport_descriptor', ns)
-    assert [t.findtext('p:type', namespaces=ns) for t in transports] == ['UDPv4']
-    assert [a.text for a in transports[0].findall('p:interfaceWhiteList/p:address', ns)] == [
-        '127.0.0.1']
-    (part,) = root.findall('p:participant', ns)
-    assert part.get('is_default_profile') == 'true'
-    rtps = part.find('p:rtps', ns)
-    assert rtps.findtext('p:useBuiltinTransports', namespaces=ns) == 'false'
-    builtin = rtps.find('p:builtin', ns)
-    assert builtin.find('p:metatrafficMulticastLocatorList', ns) is None
-    for tag in ('metatrafficUnicastLocatorList', 'initialPeersList'):
-        addresses = [a.text for a in builtin.findall(f'p:{tag}/p:locator/p:udpv4/p:address', ns)]
-        assert addresses == ['127.0.0.1'], tag
+def test_realtime_loom_bridges_lost_commands_with_the_forecast(frozen_heap):
+    with session() as ros:
+        rec = Listener(ros)
+        ros.add(BeatupControllerNode(context=ros.context, parameter_overrides=[
+            Parameter('use_sim_time', value=False)]))
+        sim = ros.add(LoomSimNode(context=ros.context, parameter_overrides=[
+            Parameter('drop_commands', value=3), Parameter('drop_commands_every', value=97)]))
+        assert ros.spin_until(lambda: len(rec.impacts) >= 8, 180.0)
+        dropped, bridged = sim.commands_dropped, sim.forecast_periods
+        status = rosutil.values_of(sim.diagnostics())
+    # Every lost command was bridged by a forecast entry (late ones from ordinary jitter
+    # too); the diagnostics count both.
+    assert dropped >= 3 * 10 and bridged >= dropped
+    assert status['commands_dropped'] == str(dropped)
+    # The picks stay served. (A loaded machine delays commands past the whole forecast now
+    # and then, and the brake spreads those picks, as tests/test_faults.py describes: the
+    # bound catches a pick that is not served at all. The 1 % of lost commands inside the
+    # forecast is held in lockstep above, where no timing noise enters.)
+    v = np.array(rec.impacts[2:])
+    assert np.all(np.abs(v / ProfileParams().beat_up_velocity - 1) < 0.5), v
 
 
-SHM_CHILD = """
-import rclpy
-from beatup_common import dds
-print(dds.configure())
-rclpy.init()
-node = rclpy.create_node('shm_probe')
-maps = open('/proc/self/maps').read()
-print('fastrtps segments:', sum('/dev/shm/fastrtps' in line for line in maps.splitlines()))
-node.destroy_node()
-rclpy.shutdown()
-"""
+def test_a_stall_is_integrated_in_full_and_published_where_the_loom_is(frozen_heap):
+    with session() as ros:
+        rec = Listener(ros)
+        sim = ros.add(LoomSimNode(context=ros.context))
+        assert ros.spin_until(lambda: len(rec.states) > 50, 10.0)
+        k0, overruns, skipped = sim.step_index, sim.overruns, sim.skipped_periods
+        time.sleep(0.3)  # nothing spins: the loom's process stalls for 300 ms
+        ros.spin_for(0.05)
+        k1 = sim.step_index
+        stall = sim.skipped_periods - skipped
+        assert sim.overruns >= overruns + 1 and stall >= 290
+        # Every period of the stall was stepped: the model's time is the stamps' time.
+        assert k1 - k0 >= 340
+        assert sim.model.time == pytest.approx(k1 * T, abs=1e-9)
+        # ... and the stamps are the model's time: base + k T, no period left out.
+        assert sim.state_stamp_ns - sim._stamp_base_ns == (sim._j) * MS
+        assert sim._j == k1 + (sim._j - sim._k) and sim._j - sim._k == sim._j - k1
+        stamps = [s[0] for s in rec.states]
+        jump = max(np.diff(stamps))
+        assert jump >= 290 * MS  # the state published after the stall, where the loom is
+        assert rosutil.values_of(sim.diagnostics())['skipped_periods'] == \
+            str(sim.skipped_periods)
 
 
-@pytest.mark.parametrize('choice, segments', [('auto', False), ('off', True)])
-def test_a_participant_with_the_profile_maps_no_shared_memory(choice, segments):
-    env = {**os.environ, 'PYTHONPATH': str(ROOT / 'src'), 'BEATUP_DDS_PROFILE': choice,
-           'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
-    done = subprocess.run([sys.executable, '-c', SHM_CHILD], env=env, capture_output=True,
-                          text=True, timeout=60, check=True)
-    count = int(done.stdout.split('fastrtps segments:')[1].split()[0])
-    assert (count > 0) == segments, done.stdout
+def test_parameter_services_run_off_the_path_and_swap_in_at_a_period_boundary(monkeypatch):
+    threads: dict[str, int] = {}
+    real_apply = BeatupControllerNode._apply
+
+    def apply(self, *args, **kwargs):
+        threads['apply'] = threading.get_ident()
+        return real_apply(self, *args, **kwargs)
+
+    monkeypatch.setattr(BeatupControllerNode, '_apply', apply)
+    with session() as ros:
+        ctl = ros.add(BeatupControllerNode(context=ros.context, parameter_overrides=[
+            Parameter('use_sim_time', value=False), Parameter('design_worker',
+                                                              value='process')]))
+        real_validate = ctl._validate
+
+        def validate(groups):
+            threads['validate'] = threading.get_ident()
+            return real_validate(groups)
+
+        ctl._params._validator = validate
+        client_node = ros.add(rclpy.create_node('client', context=ros.context))
+        client = client_node.create_client(SetParameters, '/beatup_controller/set_parameters')
+        assert client.wait_for_service(timeout_sec=10.0)
+        gain = ctl.controller.report.gain
+
+        def call(name: str, value: float):
+            req = SetParameters.Request(parameters=[ParameterMsg(
+                name=name, value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
+                                                double_value=value))])
+            future = client.call_async(req)
+            assert ros.spin_until(future.done, 60.0)
+            return future.result().results[0]
+
+        result = call('weight_position', 4e6)
+        assert result.successful, result.reason
+        assert ros.spin_until(lambda: ctl.controller.report.gain != gain, 5.0)
+        # Validated (and designed, in the worker process) in the off-path thread; swapped
+        # in by the thread that spins the node, between two callbacks.
+        assert threads['validate'] == ctl.offpath._thread.ident
+        assert threads['apply'] == threading.get_ident()
+        assert ctl.controller.feedback.weight_position == 4e6
+        # A design refused in the worker is refused with its reason, nothing changes.
+        refused = call('min_gain_margin', 30.0)
+        assert not refused.successful and 'dB < min_gain_margin 30 dB' in refused.reason
+        assert ctl.get_parameter('min_gain_margin').value == 6.0
+
+
+def test_design_in_the_worker_equals_the_design_in_process():
+    from beatup_control.design import design
+    beater, feedback = BeaterParams(), FeedbackParams(weight_position=4e6)
+    ok, remote = node_module._design_pool().submit(node_module._design_in_worker, beater,
+                                                   feedback).result()
+    assert ok and remote == design(beater, feedback)

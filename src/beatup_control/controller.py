@@ -51,6 +51,12 @@ API
     Feasibility of the profile in force at a loom speed (raises ``InfeasibleProfile``).
 ``nominal(stamp)``
     The nominal DRRD at any instant of the current schedule (no re-plan).
+``forecast(periods) -> tuple``
+    After an update: the commands it predicts for the next ``periods`` states (the
+    feedforward of the schedule in force and the feedback on the estimate propagated
+    without measurement), which the drive applies in turn when the next commands are late
+    or lost (docs/CONTRACT.md); :meth:`skip` then coasts the estimate with them. Impacts and
+    re-plans ahead are not foreseen.
 ``report``, ``counters``, ``beater``, ``profile``, ``feedback``, ``state``
     The design report; counts of impacts, re-plans, detections, re-locks, late segments and
     saturated periods; the parameters in force; ``idle | running | stopping | stopped``.
@@ -201,6 +207,8 @@ class BeatupController:
         self._impacts: list[ImpactLike] = []
         self._last_replan = -math.inf
         self._redesigned = False
+        self._stamp = math.nan  # stamp of the last update [s]
+        self._forecast: tuple[float, ...] = ()  # the last forecast (what the drive goes on with)
         self._cache: tuple[int, float, RefPoint, float, RefPoint] = (
             -1, math.nan, RefPoint(0.0, 0.0, 0.0), math.nan, RefPoint(0.0, 0.0, 0.0))
         self.counters = {'impacts': 0, 'replans': 0, 'detected': 0, 'duplicates': 0,
@@ -337,9 +345,14 @@ class BeatupController:
             self._law.mode = feedback.mode
         self._redesigned = True
 
-    def set_profile(self, profile: ProfileParams, shaft_speed: float) -> None:
-        """Accept ``profile`` if feasible at ``shaft_speed`` [rad/s] (else InfeasibleProfile)."""
-        nominal_drrd(profile, self._beater, shaft_speed)
+    def set_profile(self, profile: ProfileParams, shaft_speed: float | None) -> None:
+        """Accept ``profile`` if feasible at ``shaft_speed`` [rad/s] (else InfeasibleProfile).
+
+        ``shaft_speed`` None: the caller has checked it (the node validates a change off the
+        control path and installs it at a period boundary without the check's Ruckig plans).
+        """
+        if shaft_speed is not None:
+            nominal_drrd(profile, self._beater, shaft_speed)
         self._profile = profile
         self._generator.set_profile(profile)
 
@@ -384,7 +397,7 @@ class BeatupController:
     def skip(self, periods: int) -> None:
         """Account for ``periods`` >= 1 control periods whose states never arrived."""
         if periods > 0:
-            self._law.coast(periods)
+            self._law.coast(periods, self._forecast)
             self.counters['skipped'] += periods
             if self._learner is not None:
                 self._learner.lost()
@@ -446,6 +459,8 @@ class BeatupController:
         T = self._period
         counters = self.counters
         counters['updates'] += 1
+        self._stamp = stamp
+        self._forecast = ()
         learner = self._learner
         if learner is not None and learner.pick(int(shaft_angle // TWO_PI), shaft_speed,
                                                 self._state == 'running'):
@@ -541,6 +556,41 @@ class BeatupController:
         return _tuple_new(Command, (
             torque, _tuple_new(ReferencePoint, (rp, rv, ra, ff)),
             _tuple_new(ReferencePoint, (np_, nv, na, J * na + c * nv + K * np_)), flags))
+
+    def forecast(self, periods: int) -> tuple[float, ...]:
+        """Return the commands predicted for the ``periods`` states after the last update.
+
+        Entry ``i`` (from 0) is the command for state ``k + 1 + i`` (applied over the period
+        from state ``k + 2 + i``), what :meth:`update` would return there if the beater moved
+        as the model predicts under the commands in turn and the schedule in force went on
+        (no impact, re-plan or re-lock foreseen). Only kept for :meth:`skip`: states that
+        never arrive are bridged with these torques, which the drive applied meanwhile.
+        """
+        if periods <= 0:
+            return ()
+        state = self._state
+        if state == 'idle' or state == 'stopped' or math.isnan(self._stamp):
+            self._forecast = (0.0,) * periods
+            return self._forecast
+        T = self._period
+        J, c, K = self._J, self._c, self._K
+        tracked = self._generator.tracked
+        stamp = self._stamp
+        _, c_t1, r1, c_t2, r2 = self._cache  # the reference at t + T and t + 2T of the update
+        refs = []
+        ffs = []
+        for i in range(1, periods + 1):
+            # State k + i: reference at its stamp, feedforward over the period it is held.
+            ref = r1
+            start = r2
+            mid = tracked(stamp + (i + 1.5) * T)
+            end = tracked(stamp + (i + 2) * T)
+            refs.append((ref[0], ref[1]))
+            ffs.append(held_feedforward(J, c, K, T, start[0], start[1], mid[0], end[0],
+                                        end[1]))
+            r1, r2 = start, end
+        self._forecast = tuple(self._law.forecast(refs, ffs))
+        return self._forecast
 
     def _take_impact(self, recorded: bool, stamp: float, th: float, om: float, theta: float,
                      omega: float) -> int:
