@@ -31,7 +31,7 @@ from beatup_common.ros import messages as ros_io
 from beatup_control.controller import BeatupController
 from beatup_control.gaps import command_gaps
 from beatup_control.offline import run as offline_run
-from beatup_control.params import FeedbackParams, ProfileParams
+from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 import beatup_control.ros.node as node_module
 from beatup_control.ros.node import BeatupControllerNode
 from beatup_control.ros.node_params import ControllerNodeParams
@@ -51,10 +51,15 @@ H = ControllerNodeParams().command_horizon
 
 
 def _steady_loop(periods: int):
-    """The offline loop replayed through a fresh controller, forecasting after each update."""
-    ref = offline_run(picks=4)
+    """The offline loop replayed through a fresh controller, forecasting after each update.
+
+    Model learning is off: it changes the model at the start of a pick, which no forecast
+    made in the pick before can know (a surprise like an impact's).
+    """
+    fixed = LearningParams(learning=False)
+    ref = offline_run(picks=4, learning=fixed)
     ctl = BeatupController(BeaterParams(), ProfileParams(), FeedbackParams(),
-                           shaft_speed=ShaftParams().speed)
+                           shaft_speed=ShaftParams().speed, learning=fixed)
     ctl.start()
     impacts = {}
     for rec in ref.impacts:
