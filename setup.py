@@ -29,7 +29,7 @@ EXECUTABLES = {
     'beatup_controller': 'beatup_control.ros.node:main',
     'beatup_record': 'beatup_control.tools.record:main',
     'beatup_report': 'beatup_control.tools.report:main',
-    'beatup_offline': 'beatup_control.offline:main',
+    'beatup_offline': 'beatup_control.tools.offline_cli:main',
     'beatup_identify': 'beatup_control.tools.identify:main',
     'beatup_stability': 'beatup_control.tools.stability_cli:main',
 }

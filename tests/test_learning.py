@@ -10,8 +10,9 @@ import pytest
 from beatup_control.controller import BeatupController
 from beatup_control.learning import ModelLearner
 from beatup_control.metrics import GOALS, goals
-from beatup_control.offline import main, run
+from beatup_control.offline import run
 from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
+from beatup_control.tools.offline_cli import main
 from beatup_sim.model import BeaterParams, LoomModel, ShaftParams
 
 NOMINAL = BeaterParams()

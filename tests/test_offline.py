@@ -7,8 +7,9 @@ import pytest
 
 from beatup_control.controller import Flags
 from beatup_control.metrics import goals
-from beatup_control.offline import main, markdown_table, run
+from beatup_control.offline import markdown_table, run
 from beatup_control.params import FeedbackParams
+from beatup_control.tools.offline_cli import main
 from beatup_sim.model import BeaterParams, ShaftParams
 
 BEATER = BeaterParams()
