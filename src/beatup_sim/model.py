@@ -309,7 +309,18 @@ class LoomModel:
         dt = self.dt
         shaft = self.shaft
         if not self._pending:
-            impacts = self._advance_beater(u, dt)
+            # _advance_beater(u, dt)'s free-motion step, inlined: no crossing of the fell.
+            theta, omega = self.theta, self.omega
+            p11, p12, p21, p22, g1, g2 = self._step
+            th1 = p11 * theta + p12 * omega + g1 * u
+            if th1 <= self._fell_limit:
+                om1 = p21 * theta + p22 * omega + g2 * u
+                if th1 > self._fell:  # within tolerance: rest on the fell
+                    th1, om1 = self._fell, min(om1, 0.0)
+                self.theta, self.omega = th1, om1
+                impacts = []
+            else:
+                impacts = self._advance_beater(u, dt)
             target = shaft._target
             if shaft.speed == target:  # shaft.advance(dt) at the set speed, inlined
                 shaft.angle += target * dt
