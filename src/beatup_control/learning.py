@@ -109,10 +109,20 @@ class ModelLearner:
         self._u_last = math.nan
         self._theta_last = math.nan
 
+    def _restart_window(self) -> None:
+        # _clear_window() without new deques (the hot path: every period outside the window)
+        if self._th:
+            self._th.clear()
+            self._om.clear()
+            self._area.clear()
+            self._imp.clear()
+            self._u_last = math.nan
+            self._theta_last = math.nan
+
     def _clear_pick(self) -> None:
-        # the normal equations: the 6 entries of the symmetric 3x3 and the right-hand side
-        self._s = [0.0] * 9
-        self._rows = 0
+        # The pick's regression rows (a, b, c, y): the normal equations are formed from them
+        # at the pick's end (:meth:`_normal_equations`).
+        self._rows: list[tuple[float, float, float, float]] = []
         self._clear_window()
 
     def lost(self) -> None:
@@ -131,10 +141,10 @@ class ModelLearner:
         not near the fell, the controller running).
         """
         if not valid:
-            self._clear_window()
+            self._restart_window()
             return
         th, om = self._th, self._om
-        if math.isnan(self._u_last):  # a clean state: a window starts here
+        if not th:  # a clean state: a window starts here
             self._theta_last, self._u_last = theta, applied
             th.append(theta)
             om.append(omega)
@@ -147,21 +157,22 @@ class ModelLearner:
         om.append(omega)
         self._theta_last, self._u_last = theta, applied
         if len(area) == self._m:
-            a = om[-1] - om[0]
-            b = th[-1] - th[0]
-            c = sum(area)
-            y = sum(imp)
-            s = self._s
-            s[0] += a * a
-            s[1] += a * b
-            s[2] += a * c
-            s[3] += b * b
-            s[4] += b * c
-            s[5] += c * c
-            s[6] += a * y
-            s[7] += b * y
-            s[8] += c * y
-            self._rows += 1
+            self._rows.append((om[-1] - om[0], th[-1] - th[0], sum(area), sum(imp)))
+
+    def _normal_equations(self) -> list[float]:
+        """Return the 6 entries of the symmetric 3x3 and the right-hand side, of the rows."""
+        s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = 0.0
+        for a, b, c, y in self._rows:
+            s0 += a * a
+            s1 += a * b
+            s2 += a * c
+            s3 += b * b
+            s4 += b * c
+            s5 += c * c
+            s6 += a * y
+            s7 += b * y
+            s8 += c * y
+        return [s0, s1, s2, s3, s4, s5, s6, s7, s8]
 
     def pick(self, pick: int, shaft_speed: float, running: bool) -> bool:
         """Follow the shaft; at a new pick, learn from the one that ended; True if moved."""
@@ -181,10 +192,10 @@ class ModelLearner:
         return False
 
     def _learn(self) -> bool:
-        if self._rows < MIN_ROWS:
+        if len(self._rows) < MIN_ROWS:
             self.picks_frozen += 1
             return False
-        s = self._s
+        s = self._normal_equations()
         if not (s[0] > 0.0 and s[3] > 0.0 and s[5] > 0.0):
             self.picks_frozen += 1
             return False

@@ -128,18 +128,19 @@ class Segment:
 
     def at(self, t: float) -> RefPoint:
         """Return the reference point at absolute time ``t`` [s]."""
+        # (tuple.__new__ builds the RefPoints: NamedTuple.__new__ without its Python call)
         if t >= self._rk_t1:
             end = self.end
             if t >= self.t1:
                 return end
-            return RefPoint(self._tail_p0 + end.velocity * (t - self._rk_t1), end.velocity,
-                            0.0)
+            v = end.velocity
+            return _tuple_new(RefPoint, (self._tail_p0 + v * (t - self._rk_t1), v, 0.0))
         dt = t - self._rk_t0
         if dt < 0.0:
             start = self.start
             if t > self.t0:
-                return RefPoint(start.position + start.velocity * (t - self.t0),
-                                start.velocity, 0.0)
+                v = start.velocity
+                return _tuple_new(RefPoint, (start.position + v * (t - self.t0), v, 0.0))
             before = self.before
             return start if before is None or t == self.t0 else before.at(t)
         p, v, a = self.trajectory.at_time(dt)
