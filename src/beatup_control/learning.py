@@ -187,7 +187,8 @@ class ModelLearner:
             self._frozen = not running or shaft_speed <= 0.0
             self._clear_pick()
             return moved
-        if not running or abs(shaft_speed - self._speed0) > SPEED_TOLERANCE * abs(self._speed0):
+        if not self._frozen and (not running or abs(shaft_speed - self._speed0)
+                                 > SPEED_TOLERANCE * abs(self._speed0)):
             self._frozen = True
         return False
 
