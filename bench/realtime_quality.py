@@ -157,8 +157,8 @@ def run_one(kind: str, ppm: float, condition: str, seconds: float,
         stop, joins, codes = threading.Event(), [0], []
         try:
             with Processes() as procs:
-                speed = {'mode': 'realtime', 'picks_per_minute': ppm}
-                sim = procs.start(node_command(SIM_MODULE, speed), env)
+                speed = {'picks_per_minute': ppm}  # (the controller's own `mode` differs)
+                sim = procs.start(node_command(SIM_MODULE, {'mode': 'realtime', **speed}), env)
                 errlog = Path(tmp) / 'responder.log'
                 cmd = ([sys.executable, str(REPO / 'bench' / 'loop_latency.py'), '--echo']
                        if kind == 'echo' else node_command(CONTROLLER_MODULE, speed))
