@@ -320,7 +320,7 @@ class LoomModel:
                 self.theta, self.omega = th1, om1
                 impacts = []
             else:
-                impacts = self._advance_beater(u, dt)
+                impacts = self._advance_through_fell(u, dt)
             target = shaft._target
             if shaft.speed == target:  # shaft.advance(dt) at the set speed, inlined
                 shaft.angle += target * dt
@@ -350,6 +350,10 @@ class LoomModel:
                     th1, om1 = self._fell, min(om1, 0.0)
                 self.theta, self.omega = th1, om1
                 return []
+        return self._advance_through_fell(u, h)
+
+    def _advance_through_fell(self, u: float, h: float) -> list[ImpactRecord]:
+        """Advance the beater over ``h`` whose free motion reaches the fell: the impacts."""
         p = self._beater
         fell = p.fell_position
         theta, omega = self.theta, self.omega

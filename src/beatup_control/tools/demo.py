@@ -50,6 +50,7 @@ from beatup_control.offline import SENSOR_NAMES, assignments
 from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_control.ros.node import BeatupControllerNode
 from beatup_control.ros.node_params import ControllerNodeParams
+from beatup_control.tools.offline_cli import add_plant_and_set
 from beatup_control.tools.record import DEFAULT_TOPICS, BagRecorder
 from beatup_control.tools.report import write_report
 from beatup_sim.model import TWO_PI, BeaterParams
@@ -316,14 +317,7 @@ def parser() -> argparse.ArgumentParser:
                    help='run on the wall clock at 1 kHz instead of in lockstep')
     p.add_argument('--processes', action='store_true',
                    help='run loom_sim and beatup_controller as separate processes over DDS')
-    p.add_argument('--plant', action='append', default=[], metavar='NAME=VALUE',
-                   help='the loom\'s truth (repeatable): a beater parameter of loom_sim '
-                   '(beater_inertia=0.0165, impact_model=newton, ...) or its sensor '
-                   '(encoder_counts, velocity_noise, seed); the controller is not told')
-    p.add_argument('--set', action='append', default=[], metavar='NAME=VALUE',
-                   dest='settings', help='a beatup_controller parameter (repeatable): its '
-                   'own model of the beater (beater_inertia, damping, ...), profile, '
-                   'feedback or learning (learning=false)')
+    add_plant_and_set(p)
     p.add_argument('--timeout', type=float, default=600.0,
                    help='give up a run after this many seconds (default: %(default)s)')
     p.add_argument('-v', '--verbose', action='store_true',

@@ -32,7 +32,19 @@ from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_sim.model import BeaterParams
 from beatup_sim.ros.node_params import LoomNodeParams
 
-__all__ = ['main']
+__all__ = ['main', 'add_plant_and_set']
+
+
+def add_plant_and_set(parser: argparse.ArgumentParser) -> None:
+    """Add ``--plant`` (the loom's truth) and ``--set`` (the controller's parameters)."""
+    parser.add_argument('--plant', action='append', default=[], metavar='NAME=VALUE',
+                        help='the loom\'s truth (repeatable): a beater parameter '
+                        '(beater_inertia=0.0165, impact_model=newton, ...) or the sensor '
+                        '(encoder_counts, velocity_noise, seed); the controller is not told')
+    parser.add_argument('--set', action='append', default=[], metavar='NAME=VALUE',
+                        dest='settings', help='a controller parameter as the node takes it '
+                        '(repeatable): its model of the beater (beater_inertia, damping, ...), '
+                        'profile, feedback or learning (learning=false)')
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -46,14 +58,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--run-up', type=float, default=1.0,
                         help='run-up time of the loom from rest [s]; 0 starts at speed (no '
                         'start from rest: the starting-mark goal is not met) (default 1)')
-    parser.add_argument('--plant', action='append', default=[], metavar='NAME=VALUE',
-                        help='the loom\'s truth (repeatable): a beater parameter '
-                        '(beater_inertia=0.0165, impact_model=newton, ...) or the sensor '
-                        '(encoder_counts, velocity_noise, seed); the controller is not told')
-    parser.add_argument('--set', action='append', default=[], metavar='NAME=VALUE',
-                        dest='settings', help='a controller parameter as the node takes it '
-                        '(repeatable): its model of the beater (beater_inertia, damping, ...), '
-                        'profile, feedback or learning (learning=false)')
+    add_plant_and_set(parser)
     parser.add_argument('--json', type=Path, metavar='PATH',
                         help='also write summary, goals and per-pick metrics of every run')
     parser.add_argument('--quiet', action='store_true', help='no progress on stderr')
