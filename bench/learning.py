@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from beatup_control.metrics import GOALS, PickMetrics, goals, summarize
-from beatup_control.offline import run
+from beatup_control.offline import format_value, run
 from beatup_control.params import FeedbackParams, LearningParams
 from beatup_sim.model import BeaterParams, ShaftParams
 from beatup_sim.sensor import Sensor
@@ -149,14 +149,6 @@ def one(case: str, ppm: float, learning: bool, picks: int) -> dict[str, Any]:
     return out
 
 
-def _fmt(x: float, spec: str) -> str:
-    if isinstance(x, float) and math.isnan(x):
-        return 'n/a'
-    if isinstance(x, float) and math.isinf(x):
-        return 'never'
-    return format(x, spec)
-
-
 def table(results: list[dict[str, Any]]) -> str:
     """Return the markdown table: one row per case, speed and learning setting."""
     head = ('| loom (controller at the nominal defaults) | ppm | learning | picks 50-399: '
@@ -169,10 +161,12 @@ def table(results: list[dict[str, Any]]) -> str:
         speed = r.get('speed')
         lines.append(
             f"| {r['case']} | {r['ppm']:g} | {'on' if r['learning'] else 'off'} | "
-            f"{_fmt(ls['settling_max'], '.3f')} | {_fmt(100 * ls['impact_velocity_cv'], '.3f')}"
-            f" | {_fmt(ls['growth_factor'], '.2f')} | {', '.join(r['learned']['failed']) or '-'}"
-            f" | {_fmt(100 * r['first']['summary']['starting_mark'], '.2f')} | "
-            f"{_fmt(100 * r['restart']['summary']['starting_mark'], '.2f')} | "
+            f"{format_value(ls['settling_max'], '.3f')} | "
+            f"{format_value(100 * ls['impact_velocity_cv'], '.3f')}"
+            f" | {format_value(ls['growth_factor'], '.2f')} | "
+            f"{', '.join(r['learned']['failed']) or '-'}"
+            f" | {format_value(100 * r['first']['summary']['starting_mark'], '.2f')} | "
+            f"{format_value(100 * r['restart']['summary']['starting_mark'], '.2f')} | "
             f"{', '.join(r['restart']['failed']) or '-'} | "
             f"{'' if speed is None else (', '.join(speed['failed']) or '-')} |")
     return '\n'.join(lines) + '\n'

@@ -31,7 +31,14 @@ import sys
 import control
 import numpy as np
 
-from beatup_control.design import _controller, design, frequency_grid, frequency_response, plant
+from beatup_control.design import (
+    _controller,
+    delayed_plant,
+    design,
+    frequency_grid,
+    frequency_response,
+    plant,
+)
 from beatup_control.offline import run
 from beatup_control.params import FeedbackParams, LearningParams
 from beatup_sim.model import BeaterParams, ShaftParams, transition
@@ -78,12 +85,7 @@ def mismatched_loop(truth: BeaterParams, model: tuple[float, float, float],
     T = feedback.period
     d = _nominal_design(feedback)  # the gains: designed for the given values
     p = plant(truth, T)
-    phi, gamma = np.asarray(p.A), np.asarray(p.B)
-    a = np.zeros((3, 3))
-    a[:2, :2] = phi
-    a[:2, 2:3] = gamma
-    delayed = control.ss(a, np.array([[0.0], [0.0], [1.0]]),
-                         np.hstack([np.eye(2), np.zeros((2, 1))]), np.zeros((2, 1)), T)
+    delayed = delayed_plant(p)
     tr = transition(*model, T)
     phi_m = np.array([[tr.p11, tr.p12], [tr.p21, tr.p22]])
     gamma_m = np.array([[tr.g1], [tr.g2]])

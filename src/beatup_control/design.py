@@ -220,6 +220,19 @@ def _controller(phi: np.ndarray, gamma: np.ndarray, k: np.ndarray, m: np.ndarray
     return control.ss(a, b, c_u.reshape(1, -1), d_u.reshape(1, -1), period)
 
 
+def delayed_plant(p: control.StateSpace) -> control.StateSpace:
+    """Return the discrete plant ``p`` behind a one-period transport delay of its input.
+
+    The state is ``[θ, θ', u_applied]``: the command enters the delay state and drives the
+    plant one period later; the output is ``[θ, θ']``.
+    """
+    a = np.zeros((3, 3))
+    a[:2, :2] = np.asarray(p.A)
+    a[:2, 2:3] = np.asarray(p.B)
+    return control.ss(a, np.array([[0.0], [0.0], [1.0]]),
+                      np.hstack([np.eye(2), np.zeros((2, 1))]), np.zeros((2, 1)), p.dt)
+
+
 def loop_transfer(beater: BeaterParams, design_: Design) -> control.StateSpace:
     """Return the loop transfer L(z) broken at the plant input, for negative feedback.
 
@@ -229,11 +242,7 @@ def loop_transfer(beater: BeaterParams, design_: Design) -> control.StateSpace:
     T = design_.period
     p = plant(beater, T)
     phi, gamma = np.asarray(p.A), np.asarray(p.B)
-    a = np.zeros((3, 3))
-    a[:2, :2] = phi
-    a[:2, 2:3] = gamma
-    delayed = control.ss(a, np.array([[0.0], [0.0], [1.0]]),
-                         np.hstack([np.eye(2), np.zeros((2, 1))]), np.zeros((2, 1)), T)
+    delayed = delayed_plant(p)
     ctrl = _controller(phi, gamma, np.asarray(design_.gain), np.asarray(
         design_.observer_gain).reshape(2, 2), T)
     return -ctrl * delayed
