@@ -161,7 +161,8 @@ def run_one(kind: str, ppm: float, condition: str, seconds: float,
                 sim = procs.start(node_command(SIM_MODULE, {'mode': 'realtime', **speed}), env)
                 errlog = Path(tmp) / 'responder.log'
                 cmd = ([sys.executable, str(REPO / 'bench' / 'loop_latency.py'), '--echo']
-                       if kind == 'echo' else node_command(CONTROLLER_MODULE, speed))
+                       if kind == 'echo' else node_command(
+                           CONTROLLER_MODULE, {**speed, **dict(args.set)}))
                 with open(errlog, 'w') as err:
                     resp = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=err)
                 procs.procs.append(resp)
@@ -190,6 +191,13 @@ def run_one(kind: str, ppm: float, condition: str, seconds: float,
                     loom_diag = dict(listener.loom)
                     codes = procs.stop()
             traces = load_traces(trace)
+            if args.keep is not None:
+                import shutil
+                dest = args.keep / f'{kind}-{ppm:g}-{condition}'
+                shutil.rmtree(dest, ignore_errors=True)
+                shutil.copytree(trace, dest)
+                (dest / 'impacts.json').write_text(json.dumps(
+                    [r._asdict() for r in listener.impacts]))
         finally:
             stop.set()
             listener.close()
@@ -285,6 +293,10 @@ def main(argv: list[str] | None = None) -> int:
                         metavar='NAME=VALUE', help='extra environment of every process')
     parser.add_argument('--out', type=Path, default=REPO / 'bench' / 'results' /
                         'realtime_quality')
+    parser.add_argument('--set', action='append', default=[], type=lambda s: s.split('=', 1),
+                        metavar='NAME=VALUE', help="a controller parameter (as the node's -p)")
+    parser.add_argument('--keep', type=Path, default=None, metavar='DIR',
+                        help='keep each run\'s traces and impacts under DIR (for analysis)')
     args = parser.parse_args(argv)
     rows = []
     for ppm in args.ppm:

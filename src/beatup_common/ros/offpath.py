@@ -19,6 +19,15 @@ the function runs in the node's own executor between two callbacks
 (``Executor.create_task``, which both the EventsExecutor and the SingleThreadedExecutor take
 from another thread), that is at a period boundary, never inside a period.
 
+Python runs one thread at a time (the GIL), so a second thread alone does not keep its work
+out of a period: a state that arrives while the off-path thread composes diagnostics waits
+for the interpreter. :class:`PeriodGate` times the off-path work instead: the control path
+calls :meth:`PeriodGate.period_done` when its period's work is done (the command or the state
+is out), and every off-path callback (timers and parameter services) first waits for the
+next such instant, :data:`GATE_TIMEOUT` at most (so nothing waits forever on a loop that is
+not running). Its work then runs in the idle part of the period, while the next message is
+still on its way; long work is cut into steps with :meth:`OffPath.yield_to_path` between.
+
 :class:`Handoff` is the control path's side: a bounded ``collections.deque``, appended by the
 control path and drained by the off-path thread. ``append`` and ``popleft`` are atomic under
 the GIL, so neither side ever waits on a lock held by the other (the pattern of
@@ -53,18 +62,57 @@ from rclpy.qos import qos_profile_parameters
 
 from beatup_common.ros.executors import make_executor
 
-__all__ = ['OffPath', 'Handoff', 'SWITCH_INTERVAL']
+__all__ = ['OffPath', 'Handoff', 'PeriodGate', 'SWITCH_INTERVAL', 'GATE_TIMEOUT']
 
 #: GIL switch interval [s] a process with an off-path thread runs with (CPython's default is
 #: 5 ms, longer than the loom's 3 ms watchdog): a control callback that needs the GIL while
 #: the off-path thread composes diagnostics gets it within this.
 SWITCH_INTERVAL = 5e-4
+#: Longest an off-path callback waits for the end of a period before it runs anyway [s].
+GATE_TIMEOUT = 0.005
+
+
+class PeriodGate:
+    """The instants the control path is idle: just after it has done a period's work.
+
+    The control path calls :meth:`period_done` (one ``threading.Event.set``, no lock held
+    by the other side); the off-path thread calls :meth:`wait` before each piece of work.
+    """
+
+    __slots__ = ('_event', 'period_done', 'timeout', 'waits', 'timeouts', 'running')
+
+    def __init__(self, timeout: float = GATE_TIMEOUT) -> None:
+        self._event = threading.Event()
+        self.period_done = self._event.set
+        """The control path's call: its period's work is done."""
+        self.timeout = timeout
+        self.waits = 0
+        """Waits so far."""
+        self.timeouts = 0
+        """Waits that ended at the timeout (no period ended meanwhile)."""
+        self.running = False
+        """True when the last wait ended at the end of a period (the loop runs)."""
+
+    def wait(self) -> bool:
+        """Wait for the next end of a period (``timeout`` at most); False on the timeout."""
+        event = self._event
+        event.clear()
+        self.waits += 1
+        if event.wait(self.timeout):
+            self.running = True
+            return True
+        self.timeouts += 1
+        self.running = False
+        return False
 
 
 class _RemoteParameterService(ParameterService):
-    """rclpy's parameter service for ``target``, its services created on ``host``."""
+    """rclpy's parameter service for ``target``, its services created on ``host``.
 
-    def __init__(self, target: Node, host: Node) -> None:  # noqa: D107
+    Each request is served at the end of a period of ``target``'s control path (``gate``).
+    """
+
+    def __init__(self, target: Node, host: Node, gate: PeriodGate) -> None:  # noqa: D107
         self._node_weak_ref = weakref.ref(target)
         base = target.get_fully_qualified_name()
         for srv, name, cb in (
@@ -76,7 +124,15 @@ class _RemoteParameterService(ParameterService):
                 (SetParameters, 'set_parameters', self._set_parameters_callback),
                 (SetParametersAtomically, 'set_parameters_atomically',
                  self._set_parameters_atomically_callback)):
-            host.create_service(srv, f'{base}/{name}', cb, qos_profile=qos_profile_parameters)
+            host.create_service(srv, f'{base}/{name}', _gated(gate, cb),
+                                qos_profile=qos_profile_parameters)
+
+
+def _gated(gate: PeriodGate, callback: Callable[..., Any]) -> Callable[..., Any]:
+    def serve(*args: Any) -> Any:
+        gate.wait()
+        return callback(*args)
+    return serve
 
 
 class Handoff:
@@ -117,6 +173,9 @@ class Handoff:
 class OffPath:
     """A node's off-path thread: parameter services, slow timers, calls back to the node.
 
+    Its timers and services run at the control path's idle instants (:attr:`gate`, see the
+    module docstring): the node calls ``offpath.gate.period_done()`` after each period.
+
     Parameters
     ----------
     node : Node
@@ -133,7 +192,9 @@ class OffPath:
             f'_{node.get_name()}_offpath', namespace=node.get_namespace(),
             context=node.context, start_parameter_services=False, enable_rosout=False,
             use_global_arguments=False)
-        self._parameters = _RemoteParameterService(node, self.helper)
+        self.gate = PeriodGate()
+        """The control path's idle instants; the node calls ``gate.period_done()``."""
+        self._parameters = _RemoteParameterService(node, self.helper, self.gate)
         self.executor = make_executor(node.context)  # the EventsExecutor: light to wake
         self.executor.add_node(self.helper)
         self._stop = threading.Event()
@@ -151,14 +212,16 @@ class OffPath:
     def create_timer(self, period: float, callback: Callable[[], None]) -> Any:
         """Return a steady-clock timer running ``callback`` (a node's method) off the path."""
         method = weakref.WeakMethod(callback)  # type: ignore[arg-type]
-        stop = self._stop
+        stop, gate = self._stop, self.gate
 
         def tick() -> None:
-            fn = method()
-            if fn is None:
+            if method() is None:
                 stop.set()
                 return
-            fn()
+            gate.wait()
+            fn = method()
+            if fn is not None:
+                fn()
 
         return self.helper.create_timer(period, tick, clock=self._steady)
 
@@ -166,8 +229,23 @@ class OffPath:
         """Destroy a timer made by :meth:`create_timer`."""
         self.helper.destroy_timer(timer)
 
-    def call_soon(self, fn: Callable[[], None]) -> None:
-        """Run ``fn`` in the node's executor between two callbacks (at once without one)."""
+    def yield_to_path(self) -> None:
+        """From the off-path thread: wait for the next end of a period (a no-op elsewhere).
+
+        Work longer than a period's idle part calls this between its steps.
+        """
+        if self.in_thread():
+            self.gate.wait()
+
+    def call_soon(self, fn: Callable[[], None], *, unless_running: bool = False) -> None:
+        """Run ``fn`` in the node's executor between two callbacks (at once without one).
+
+        ``unless_running``: nothing is scheduled while the control path runs (the last gate
+        wait ended at the end of a period): the caller's control path runs ``fn``'s work
+        itself at its next period (a queue it checks), without an executor task.
+        """
+        if unless_running and self.gate.running:
+            return
         node = self._node()
         executor = None if node is None else node.executor
         if executor is None:

@@ -123,7 +123,7 @@ _RUNNING = int(Flags.RUNNING)
 #: Handoff markers: forget the per-pick log (a new time line), or the log and the timing.
 _RESET_LOG, _RESET_ALL = 'reset_log', 'reset_all'
 #: How often the off-path thread drains the handoff [s].
-_DRAIN_PERIOD = 0.02
+_DRAIN_PERIOD = 0.005
 _POOL: Any = None
 
 
@@ -270,6 +270,7 @@ class BeatupControllerNode(LifecycleNode):
                 and self._params['node'].design_worker == 'process' else None)
         if pool is not None:
             ok, result = pool.submit(_design_in_worker, beater, feedback).result()
+            offpath.yield_to_path()  # what follows (install, log) in an idle part of a period
             if not ok:
                 raise DesignRefused(result)
             return result
@@ -287,7 +288,7 @@ class BeatupControllerNode(LifecycleNode):
                 and cached is not None):
             self._log_report(cached[2].report, 're-designed')  # here, not on the path
         self._changes.append((old, new, cached))
-        offpath.call_soon(self._apply_changes)
+        offpath.call_soon(self._apply_changes, unless_running=True)
 
     def _apply_changes(self) -> None:
         changes = self._changes
@@ -491,11 +492,11 @@ class BeatupControllerNode(LifecycleNode):
         horizon = ctl.forecast(self._horizon) if self._horizon else ()
         self._last_torque = cmd.torque
         self._last_horizon = horizon
-        self._publish_command(msg.header.stamp, cmd.torque, horizon)
         # Everything else off the path: reference, per-pick log, timing (RealtimePublisher).
         self._handoff.append((stamp_ns, t, state.beater_position, state.beater_velocity,
                               state.shaft_position, cmd, t_in, time.perf_counter(),
                               0 if clock.ros_time_is_active else time.time_ns()))
+        self._publish_command(msg.header.stamp, cmd.torque, horizon)
 
     def _drain(self) -> None:
         """Off the path: publish the references, keep the log and the timing statistics."""
@@ -549,6 +550,8 @@ class BeatupControllerNode(LifecycleNode):
         With sim time a pause is no fault: the flag only lets the next state start a new
         time line (a restarted lockstep loom); nothing is counted, logged or published.
         """
+        if self._changes:
+            self._apply_changes()  # one accepted while the loop stopped (no period took it)
         if self._watch is None or self.controller is None or self._quiet:
             return
         p: ControllerNodeParams = self._params['node']
@@ -583,6 +586,9 @@ class BeatupControllerNode(LifecycleNode):
             self._effort.data[0] = torque
             self._effort_pub.publish(self._effort)
         self.commands_published += 1
+        offpath = self.offpath
+        if offpath is not None:
+            offpath.gate.period_done()  # the off-path work may run now, until the next state
 
     def _on_impact(self, msg: Float64MultiArray) -> None:
         ctl = self.controller
@@ -608,6 +614,13 @@ class BeatupControllerNode(LifecycleNode):
 
     def diagnostics(self) -> Any:
         """Return the node's DiagnosticStatus: level, design report, metrics, timing."""
+        return self._status(*self._diagnostic_values())
+
+    def _status(self, level: str, message: str, values: dict[str, Any]) -> Any:
+        return diagnostic_status(self.get_fully_qualified_name(), level, message, values,
+                                 hardware_id=_HARDWARE_ID)
+
+    def _diagnostic_values(self) -> tuple[str, str, dict[str, Any]]:
         ctl = self.controller
         p: ControllerNodeParams = self._params['node']
         values: dict[str, Any] = {'lifecycle': self.lifecycle_state}
@@ -652,6 +665,8 @@ class BeatupControllerNode(LifecycleNode):
                 'tracking_rms [rad]': float(last.tracking_rms[-1]),
                 'torque_peak [N*m]': float(last.torque_peak[-1]),
             })
+        c50, c99 = self._compute.percentiles(50, 99)
+        l50, l99 = self._latency.percentiles(50, 99)
         values.update({
             'picks_measured': self._log.picks_done,
             'commands_published': self.commands_published,
@@ -661,27 +676,29 @@ class BeatupControllerNode(LifecycleNode):
             'missed_periods': self.missed_periods,
             'resyncs': self.resyncs,
             'stale_events': self.stale_events,
-            'compute_p50 [us]': self._compute.percentile(50),
-            'compute_p99 [us]': self._compute.percentile(99),
-            'latency_p50 [us]': self._latency.percentile(50),
-            'latency_p99 [us]': self._latency.percentile(99),
+            'compute_p50 [us]': c50,
+            'compute_p99 [us]': c99,
+            'latency_p50 [us]': l50,
+            'latency_p99 [us]': l99,
         })
         values.update(self.rejections.key_values())
         if level == 'OK' and self.rejections.total:
             values['last_rejection'] = str(self.rejections.last)
-        return diagnostic_status(self.get_fully_qualified_name(), level, message, values,
-                                 hardware_id=_HARDWARE_ID)
+        return level, message, values
 
     def _on_diagnostics(self) -> None:
-        """Off the path: compose and publish the status."""
-        pub = self._diag_pub
-        if self._timer is None or pub is None:
+        """Off the path: compose and publish the status, in three idle parts of periods."""
+        pub, offpath = self._diag_pub, self.offpath
+        if self._timer is None or pub is None or offpath is None:
             return  # a tick queued before cleanup destroyed the timer
         self._drain()  # the log and timing up to now
+        offpath.yield_to_path()
         try:
-            array = DiagnosticArray(status=[self.diagnostics()])
+            composed = self._diagnostic_values()
         except RuntimeError:  # a dict resized by the control path meanwhile: next tick
             return
+        offpath.yield_to_path()
+        array = DiagnosticArray(status=[self._status(*composed)])
         array.header.stamp = self.get_clock().now().to_msg()
         try:
             pub.publish(array)

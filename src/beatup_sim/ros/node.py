@@ -208,6 +208,9 @@ class LoomSimNode(Node):
         # atomic, so neither thread waits for the other).
         self._changes: deque[tuple[dict[str, Any], dict[str, Any]]] = deque()
         self.offpath = OffPath(self)
+        # The end of each period's work: the off-path thread's diagnostics and parameter
+        # services run then, in the idle part of the period.
+        self._period_done = self.offpath.gate.period_done
         self._diagnostics_timer = self.offpath.create_timer(
             1.0 / p.diagnostics_rate, self._on_diagnostics)
         if self._lockstep:
@@ -358,6 +361,7 @@ class LoomSimNode(Node):
                 self.state_stamp_ns = self._stamp_ns()
             self._held_cmd = self._latest
         self._last_step_wall_ns = time.monotonic_ns()
+        self._period_done()
 
     def _on_command(self, msg: JointState) -> None:
         if self._held_for_good:
@@ -412,6 +416,7 @@ class LoomSimNode(Node):
             # A dropped state gets no answer: its period passes with the command held.
             self._step_lockstep()
         self._last_step_wall_ns = self._last_command_wall_ns
+        self._period_done()
 
     def _step_lockstep(self) -> None:
         """Lockstep: step one period with what the drive holds (or its brake)."""
@@ -433,6 +438,8 @@ class LoomSimNode(Node):
         """Lockstep: publish the awaited state again when nothing stepped for a while."""
         if self._held_for_good:
             return
+        if self._changes:
+            self._apply_changes()  # one accepted while nothing stepped
         if self._k == self._resend_mark:
             if self.clock_publisher is not None:
                 self.clock_publisher.publish(self._clock_msg)
@@ -454,7 +461,7 @@ class LoomSimNode(Node):
             self._apply(old, new)
             return
         self._changes.append((old, new))
-        offpath.call_soon(self._apply_changes)
+        offpath.call_soon(self._apply_changes, unless_running=True)
 
     def _apply_changes(self) -> None:
         changes = self._changes
@@ -565,6 +572,9 @@ class LoomSimNode(Node):
         self._rtf_mark = (wall, self._k)
         status = self.diagnostics()
         self._reported_rejections = self.rejections.total
+        offpath = self.offpath
+        if offpath is not None:
+            offpath.yield_to_path()  # composed in one idle part of a period, sent in the next
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
         self.diagnostics_publisher.publish(array)
