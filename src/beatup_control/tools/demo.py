@@ -390,9 +390,11 @@ def _worker(args: argparse.Namespace, mode: str, bag: Path, domain: int, done: A
 
 
 def run_all(args: argparse.Namespace, bags: list[Path]) -> list[dict[str, Any]]:
-    """Run the scenarios of :data:`MODES` side by side, one process and domain each.
+    """Run the scenarios of :data:`MODES`, one process and domain each.
 
-    The two runs share nothing, so on a machine with two cores they take the time of one.
+    In lockstep side by side: the two runs share nothing, so on a machine with two cores
+    they take the time of one. In realtime one after the other: each loop has the machine's
+    cores to itself, as a loom has its controller's computer.
     """
     mp = multiprocessing.get_context('spawn')
     base = int(os.environ.get('ROS_DOMAIN_ID', '0'))
@@ -403,12 +405,17 @@ def run_all(args: argparse.Namespace, bags: list[Path]) -> list[dict[str, Any]]:
     workers = [mp.Process(target=_worker, args=(args, mode, bag, 1 + (base + i) % 200, d,
                                                   results), daemon=True)
                for i, (mode, bag, d) in enumerate(zip(MODES, bags, dones))]
-    for w in workers:
-        w.start()
+    waiting = list(workers)
+    if not args.realtime:
+        for w in waiting:
+            w.start()
+        waiting = []
     progress = Progress(list(MODES), args.picks)
     got: dict[str, dict[str, Any]] = {}
     errors = []
     while len(got) + len(errors) < len(workers):
+        if waiting and len(got) + len(errors) == len(workers) - len(waiting):
+            waiting.pop(0).start()  # realtime: the next run once the last has ended
         progress.update([d.value for d in dones])
         try:
             mode, counts, error = results.get(timeout=0.1)
