@@ -294,3 +294,24 @@ def test_a_participant_with_the_profile_maps_no_shared_memory(choice, segments):
                           text=True, timeout=60, check=True)
     count = int(done.stdout.split('fastrtps segments:')[1].split()[0])
     assert (count > 0) == segments, done.stdout
+
+
+
+def test_yield_cpu_raises_the_niceness_and_refuses_out_of_range():
+    """The tools beside the loop run nicer; any process may do that without privileges."""
+    code = ('import os; from beatup_common.realtime import yield_cpu; b = os.nice(0); '
+            'print(yield_cpu(7), os.nice(0) - b, yield_cpu(20), os.nice(0) - b)')
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         timeout=60, env={**os.environ, 'PYTHONPATH': str(ROOT / 'src')})
+    first, raised, refused = out.stdout.split(' ', 2)
+    assert (first, int(raised)) == ('None', 7), out
+    assert refused.startswith('--nice 20 is not in [0, 19]') and refused.split()[-1] == '7'
+
+
+def test_record_and_monitor_default_to_yielding_the_cpu():
+    from beatup_common.realtime import TOOL_NICE
+    from beatup_control.tools import monitor, record
+    assert record._parser().parse_args([]).nice == TOOL_NICE == 10
+    with pytest.raises(SystemExit) as exit_:
+        monitor.main(['--nice', '25'])  # refused before any ROS work
+    assert exit_.value.code == 2

@@ -27,7 +27,8 @@ from beatup_common.schema import param
 
 __all__ = ['MCL_CURRENT', 'MCL_FUTURE', 'MAX_PRIORITY', 'MAX_CPU', 'RealtimeRequest', 'Outcome',
            'Syscalls', 'thread_priority_param', 'cpu_affinity_param', 'lock_memory_param',
-           'threads', 'apply', 'fifo_permitted', 'current']
+           'threads', 'apply', 'fifo_permitted', 'current', 'TOOL_NICE', 'add_nice_argument',
+           'yield_cpu']
 
 MCL_CURRENT, MCL_FUTURE = 1, 2  # <sys/mman.h> on Linux
 
@@ -179,6 +180,36 @@ def apply(request: RealtimeRequest, tids: list[int] | None = None,
 
 def _cpus_text(cpus: Any) -> str:
     return ','.join(map(str, sorted(cpus)))
+
+
+#: Niceness the beside-the-loop tools (``beatup_record``, ``beatup_monitor``) run at by
+#: default: on a machine with few cores their work waits for the loom's and the
+#: controller's, which are at 0. A recorder loses nothing by waiting: the kernel's socket
+#: buffers and its reader's history (``--depth``) hold what arrives meanwhile.
+TOOL_NICE = 10
+
+
+def add_nice_argument(parser: Any) -> None:
+    """Add ``--nice N`` (default :data:`TOOL_NICE`) to a tool's argparse parser."""
+    parser.add_argument('--nice', type=int, default=TOOL_NICE, metavar='N',
+                        help='raise this process\'s niceness by N (0 to 19), so that the loom '
+                             'and the controller get the CPU first (default: %(default)s; 0: '
+                             'as started)')
+
+
+def yield_cpu(increment: int) -> str | None:
+    """Raise this process's niceness by ``increment`` (0 to 19); the refusal, or None.
+
+    Any process may lower its own priority; nothing needs privileges here.
+    """
+    if not 0 <= increment <= 19:
+        return f'--nice {increment!r} is not in [0, 19]'
+    if increment:
+        try:
+            os.nice(increment)
+        except OSError as err:  # pragma: no cover - not seen on Linux for an increase
+            return f'niceness not raised: {err.strerror}'
+    return None
 
 
 def fifo_permitted(priority: int = 1) -> bool:

@@ -29,6 +29,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from beatup_common.interfaces import DIAGNOSTICS, IMPACT, JOINT_STATES, QOS, decode_impact
+from beatup_common.realtime import add_nice_argument, yield_cpu
 from beatup_common.ros.executors import run_node
 from beatup_sim.model import TWO_PI
 
@@ -143,7 +144,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--rate', type=float, default=4.0, help='refreshes per second')
     parser.add_argument('--duration', type=float, default=0.0,
                         help='exit after this many seconds (0: until Ctrl-C)')
+    add_nice_argument(parser)
     args = parser.parse_args(remove_ros_args(argv)[1:])
+    refused = yield_cpu(args.nice)
+    if refused:
+        parser.error(refused)
 
     def make_node() -> LoomMonitor:
         node = LoomMonitor()

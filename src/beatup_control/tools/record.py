@@ -87,6 +87,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from beatup_common import dds
 from beatup_common import interfaces as contract
+from beatup_common.realtime import add_nice_argument, yield_cpu
 from beatup_common.ros.executors import make_executor
 from beatup_control.tools.bagrepair import BagRepairError, ReindexResult, lock_recording, reindex
 
@@ -595,6 +596,7 @@ def _parser() -> argparse.ArgumentParser:
                         help='mcap: write the open chunk to the file at least this often, '
                              'which bounds what a SIGKILL loses (default: '
                              f'{CHUNK_INTERVAL:g}; chunks are also written at 1 MiB)')
+    add_nice_argument(parser)
     parser.add_argument('--reindex', type=Path, metavar='BAG', default=None,
                         help='do not record: make the MCAP bag folder BAG, left unclosed by '
                              'a killed recorder, a whole bag again (the equivalent of ros2 '
@@ -645,6 +647,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(remove_ros_args(argv)[1:])
     if args.reindex is not None:
         return _reindex_main(args.reindex)
+    refused = yield_cpu(args.nice)
+    if refused:
+        print(f'beatup_record: {refused}', file=sys.stderr)
+        return 2
     output = args.output or Path(
         datetime.datetime.now().strftime('rosbag2_%Y_%m_%d-%H_%M_%S'))
     if output.exists():
