@@ -52,7 +52,7 @@ from beatup_control.controller import BeatupController
 from beatup_control.law import held_feedforward, zoh_predict
 from beatup_control.offline import model_substeps
 from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
-from beatup_control.profile import DrrdGenerator, RefPoint, Segment
+from beatup_control.profile import RISE_LEAD, DrrdGenerator, RefPoint, Segment
 from beatup_sim.model import BeaterParams, ImpactRecord, LoomModel, ShaftParams
 
 __all__ = ['BatchRun', 'run_batch', 'segment_pieces', 'PieceTable']
@@ -394,7 +394,7 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
             th, om = th_hat, om_hat
         # advance(): only looms with something to do call their generator.
         t_r0 = stamp + (angles[0] - angle) / speed
-        need = (stage == 1) & (t_r0 <= stamp + 2.0 * T) | (k == 0)  # k = 0: choose the pick
+        need = (stage == 1) & (t_r0 <= stamp + RISE_LEAD * T) | (k == 0)  # k = 0: the pick
         need |= (stage == 2) & (stamp >= rise_t1)
         need |= (stage == 3) & (stamp >= ret_t1)
         need |= has_over & (stamp >= over_t1)

@@ -46,6 +46,7 @@ from beatup_sim.model import TWO_PI, BeaterParams
 __all__ = [
     'RefPoint', 'InfeasibleProfile', 'Segment', 'NominalDrrd', 'DrrdGenerator', 'plan',
     'nominal_drrd', 'window_durations', 'feedforward', 'max_shaft_speed', 'STAGES',
+    'RISE_LEAD',
 ]
 
 #: Slack allowed between a planned duration and its window [s] (rounding of Ruckig's time).
@@ -56,6 +57,14 @@ _REJOIN_STEP = 0.025
 _REJOIN_TRIES = 12
 #: ... and the first one met is refined by this many bisections towards the last one missed.
 _REJOIN_REFINE = 2
+#: The rise of a pick is planned this many control periods before it starts (at least two:
+#: the torque up to the next period is committed). The controller's forecast of the next
+#: commands (:meth:`BeatupController.forecast`, the ``command_horizon`` entries of each
+#: command) reaches ``horizon + 2`` periods ahead: with the rise planned this early a
+#: forecast of up to 10 entries sees the rise begin instead of more dwell. At the fastest
+#: feasible speed (about 690 ppm, 87 periods a pick) the plan still comes after the pick's
+#: start (phase 0.15 - 12/87 > 0), where the pick-to-pick map takes its section.
+RISE_LEAD = 12
 #: Stages of the generator, in order of a pick.
 STAGES = ('idle', 'wait', 'rise', 'return', 'stop')
 _IDLE, _WAIT, _RISE, _RETURN, _STOP = range(5)
@@ -491,7 +500,7 @@ class DrrdGenerator:
                 return False
             a_r0, a_r1, a_ret = self._angles
             t_r0 = t + (a_r0 - shaft_angle) / shaft_speed
-            if t_r0 <= t + 2.0 * self._period:
+            if t_r0 <= t + RISE_LEAD * self._period:
                 # The torque up to t + T is committed: the rise starts at t + T at the earliest.
                 late = self._start_rise(t, max(t_r0, t + self._period), shaft_angle,
                                         shaft_speed)
