@@ -13,6 +13,7 @@ from beatup_control.metrics import GOALS, goals
 from beatup_control.offline import run
 from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_control.tools.offline_cli import main
+from beatup_sim.faults import GapInjector
 from beatup_sim.model import BeaterParams, LoomModel, ShaftParams
 
 NOMINAL = BeaterParams()
@@ -51,11 +52,100 @@ def test_one_pick_of_exact_data_fits_the_truth():
                            LearningParams(learning_gain=1.0))
     feed(learner, free_motion(HEAVY, picks=2))
     j, c, k = learner.last_fit
-    # the regression is the physics (trapezoid ∫θ dt, 1e-4 of the torque term)
-    assert j == pytest.approx(HEAVY.inertia, rel=1e-3)
-    assert k == pytest.approx(HEAVY.shaft_stiffness, rel=1e-3)
-    assert c == pytest.approx(HEAVY.damping, abs=2e-3)
+    # the regression is the physics: the trapezoid ∫θ dt holds K T²/12 of the J column
+    # (2.5e-6 kg m², 1.3e-4 of this J), which the fit adds back; what is left is O(T⁴)
+    assert j == pytest.approx(HEAVY.inertia, rel=1e-6)
+    assert k == pytest.approx(HEAVY.shaft_stiffness, rel=1e-6)
+    assert c == pytest.approx(HEAVY.damping, rel=1e-4)
     assert learner.estimate == pytest.approx(learner.last_fit)  # λ = 1: in one pick
+
+
+def substituted(beater, picks=2, samples=200, every=17, seed=1):
+    """Free motion where the drive applies 2 N·m more than commanded one period in ``every``.
+
+    Returns (θ, θ', command, reported effort over the period that ended at the state).
+    """
+    model = LoomModel(dataclasses.replace(beater, fell_position=1.5, max_displacement=1.5),
+                      ShaftParams(), T / 2)
+    rng = np.random.default_rng(seed)
+    n = picks * samples
+    u = 5.0 * np.sin(2 * np.pi * 7 * T * np.arange(n)) + rng.normal(0, 1.0, n)
+    states, effort = [], math.nan
+    for k in range(n):
+        states.append((model.theta, model.omega, u[k], effort))
+        applied = u[k] + (2.0 if k % every == every - 1 else 0.0)
+        model.step(applied)
+        model.step(applied)
+        effort = model.applied_torque
+    return states
+
+
+def test_periods_the_loom_did_not_apply_the_command_are_left_out():
+    """The drive applies something else now and then: the reported effort tells."""
+    fits = {}
+    for reported in (False, True):
+        learner = ModelLearner(NOMINAL.inertia, NOMINAL.damping, NOMINAL.shaft_stiffness, T,
+                               LearningParams(learning_gain=1.0))
+        for k, (th, om, u, effort) in enumerate(substituted(HEAVY)):
+            learner.pick(k // 200, 31.4, True)
+            learner.sample(th, om, u, True, effort if reported else math.nan)
+        learner.pick(2, 31.4, True)
+        fits[reported] = learner.last_fit, learner.periods_substituted
+    (j_own, _, _), n_own = fits[False]
+    (j_rep, c_rep, k_rep), n_rep = fits[True]
+    # regressed on its own commands the fit is off by far more than the data's error ...
+    assert abs(j_own / HEAVY.inertia - 1) > 1e-3 and n_own == 0
+    # ... on the reported effort, the substituted periods are out and the fit is exact
+    assert n_rep == 23  # periods 16, 33, ..., 390: one in 17 of the 399 the learner saw
+    assert j_rep == pytest.approx(HEAVY.inertia, rel=1e-6)
+    assert k_rep == pytest.approx(HEAVY.shaft_stiffness, rel=1e-6)
+
+
+def test_a_reported_effort_equal_to_the_command_changes_nothing():
+    """The topic_based_ros2_control convention (no effort) and an exact report: same bits."""
+    states = free_motion(HEAVY, picks=2)
+    out = []
+    for reported in (False, True):
+        learner = ModelLearner(NOMINAL.inertia, NOMINAL.damping, NOMINAL.shaft_stiffness, T,
+                               LearningParams())
+        previous = math.nan
+        for k, (th, om, u) in enumerate(states):
+            learner.pick(k // 200, 31.4, True)
+            learner.sample(th, om, u, True, previous if reported else math.nan)
+            previous = u
+        learner.pick(2, 31.4, True)
+        out.append((learner.last_fit, learner.estimate, learner.periods_substituted))
+    assert out[0] == out[1] and out[0][2] == 0
+
+
+@pytest.mark.parametrize('horizon, min_bias', [(0, 0.05), (5, 0.05)])
+def test_lost_commands_bias_the_regression_on_own_commands_not_on_the_reported(
+        horizon, min_bias):
+    """Offline lockstep loop, 5 commands lost every 97: forecast entries, hold and brake.
+
+    Horizon 0: the drive holds the last command, then brakes (command_timeout 3 ms);
+    horizon 5: it applies the forecast entries. Regressed on its own commands the learned J
+    is off by ``min_bias`` or more in the worst pick from pick 10 on (measured: 27 % and
+    19 %; a forecast does not foresee an impact's re-plan); on the torque the loom reports,
+    the substituted periods are left out and J is exact to 1e-6 in every pick (measured:
+    6e-9).
+    """
+    shaft = ShaftParams(picks_per_minute=300.0, run_up_time=0.0)
+    worst = {}
+    for reported in (False, True):
+        models = {}
+
+        def hook(k, ctrl, model, models=models):
+            models[model.shaft.pick] = ctrl.model[0]
+        r = run(NOMINAL, shaft, picks=30, horizon=horizon, lose=GapInjector(5, 97, start=500),
+                report_effort=reported, hook=hook)
+        worst[reported] = max(abs(j / NOMINAL.inertia - 1) for n, j in models.items()
+                              if n >= 10)
+        assert r.learning['picks_learned'] >= 25
+        if reported:
+            assert r.learning['periods_substituted'] > 0
+    assert worst[False] > min_bias
+    assert worst[True] < 1e-6
 
 
 def test_the_error_shrinks_by_one_minus_the_gain_each_pick():

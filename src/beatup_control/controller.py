@@ -19,9 +19,11 @@ API
 ``stop()``
     From the next :meth:`update`, a jerk-limited Ruckig stop to rest at ``back_position``, then
     zero torque (:attr:`stopped`).
-``update(stamp, theta, omega, shaft_angle, shaft_speed) -> Command``
+``update(stamp, theta, omega, shaft_angle, shaft_speed, effort=nan) -> Command``
     Once per state message (state k, stamp in seconds); returns the command answering it, to
-    be applied over the period starting at state k+1 (docs/CONTRACT.md).
+    be applied over the period starting at state k+1 (docs/CONTRACT.md). ``effort``: the
+    torque the loom reports it applied over the period that ended at state k, for the
+    learning (NaN: not reported).
 ``skip(periods)``
     States that never arrived (lost messages): the estimate is carried over the gap with the
     command the drive held through it, so the next update compares the measurement with a
@@ -441,7 +443,7 @@ class BeatupController:
     # -- the hot path -----------------------------------------------------------------
 
     def update(self, stamp: float, theta: float, omega: float, shaft_angle: float,
-               shaft_speed: float) -> Command:
+               shaft_speed: float, effort: float = math.nan) -> Command:
         """Return the command answering the state at ``stamp`` [s].
 
         Parameters
@@ -452,6 +454,12 @@ class BeatupController:
             Measured beater angle [rad] and velocity [rad/s].
         shaft_angle, shaft_speed : float
             Unwrapped main-shaft angle [rad] and speed [rad/s].
+        effort : float
+            The torque the loom reports it applied over the period that ended at this state
+            [N·m] (``effort`` of the beater joint); NaN when it reports none. Only the
+            learning reads it: a period whose torque was not the command sent for it (a
+            forecast entry, an older command held, the brake) is left out of the regression
+            (:mod:`beatup_control.learning`).
 
         """
         law = self._law
@@ -544,7 +552,7 @@ class BeatupController:
             # The period that ended at this state was free motion: running, no impact taken,
             # away from the fell. law.applied is the torque held over the next period.
             learner.sample(theta, omega, law.applied, state == 'running' and not (
-                flags & _IMPACT) and theta < self._fell_guard)
+                flags & _IMPACT) and theta < self._fell_guard, effort)
         torque = law.command(rp, rv, ff)
         if law.saturated:
             flags |= _SATURATED

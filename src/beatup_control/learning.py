@@ -2,17 +2,33 @@
 
 The controller is told J, c and K (its own node block, or the shared defaults); a real loom
 differs. Between impacts the beater obeys ``J θ'' + c θ' + K θ = u`` exactly, with the torque
-``u`` known to the controller (its own previous command, held over each period). Integrated
-over a window of ``m`` periods from state ``i`` to state ``i + m``:
+``u`` held over each period. Integrated over a window of ``m`` periods from state ``i`` to
+state ``i + m``:
 
     J (θ'[i+m] - θ'[i]) + c (θ[i+m] - θ[i]) + K ∫θ dt = T Σ u
 
-with ``∫θ dt`` by the trapezoid rule over each period (error ``T³ θ''/12`` a period, 1e-4 of
-the torque term at 1 kHz). Each window is one row of a linear regression in ``p = (J, c, K)``,
-whatever the controller did: the fit does not depend on the estimate in use, so learning and
-control do not chase each other. Windows that hold an impact (a sample within
-``learning_fell_margin`` of the fell, or a period the controller took an impact in) are left
-out; longer windows average the velocity noise (``θ'`` enters as a difference).
+with ``∫θ dt`` by the trapezoid rule over each period. Within a period θ is smooth (u is
+held), so the rule's error is exactly ``T²/12 (θ'[end] - θ'[start])`` to order ``T⁴``
+(Euler-Maclaurin), and summed over a window ``T²/12 (θ'[i+m] - θ'[i])``: the ``K ∫θ dt``
+column carries ``K T²/12`` times the ``J`` column, and the least-squares J comes out
+``K T²/12`` low (2.5e-6 kg·m², 0.017 % of the default J at 1 kHz), whatever the motion. The
+fit adds it back (:meth:`ModelLearner._learn`); what remains is of order ``T⁴ K²/J``
+(1e-8 of J). Each window is one row of a linear regression in ``p = (J, c, K)``, whatever the
+controller did: the fit does not depend on the estimate in use, so learning and control do
+not chase each other. Windows that hold an impact (a sample within ``learning_fell_margin``
+of the fell, or a period the controller took an impact in) are left out; longer windows
+average the velocity noise (``θ'`` enters as a difference).
+
+**The torque applied.** ``u`` of a period is the torque the loom reports it applied over it
+(``effort`` of the beater joint in ``joint_states``, docs/CONTRACT.md) and, when the loom
+reports none (the plain topic_based_ros2_control convention), the controller's own command
+for it. A period whose reported torque differs from the command the controller sent for it
+by more than :data:`EFFORT_TOLERANCE` was not the controller's command (a late command made
+the drive apply a forecast entry or hold an older command, the watchdog braked, the drive
+clipped at a lower limit): the window restarts after it, so no row holds it
+(``periods_substituted`` counts them). Such a period is not regressed on its reported torque
+either: under the brake the torque changes within the period and the report is its last
+model step's.
 
 **Pick to pick** (the lifted model): at the end of each pick the normal equations of the
 pick's windows give the least-squares fit ``p̂_n``; the estimate moves a fraction λ
@@ -46,6 +62,13 @@ __all__ = ['ModelLearner']
 
 #: A pick's shaft speed may vary by this fraction and still count as steady.
 SPEED_TOLERANCE = 1e-3
+#: Largest difference [N·m] between the torque the loom reports applied over a period and the
+#: command sent for it that still counts as that command. The loom applies the float64 it was
+#: sent (clipped to its limit), so agreement is exact; 1e-4 N·m is 20 times a float32
+#: rounding at the 40 N·m limit (a drive passing the torque through single precision), and a
+#: difference that small left in every period biases a window's torque impulse by 1e-5 of a
+#: 10 N·m torque. A forecast entry or a brake differs by far more (docs/control.md).
+EFFORT_TOLERANCE = 1e-4
 #: Fewest regression windows for a pick's fit.
 MIN_ROWS = 20
 #: Smallest determinant of the normal equations scaled to a unit diagonal that is accepted
@@ -76,6 +99,8 @@ class ModelLearner:
         """Picks whose fit moved the estimate."""
         self.picks_frozen = 0
         """Picks left out (speed change, lost states, too few windows, ill-conditioned)."""
+        self.periods_substituted = 0
+        """Periods left out because the loom applied something other than the command."""
         self.last_fit: tuple[float, float, float] = (math.nan, math.nan, math.nan)
         """The last pick's least-squares fit (J, c, K)."""
         self.reset()
@@ -134,16 +159,29 @@ class ModelLearner:
         """Start a new window: the free motion was interrupted (an impact, a state not taken)."""
         self._clear_window()
 
-    def sample(self, theta: float, omega: float, applied: float, valid: bool) -> None:
+    def sample(self, theta: float, omega: float, applied: float, valid: bool,
+               effort: float = math.nan) -> None:
         """Take the measured state and the torque about to be applied over the next period.
 
-        ``valid``: the period that ended at this state was free motion (no impact in it,
-        not near the fell, the controller running).
+        ``applied``: the controller's command for the next period. ``valid``: the period
+        that ended at this state was free motion (no impact in it, not near the fell, the
+        controller running). ``effort``: the torque the loom reports it applied over the
+        period that ended at this state [N·m], NaN when it reports none (the controller's
+        own command is then taken as applied).
         """
         if not valid:
             self._restart_window()
             return
         th, om = self._th, self._om
+        if th:
+            u = self._u_last
+            if effort == effort:  # reported (not NaN)
+                if abs(effort - u) > EFFORT_TOLERANCE:
+                    # Not the controller's command: no row holds this period.
+                    self.periods_substituted += 1
+                    self._restart_window()
+                else:
+                    u = effort
         if not th:  # a clean state: a window starts here
             self._theta_last, self._u_last = theta, applied
             th.append(theta)
@@ -152,7 +190,7 @@ class ModelLearner:
         T = self._T
         area, imp = self._area, self._imp
         area.append(0.5 * T * (self._theta_last + theta))
-        imp.append(T * self._u_last)
+        imp.append(T * u)
         th.append(theta)
         om.append(omega)
         self._theta_last, self._u_last = theta, applied
@@ -213,7 +251,9 @@ class ModelLearner:
         x0 = (y0 * (1.0 - c * c) - a * (y1 - c * y2) + b * (c * y1 - y2)) / det
         x1 = ((y1 - c * y2) - y0 * (a - b * c) + b * (a * y2 - b * y1)) / det
         x2 = ((y2 - c * y1) - a * (a * y2 - b * y1) + y0 * (a * c - b)) / det
-        fit = (x0 / d0, x1 / d1, x2 / d2)
+        # The trapezoid ∫θ dt holds K T²/12 of the J column (module docstring): add it back.
+        K = x2 / d2
+        fit = (x0 / d0 + K * self._T * self._T / 12.0, x1 / d1, K)
         self.last_fit = fit
         lam = self._params.learning_gain
         est = [e + lam * (f - e) for e, f in zip(self.estimate, self.last_fit)]
@@ -246,4 +286,5 @@ class ModelLearner:
             'learning last fit (J c K)': f'{fj:.6g} {fc:.6g} {fk:.6g}',
             'learning picks learned': str(self.picks_learned),
             'learning picks frozen': str(self.picks_frozen),
+            'learning periods substituted': str(self.periods_substituted),
         }

@@ -132,7 +132,8 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
         lose: Callable[[int], bool] | None = None, command_timeout: float = 0.003,
         safe_torque: float = 0.0, safe_damping: float = 5.0,
         controller_beater: BeaterParams | None = None, learning: LearningParams | None = None,
-        hook: Callable[[int, BeatupController, LoomModel], None] | None = None) -> Run:
+        hook: Callable[[int, BeatupController, LoomModel], None] | None = None,
+        report_effort: bool = True) -> Run:
     """Run the loop until the shaft has completed ``picks`` picks.
 
     The last sample recorded is the first state of pick ``picks``, so the metrics see
@@ -174,6 +175,11 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
     hook : callable, optional
         Called as ``hook(k, controller, model)`` before each state k is read: a scenario's
         events (a stop, a restart, a speed change) act on the controller and the loom here.
+    report_effort : bool
+        Hand the controller the torque the loom applied over the period that ended at each
+        state (the ``effort`` of ``joint_states``: the model's last step), as the loom node
+        reports it (True), or nothing (False: a loom that reports no effort; the learning then
+        takes its own commands as applied).
     horizon : int
         Forecast entries each command carries (:meth:`BeatupController.forecast`), as the
         controller node's ``command_horizon``: over a lost state or command the drive applies
@@ -217,6 +223,7 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
     forecast = ctrl.forecast
     lost = 0
     k = 0
+    nan = math.nan
     shown = -1
     update = ctrl.update
     on_impact = ctrl.on_impact
@@ -250,12 +257,13 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
             if pending and impacts_first:
                 for record in pending:
                     on_impact(record)
+            effort = model.applied_torque if report_effort else nan
             if time_updates:
                 t0 = clock()
-                cmd = update(stamp, theta, omega, angle, speed)
+                cmd = update(stamp, theta, omega, angle, speed, effort)
                 ut_(clock() - t0)
             else:
-                cmd = update(stamp, theta, omega, angle, speed)
+                cmd = update(stamp, theta, omega, angle, speed, effort)
             if pending and not impacts_first:
                 for record in pending:
                     on_impact(record)
@@ -304,6 +312,7 @@ def _learning_state(ctrl: BeatupController) -> dict[str, Any]:
     out: dict[str, Any] = {'learning': ctrl.learning.learning, 'model': list(ctrl.model)}
     if learner is not None:
         out.update(picks_learned=learner.picks_learned, picks_frozen=learner.picks_frozen,
+                   periods_substituted=learner.periods_substituted,
                    last_fit=list(learner.last_fit))
     return out
 

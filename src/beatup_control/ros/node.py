@@ -487,7 +487,7 @@ class BeatupControllerNode(LifecycleNode):
         self._shaft_speed = state.shaft_velocity
         t = (stamp_ns - self._t0_ns) / 1e9
         cmd = ctl.update(t, state.beater_position, state.beater_velocity,
-                         state.shaft_position, state.shaft_velocity)
+                         state.shaft_position, state.shaft_velocity, state.beater_effort)
         horizon = ctl.forecast(self._horizon) if self._horizon else ()
         self._last_torque = cmd.torque
         self._last_horizon = horizon
