@@ -1,14 +1,15 @@
 """The offline closed loop meets the goals (on shorter runs than the bench)."""
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
 from beatup_control.controller import Flags
-from beatup_control.metrics import goals
+from beatup_control.metrics import GOALS, goals
 from beatup_control.offline import markdown_table, run
-from beatup_control.params import FeedbackParams
+from beatup_control.params import FeedbackParams, LearningParams
 from beatup_control.tools.offline_cli import main
 from beatup_sim.model import BeaterParams, ShaftParams
 
@@ -97,3 +98,43 @@ def test_table_and_cli(capsys):
     assert main(['--ppm', '600', '--picks', '6', '--quiet']) == 0
     out = capsys.readouterr().out
     assert '600 ppm closed_loop' in out and '600 ppm feedforward_only' in out
+
+
+#: goal -> (the loom's truth, shaft, feedback, what the controller is told, picks): a run
+#: built to fail that goal (the nominal closed loop meets every goal, tests above).
+_FEEDFORWARD = FeedbackParams(mode='feedforward_only')
+FAILING_RUNS = {
+    # the cloth 50 mrad nearer than the controller believes: the beater chatters on it
+    GOALS[0]: (dataclasses.replace(BEATER, fell_position=BEATER.fell_position - 0.05),
+               ShaftParams(run_up_time=0.0), FeedbackParams(), BEATER, 20),
+    # no feedback: the rebound is never brought back onto the reference
+    GOALS[1]: (BEATER, ShaftParams(run_up_time=0.0), _FEEDFORWARD, BEATER, 20),
+    GOALS[2]: (BEATER, ShaftParams(run_up_time=0.0), _FEEDFORWARD, BEATER, 20),
+    # no feedback, a lively rebound (e = 0.9) at 200 ppm: a pick-to-pick oscillation
+    GOALS[3]: (dataclasses.replace(BEATER, impact_model='newton', restitution=0.9),
+               ShaftParams(picks_per_minute=200.0, run_up_time=0.0), _FEEDFORWARD, BEATER,
+               40),
+    # a drive limited to 20 N*m, below the 22.7 N*m peak of the nominal feedforward, behind a
+    # controller told 40 N*m
+    GOALS[4]: (dataclasses.replace(BEATER, torque_limit=20.0), ShaftParams(run_up_time=0.0),
+               FeedbackParams(), BEATER, 20),
+    # the beater 30 % heavier than the controller is told, learning off, from rest
+    GOALS[5]: (dataclasses.replace(BEATER, beater_inertia=BEATER.beater_inertia
+                                   + 0.3 * BEATER.inertia),
+               ShaftParams(run_up_time=1.0), FeedbackParams(), BEATER, 20),
+}
+
+
+@pytest.mark.parametrize('goal', GOALS)
+def test_each_goal_fails_on_a_run_built_to_fail_it(goal):
+    truth, shaft, feedback, told, picks = FAILING_RUNS[goal]
+    r = run(truth, shaft, feedback=feedback, picks=picks, controller_beater=told,
+            learning=LearningParams(learning=False))
+    s = r.summary()
+    met = goals(s, truth.torque_limit)
+    print(f'\n{goal}: {s}')
+    assert not met[goal]
+    if goal == GOALS[5]:
+        assert s.from_rest and s.starting_mark > 0.02  # measured, not "no start shown"
+    if goal == GOALS[4]:
+        assert s.saturated_share > 0.0  # applied at the limit, not only asked for
