@@ -184,13 +184,20 @@ def session():
     return rosutil.ros_session(PARAMS_FILES, executor='events')
 
 
-def test_lockstep_loom_with_lost_commands_equals_the_offline_loop():
-    """drop_commands over ROS: the drive's forecast, hold and brake, bit for bit."""
-    gap, every, picks = 3, 97, 5
+@pytest.mark.parametrize('gap, horizon', [(3, H), (5, 0)])
+def test_lockstep_loom_with_lost_commands_equals_the_offline_loop(gap, horizon):
+    """drop_commands over ROS: the drive's forecast, hold and brake, bit for bit.
+
+    With the forecast (3 lost, horizon 5) the drive bridges the gaps; with plain commands
+    (5 lost, horizon 0) it holds the last one, then brakes, and the learning leaves those
+    periods out (it reads the effort the loom reports), as offline.
+    """
+    every, picks = 97, 5
     with session() as ros:
         rec = Listener(ros, sim_time=True)
         ctl = ros.add(BeatupControllerNode(context=ros.context, parameter_overrides=[
-            Parameter('use_sim_time', value=True)]))
+            Parameter('use_sim_time', value=True),
+            Parameter('command_horizon', value=horizon)]))
         sim = ros.add(LoomSimNode(context=ros.context, parameter_overrides=[
             Parameter('mode', value='lockstep'), Parameter('lockstep_resend', value=0.05),
             Parameter('drop_commands', value=gap),
@@ -201,15 +208,23 @@ def test_lockstep_loom_with_lost_commands_equals_the_offline_loop():
         ros.spin_for(0.2)
         dropped = sim.commands_dropped
         assert ctl.missed_periods == 0  # the controller saw every state
-    off = offline_run(picks=picks, horizon=H, lose=GapInjector(gap, every))
+        substituted = ctl.controller.learner.periods_substituted
+    off = offline_run(picks=picks, horizon=horizon, lose=GapInjector(gap, every))
+    assert substituted == off.learning['periods_substituted']
+    if not horizon:
+        assert substituted > 0
     states = {s[0]: s for s in rec.states}
     n = min(off.t.size, len(states))
     for k in range(n):
         stamp, theta, omega, effort = states[k * MS]
         assert (theta, omega) == (off.theta[k], off.omega[k]), k
-        if k:  # the torque the drive applied over the period that ended in state k
+        if k and horizon:  # the torque the drive applied over the period that ended in k
+            # (under the brake the loom reports the period's last model step, the offline
+            # torque row its first: horizon 0 brakes)
             assert effort == off.torque[k - 1], k
     assert dropped >= gap * (n // every)
+    if not horizon:
+        return
     # Three lost commands sit inside the forecast: every pick on target.
     v = np.array(rec.impacts[1:])
     assert np.abs(v / ProfileParams().beat_up_velocity - 1).max() < 0.01, v
