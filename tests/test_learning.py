@@ -279,3 +279,14 @@ def test_offline_cli_plant_set_and_json(tmp_path, capsys):
     assert math.isfinite(closed['summary']['torque_peak'])
     with pytest.raises(SystemExit):
         main(['--picks', '2', '--plant', 'weight_position=1'])  # not the loom's
+
+
+def test_without_faults_the_reported_effort_leaves_the_run_bit_for_bit():
+    """Where the loom applied every command, reporting it changes nothing (offline loop)."""
+    shaft = ShaftParams(picks_per_minute=600.0, run_up_time=1.0)
+    runs = [run(HEAVY, shaft, picks=25, controller_beater=NOMINAL, report_effort=reported)
+            for reported in (False, True)]
+    np.testing.assert_array_equal(runs[0].theta, runs[1].theta)
+    np.testing.assert_array_equal(runs[0].torque, runs[1].torque)
+    assert runs[0].learning == runs[1].learning
+    assert runs[1].learning['periods_substituted'] == 0 and runs[1].learning['picks_learned']
