@@ -290,3 +290,15 @@ def test_without_faults_the_reported_effort_leaves_the_run_bit_for_bit():
     np.testing.assert_array_equal(runs[0].torque, runs[1].torque)
     assert runs[0].learning == runs[1].learning
     assert runs[1].learning['periods_substituted'] == 0 and runs[1].learning['picks_learned']
+
+
+def test_an_effort_that_is_not_the_applied_torque_stops_the_learning():
+    """A drive that fills effort with zeros: every period is left out, nothing is learned."""
+    learner = ModelLearner(NOMINAL.inertia, NOMINAL.damping, NOMINAL.shaft_stiffness, T,
+                           LearningParams())
+    for k, (th, om, u) in enumerate(free_motion(HEAVY, picks=2)):
+        learner.pick(k // 200, 31.4, True)
+        learner.sample(th, om, u, True, 0.0)
+    learner.pick(2, 31.4, True)
+    assert learner.picks_learned == 0 and learner.picks_frozen == 2
+    assert learner.estimate == learner.given and learner.periods_substituted > 390
