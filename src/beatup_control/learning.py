@@ -10,15 +10,15 @@ state ``i + m``:
 with ``∫θ dt`` by the trapezoid rule over each period. Within a period θ is smooth (u is
 held), so the rule's error is exactly ``T²/12 (θ'[end] - θ'[start])`` to order ``T⁴``
 (Euler-Maclaurin), and summed over a window ``T²/12 (θ'[i+m] - θ'[i])``: the ``K ∫θ dt``
-column carries ``K T²/12`` times the ``J`` column, and the least-squares J comes out ``K
-T²/12`` low (2.5e-6 kg·m², 0.017 % of the default J at 1 kHz), whatever the motion. The fit
-adds it back (:meth:`ModelLearner._learn`); what remains is the next Euler-Maclaurin term,
-``K² T⁴ / (720 J)`` low in J: 5.6e-9 of the default J (5.5e-9 measured on the exact plant,
-``bench/results/learning.json``). Each window is one row of a linear regression in ``p = (J,
-c, K)``, whatever the controller did: the fit does not depend on the estimate in use, so
-learning and control do not chase each other. Windows that hold an impact (a sample within
-``learning_fell_margin`` of the fell, or a period the controller took an impact in) are left
-out; longer windows average the velocity noise (``θ'`` enters as a difference).
+column carries ``K T²/12`` times the ``J`` column, and the least-squares J comes out
+``K T²/12`` low (2.5e-6 kg·m², 0.017 % of the default J at 1 kHz), whatever the motion. The
+fit adds it back (:meth:`ModelLearner._learn`); what remains is the next Euler-Maclaurin
+term, ``K² T⁴ / (720 J)`` low in J: 5.6e-9 of the default J (5.5e-9 measured on the exact
+plant, ``bench/results/learning.json``). Each window is one row of a linear regression in
+``p = (J, c, K)``, whatever the controller did: the fit does not depend on the estimate in
+use, so learning and control do not chase each other. Windows that hold an impact (a sample
+within ``learning_fell_margin`` of the fell, or a period the controller took an impact in) are
+left out; longer windows average the velocity noise (``θ'`` enters as a difference).
 
 **The torque applied.** ``u`` of a period is the torque the loom reports it applied over it
 (``effort`` of the beater joint in ``joint_states``, docs/CONTRACT.md) and, when the loom
