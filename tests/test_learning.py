@@ -302,3 +302,30 @@ def test_an_effort_that_is_not_the_applied_torque_stops_the_learning():
     learner.pick(2, 31.4, True)
     assert learner.picks_learned == 0 and learner.picks_frozen == 2
     assert learner.estimate == learner.given and learner.periods_substituted > 390
+
+
+def test_switching_learning_off_is_bumpless():
+    """Learning switched off in the dwell of pick 30: no step in the command at the switch.
+
+    The gains and the estimate stay; only the model moves back to the given one, and in the
+    dwell the feedforward is ``K θback`` with K learned equal to K given (J is what is off), so
+    the command answering the state of the switch is that of the run that goes on learning.
+    From there the observer predicts with the given J and the runs part.
+    """
+    shaft = ShaftParams(picks_per_minute=600.0, run_up_time=1.0)
+    switched = {}
+
+    def hook(k, ctrl, model):
+        if model.shaft.pick == 30 and not switched:
+            switched['k'] = k
+            assert ctrl.model[0] == pytest.approx(HEAVY.inertia, rel=1e-6)  # learned
+            ctrl.set_learning(OFF)
+    on = run(HEAVY, shaft, picks=32, controller_beater=NOMINAL)
+    off = run(HEAVY, shaft, picks=32, controller_beater=NOMINAL, hook=hook)
+    k = switched['k']
+    assert off.learning['model'][0] == NOMINAL.inertia
+    assert off.command[k] == pytest.approx(on.command[k], abs=1e-9)
+    step = abs(off.command[k] - off.command[k - 1])
+    assert step == pytest.approx(abs(on.command[k] - on.command[k - 1]), abs=1e-9)
+    # (not a run that never differs: the rise after the switch is driven on the given J)
+    assert np.abs(off.command[k:] - on.command[k:]).max() > 0.1
