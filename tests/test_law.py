@@ -46,6 +46,36 @@ def test_observer_converges_and_predicts_with_the_model(designs):
     assert pw == pytest.approx(tr.p21 * theta + tr.p22 * omega + tr.g2 * 1.5, abs=1e-7)
 
 
+
+def test_the_prior_takes_the_torque_the_drive_reports_applied(designs):
+    """A period driven by something else than the command: the prediction follows the drive.
+
+    The law believes it held its 1.5 N*m command over the period; the drive applied
+    ``truth`` (a forecast entry, the brake). Reported, the prior is the exact prediction under
+    what was applied (zero innovation); not reported (NaN) the innovation is ``Γ`` times the
+    difference; a report within EFFORT_TOLERANCE of the command counts as the command.
+    """
+    d, _ = designs
+    tr = transition(BEATER.inertia, BEATER.damping, BEATER.shaft_stiffness, d.period)
+
+    def period(truth, effort):
+        law = ControlLaw(d, BEATER.torque_limit, 10.0, 'feedforward_only')
+        law.reset(0.01, 0.2, applied=1.5)
+        law.command(0.0, 0.0, 1.5)  # the prior of the next state: under 1.5 N*m held
+        assert law.prior_torque == 1.5
+        law.take_applied(effort)
+        law.observe(tr.p11 * 0.01 + tr.p12 * 0.2 + tr.g1 * truth,
+                    tr.p21 * 0.01 + tr.p22 * 0.2 + tr.g2 * truth)
+        return law.innovation, law.substituted
+
+    innovation, count = period(5.0, 5.0)
+    assert innovation == pytest.approx(0.0, abs=1e-12) and count == 1
+    innovation, count = period(5.0, math.nan)
+    assert count == 0 and innovation == pytest.approx(tr.g2 * 3.5, rel=1e-9)
+    innovation, count = period(1.5 + 5e-5, 1.5 + 5e-5)
+    assert count == 0 and innovation == pytest.approx(tr.g2 * 5e-5, rel=1e-6)
+
+
 def test_modes(designs):
     d, _ = designs
     law = ControlLaw(d, 40.0, 10.0, 'off')

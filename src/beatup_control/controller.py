@@ -473,6 +473,8 @@ class BeatupController:
         if learner is not None and learner.pick(int(shaft_angle // TWO_PI), shaft_speed,
                                                 self._state == 'running'):
             self._use_estimate()
+        if effort == effort:  # reported (not NaN): the prior under the torque really applied
+            law.take_applied(effort)
         th, om = law.observe(theta, omega)
         # Impact records due at this state (taken in every state and mode: none piles up).
         impacts = self._impacts

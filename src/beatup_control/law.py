@@ -36,6 +36,7 @@ This module imports nothing from ROS.
 from __future__ import annotations
 
 from beatup_control.design import Design
+from beatup_control.learning import EFFORT_TOLERANCE
 from beatup_control.params import MODES
 
 __all__ = ['ControlLaw', 'held_feedforward', 'zoh_predict']
@@ -79,7 +80,8 @@ class ControlLaw:
         '_design', '_pending', '_limit', '_int_limit', '_mode', '_p11', '_p12', '_p21', '_p22',
         '_g1', '_g2', '_kt', '_kw', '_ku', '_kq', '_m11', '_m12', '_m21', '_m22', '_period',
         'theta_hat', 'omega_hat', 'prior_theta', 'prior_omega', 'integral', 'feedback_prev',
-        'applied', 'saturated', 'clamped', 'innovation', '_old', '_started', 'demand', '_model')
+        'applied', 'saturated', 'clamped', 'innovation', '_old', '_started', 'demand', '_model',
+        'prior_torque', 'substituted')
 
     def __init__(self, design: Design, torque_limit: float, integral_limit: float,
                  mode: str = 'closed_loop') -> None:
@@ -111,6 +113,10 @@ class ControlLaw:
         self.innovation = 0.0
         """Last velocity innovation, measured minus predicted [rad/s] (impact detection)."""
         self._started = False
+        self.prior_torque = 0.0
+        """The torque the prior assumed over the period that ends at the next state [N·m]."""
+        self.substituted = 0
+        """Periods whose prior was corrected to the torque the drive reported applied."""
 
     def _load(self, design: Design) -> None:
         self._design = design
@@ -171,6 +177,7 @@ class ControlLaw:
         self.integral = 0.0
         self.feedback_prev = 0.0
         self.applied = float(applied)
+        self.prior_torque = self.applied
         self.saturated = self.clamped = False
         self.innovation = 0.0
         self._started = True
@@ -204,18 +211,37 @@ class ControlLaw:
         """
         th, om, a = self.prior_theta, self.prior_omega, self.applied
         last = len(forecast) - 1
+        used = self.prior_torque
         for p in range(periods):
             th, om = (self._p11 * th + self._p12 * om + self._g1 * a,
                       self._p21 * th + self._p22 * om + self._g2 * a)
+            used = a
             if last >= 0:
                 a = forecast[p if p < last else last]
         self.prior_theta, self.prior_omega = th, om
+        self.prior_torque = used
         self.applied = a
 
     def predict(self) -> tuple[float, float]:
         """Return the state predicted at the next period from the estimate and applied torque."""
         return zoh_predict(self._p11, self._p12, self._p21, self._p22, self._g1, self._g2,
                            self.theta_hat, self.omega_hat, self.applied)
+
+    def take_applied(self, effort: float) -> None:
+        """Correct the prior to the torque the drive reports it applied over the last period.
+
+        The prior of this state was propagated under :attr:`prior_torque`, the command the
+        law believed held (``x̂⁻ = Φ x̂ + Γ u``). When the drive applied something else (a late
+        command made it apply a forecast entry or hold an older command, the watchdog
+        braked), by more than :data:`~beatup_control.learning.EFFORT_TOLERANCE`, the prior
+        moves by ``Γ (effort - u)``, exact for a torque held over the period; ``effort`` NaN
+        (not reported) changes nothing. Call before :meth:`observe`.
+        """
+        d = effort - self.prior_torque
+        if (d > EFFORT_TOLERANCE or d < -EFFORT_TOLERANCE) and self._started:
+            self.prior_theta += self._g1 * d
+            self.prior_omega += self._g2 * d
+            self.substituted += 1
 
     def observe(self, theta: float, omega: float) -> tuple[float, float]:
         """Fuse the measured angle [rad] and velocity [rad/s] of this period into the estimate.
@@ -342,5 +368,6 @@ class ControlLaw:
         th, om, a = self.theta_hat, self.omega_hat, self.applied
         self.prior_theta = self._p11 * th + self._p12 * om + self._g1 * a
         self.prior_omega = self._p21 * th + self._p22 * om + self._g2 * a
+        self.prior_torque = a
         self.applied = u
         return u
