@@ -54,9 +54,10 @@ class ControllerNodeParams:
     diagnostics_rate: float = param(
         1.0, 'Hz', 'Rate of /diagnostics', low=0.1, high=50.0)
     command_horizon: int = param(
-        5, 'periods', 'Forecast entries each joint_commands message carries (beater_joint/+1 '
+        10, 'periods', 'Forecast entries each joint_commands message carries (beater_joint/+1 '
         '...): the torques the controller predicts for the next periods, which the loom '
-        'applies in turn when the next commands are late or lost (0: a plain command)',
+        'applies in turn when the next commands are late or lost (0: a plain command; up to 10 '
+        'the entries see the next rise begin)',
         low=0, high=100)
     design_worker: str = param(
         'process', '', 'Where a live feedback re-design runs: process (a worker process, the '
