@@ -1338,3 +1338,22 @@ def test_refusals_name_what_was_set_and_a_failing_check_refuses(rig):
         assert not node.has_parameter('')
     finally:
         node.destroy_node()
+
+
+def test_a_set_to_the_values_in_force_is_accepted_without_a_check(rig):
+    """``ros2 param set`` of what ``get`` gave changes nothing: no check (a design, Ruckig)."""
+    node = rclpy.create_node('binding_same', context=rig.ros.context)
+    try:
+        checks = []
+        binding = ParameterBinding(node, {'beater': BeaterParams(), 'shaft': ShaftParams(),
+                                          'node': LoomNodeParams()},
+                                   validator=lambda groups: checks.append(groups))
+        checks.clear()  # (the groups are checked once at construction)
+        same = node.get_parameter('safe_torque').value
+        (result,) = node.set_parameters([Parameter('safe_torque', value=same)])
+        assert result.successful and checks == []
+        (result,) = node.set_parameters([Parameter('safe_torque', value=same + 1.0)])
+        assert result.successful and len(checks) == 1
+        assert binding['node'].safe_torque == same + 1.0
+    finally:
+        node.destroy_node()

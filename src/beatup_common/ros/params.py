@@ -147,7 +147,10 @@ class ParameterBinding:
         new = dict(self.groups)
         for group, fields in changes.items():
             new[group] = replace(self.groups[group], **fields)
-        if self._validator is not None:
+        # A set to the values in force (``ros2 param set`` of what ``get`` gave) changes
+        # nothing and needs no check: the groups in force passed it.
+        if self._validator is not None and any(
+                not _same(new[g], self.groups[g]) for g in changes):
             self._validator(new)
         return new
 
