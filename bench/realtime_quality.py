@@ -307,16 +307,19 @@ def main(argv: list[str] | None = None) -> int:
                 log(f'{kind}, {ppm:g} ppm, {condition}: {seconds:g} s')
                 rows.append(run_one(kind, ppm, condition, seconds, args))
                 log(f'  -> {json.dumps(rows[-1])}')
-    table = markdown(rows)
-    print(table)
+                _write(args, argv, rows)  # after each run: a long matrix cut short keeps it
+    print(markdown(rows))
+    return 0
+
+
+def _write(args: argparse.Namespace, argv: list[str] | None, rows: list[dict[str, Any]]) -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix('.md').write_text(
         f'`.venv/bin/python bench/realtime_quality.py {" ".join(argv or sys.argv[1:])}`\n\n'
-        + table)
+        + markdown(rows))
     args.out.with_suffix('.json').write_text(json.dumps(
         {'machine': machine(), 'args': {k: str(v) for k, v in vars(args).items()
                                         if k != 'out'}, 'rows': rows}, indent=1))
-    return 0
 
 
 if __name__ == '__main__':
