@@ -1,17 +1,33 @@
-"""Late and lost commands without ROS: impact velocity and settling against the gap length.
+"""Late and lost commands: impact velocity and settling against the gap length.
 
-The pure-core study of :func:`beatup_control.gaps.command_gaps`: the closed loop runs to a
-steady pick (300 ppm, the defaults), then the commands answering 1, 2, 5 or 10 consecutive
-states, starting at each phase of the pick, never reach the drive; the drive applies the
-forecast entries of the last command it holds, then holds its last entry while
-``command_timeout`` (3 ms) allows, then brakes. For each horizon (0: the plain command, the
-controller's default, and 10) the worst impact-velocity error over every phase, against the
-set point, and the worst settling time of the two picks measured. Deterministic: no timing
-is measured.
+**Lockstep core** (the default): the pure-core study of
+:func:`beatup_control.gaps.command_gaps`. The closed loop runs to a steady pick (``--ppm``,
+default 300 and 600), then the commands answering 1, 2, 5 or 10 consecutive states, starting
+at each phase of the pick, never reach the drive; the drive applies the forecast entries of
+the last command it holds, then holds its last entry while ``command_timeout`` (3 ms)
+allows, then brakes. For each horizon (0: the plain command, the controller's default, and
+10) the worst impact-velocity error over every phase, against the set point, and the worst
+settling time of the two picks measured. Deterministic: no timing is measured. Writes
+``bench/results/command_gaps.{md,json}``.
 
-Writes ``bench/results/command_gaps.json`` and ``.md`` (the table of docs/realtime.md).
+**Realtime** (``--realtime``): ``loom_sim`` (``mode: realtime``, 1 kHz) with
+``drop_commands: g`` and ``drop_commands_every: 211`` (not a multiple of the pick, so the
+gaps walk through every phase) and ``beatup_controller`` with ``command_horizon: h`` run as
+two processes for ``--seconds`` (default 40) after a warm-up, on a fresh ROS domain each,
+for g in 0 (no injection: the jitter floor of the machine), 1, 2, 5, 10 and each horizon and
+speed. A listener in this process (its own context) keeps the raw bytes of ``joint_states``
+and ``beater/reference`` and decodes them after the run; the per-pick metrics are those of
+the offline path and of the bag reports (:func:`beatup_control.metrics.pick_metrics`: the
+impact velocity, and the settling time against the nominal DRRD, ``points[1]`` of
+``beater/reference``). Each injected gap is scored like a phase of the lockstep study: the
+worst of the pick it starts in and the next. The lost commands are known from the loom's
+stamps (``BEATUP_TRACE``: the stamp of state 0), the commands late by nature from the
+trace's arrival times (:func:`benchlib.loop_stats`). Writes
+``bench/results/command_gaps_realtime.{md,json}`` (after every run, so a partial matrix is
+kept).
 
-    .venv/bin/python bench/command_gaps.py [--stride 1] [--horizons 0 5 10]
+    .venv/bin/python bench/command_gaps.py [--stride 1] [--horizons 0 5 10] [--ppm 300 600]
+    .venv/bin/python bench/command_gaps.py --realtime [--seconds 40] [--gaps 0 1 2 5 10]
 """
 
 from __future__ import annotations
@@ -19,18 +35,42 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+import subprocess
 import sys
+import tempfile
+import threading
 import time
+from typing import Any
 
-from beatup_control.gaps import command_gaps
+from benchlib import (
+    CONTROLLER_MODULE,
+    PERIOD_NS,
+    REPO,
+    SIM_MODULE,
+    Processes,
+    Sampler,
+    load_traces,
+    log,
+    loop_stats,
+    machine,
+    node_command,
+    random_domain,
+    ros_env,
+)
+import numpy as np
+
+from beatup_control.gaps import GapResult, command_gaps
+from beatup_control.metrics import pick_metrics
+from beatup_control.params import ProfileParams
 from beatup_control.ros.node_params import ControllerNodeParams
+from beatup_sim.model import ShaftParams
 
-REPO = Path(__file__).resolve().parents[1]
 GAPS = (1, 2, 5, 10)
-
-
-def log(text: str) -> None:
-    print(text, file=sys.stderr, flush=True)
+#: Period of the injected runs in the realtime part [periods]: not a multiple of the pick
+#: (200 periods at 300 ppm, 100 at 600), so that successive runs start at every phase.
+EVERY = 211
+WARMUP = 3.0  # s after the controller is active before the window opens
+READY = 'active: DRRD starts'  # the controller's log line once it controls
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -38,42 +78,35 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--stride', type=int, default=1, help='try every n-th phase')
     parser.add_argument('--horizons', type=int, nargs='+',
                         default=[0, ControllerNodeParams().command_horizon, 10])
-    parser.add_argument('--out', type=Path, default=REPO / 'bench' / 'results' /
-                        'command_gaps')
+    parser.add_argument('--ppm', type=float, nargs='+', default=[300.0, 600.0],
+                        help='loom speeds [picks/min]')
+    parser.add_argument('--out', type=Path, default=None,
+                        help='output stem (default bench/results/command_gaps[_realtime])')
+    parser.add_argument('--realtime', action='store_true',
+                        help='two realtime processes per gap, horizon and speed (ROS)')
+    parser.add_argument('--seconds', type=float, default=40.0,
+                        help='realtime: measured window of each run [s]')
+    parser.add_argument('--gaps', type=int, nargs='+', default=[0, *GAPS],
+                        help='realtime: gap lengths (0: no injection, the jitter floor)')
+    parser.add_argument('--every', type=int, default=EVERY,
+                        help='realtime: drop_commands_every [periods]')
     args = parser.parse_args(argv)
+    if args.realtime:
+        args.out = args.out or REPO / 'bench' / 'results' / 'command_gaps_realtime'
+        return realtime(args, argv if argv is not None else sys.argv[1:])
+    args.out = args.out or REPO / 'bench' / 'results' / 'command_gaps'
     rows = []
-    for horizon in args.horizons:
-        for gap in GAPS:
-            t0 = time.perf_counter()
-            r = command_gaps(gap, horizon, phases=slice(0, None, args.stride))
-            rows.append(dict(gap=gap, horizon=horizon, braked=r.braked,
-                             phases=int(r.phase.size),
-                             worst_error=r.worst_error,
-                             median_error=float(sorted(r.impact_error)[r.phase.size // 2]),
-                             worst_settling=float(r.settling_time.max()),
-                             nominal_settling=r.nominal_settling,
-                             nominal_error=r.nominal_error,
-                             within_1pct=int((r.impact_error <= 0.01).sum()),
-                             phase=r.phase.tolist(), error=r.impact_error.tolist(),
-                             settling=r.settling_time.tolist()))
-            log(f'horizon {horizon:2d}, gap {gap:2d}: worst {100 * r.worst_error:.3f} %, '
-                f'settling {1e3 * r.settling_time.max():.1f} ms '
-                f'({time.perf_counter() - t0:.0f} s)')
-    lines = [
-        f'Command gaps at every {args.stride}. phase of a pick (300 ppm, command_timeout 3 ms, '
-        'safe_damping 5 N*m*s/rad), worst of the two picks after the gap.',
-        f'Command: `.venv/bin/python bench/command_gaps.py --stride {args.stride}`.',
-        '',
-        '| horizon | gap (periods) | drive | impact error worst / median % | phases within '
-        '1 % | settling worst ms (no gap) |',
-        '|---|---|---|---|---|---|']
-    for r in rows:
-        drive = 'brakes' if r['braked'] else ('forecast' if r['horizon'] else 'holds')
-        lines.append(
-            f"| {r['horizon']} | {r['gap']} | {drive} | {100 * r['worst_error']:.3f} / "
-            f"{100 * r['median_error']:.3f} | {r['within_1pct']}/{r['phases']} | "
-            f"{1e3 * r['worst_settling']:.1f} ({1e3 * r['nominal_settling']:.1f}) |")
-    table = '\n'.join(lines) + '\n'
+    for ppm in args.ppm:
+        shaft = ShaftParams(picks_per_minute=ppm)
+        for horizon in args.horizons:
+            for gap in GAPS:
+                t0 = time.perf_counter()
+                r = command_gaps(gap, horizon, shaft=shaft, phases=slice(0, None, args.stride))
+                rows.append(lockstep_row(ppm, r))
+                log(f'{ppm:g} ppm, horizon {horizon:2d}, gap {gap:2d}: worst '
+                    f'{100 * r.worst_error:.3f} %, settling {1e3 * r.settling_time.max():.1f} '
+                    f'ms ({time.perf_counter() - t0:.0f} s)')
+    table = lockstep_markdown(rows, args.stride)
     print(table)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix('.md').write_text(table)
@@ -81,6 +114,391 @@ def main(argv: list[str] | None = None) -> int:
                                                           'rows': rows}, indent=1))
     return 0
 
+
+def lockstep_row(ppm: float, r: GapResult) -> dict[str, Any]:
+    """One row of the lockstep table (and its per-phase arrays) from a :class:`GapResult`."""
+    return dict(ppm=ppm, gap=r.gap, horizon=r.horizon, braked=r.braked,
+                phases=int(r.phase.size), worst_error=r.worst_error,
+                median_error=float(np.median(r.impact_error)),
+                worst_settling=float(r.settling_time.max()),
+                nominal_settling=r.nominal_settling, nominal_error=r.nominal_error,
+                within_1pct=int((r.impact_error <= 0.01).sum()),
+                worst_phase=int(r.phase[int(np.argmax(r.impact_error))]),
+                phase=r.phase.tolist(), error=r.impact_error.tolist(),
+                settling=r.settling_time.tolist())
+
+
+def drive(braked: bool, horizon: int) -> str:
+    """Name what the drive does over the gap: ``brakes``, ``forecast`` or ``holds``."""
+    return 'brakes' if braked else ('forecast' if horizon else 'holds')
+
+
+def lockstep_markdown(rows: list[dict[str, Any]], stride: int) -> str:
+    """Return the lockstep table, one line per speed, horizon and gap."""
+    speeds = ' '.join(f'{p:g}' for p in dict.fromkeys(r['ppm'] for r in rows))
+    lines = [
+        f'Command gaps started at every {stride}. phase of a steady pick (command_timeout '
+        '3 ms, safe_damping 5 N*m*s/rad), worst of the two picks after the gap; impact error '
+        'against the set point (3 rad/s). Lockstep core (`beatup_control.gaps`), deterministic.',
+        f'Command: `.venv/bin/python bench/command_gaps.py --stride {stride} --ppm {speeds}`.',
+        '',
+        '| ppm | horizon | gap (periods) | drive | impact error worst / median % | phases '
+        'within 1 % | worst at phase | settling worst ms (no gap) |',
+        '|---|---|---|---|---|---|---|---|']
+    for r in rows:
+        lines.append(
+            f"| {r['ppm']:g} | {r['horizon']} | {r['gap']} | {drive(r['braked'], r['horizon'])} "
+            f"| {100 * r['worst_error']:.3f} / {100 * r['median_error']:.3f} | "
+            f"{r['within_1pct']}/{r['phases']} | {r['worst_phase']} | "
+            f"{1e3 * r['worst_settling']:.1f} ({1e3 * r['nominal_settling']:.1f}) |")
+    return '\n'.join(lines) + '\n'
+
+
+# -- realtime -----------------------------------------------------------------------------
+
+
+class Listener:
+    """Raw ``joint_states`` and ``beater/reference``, impacts and diagnostics, own context.
+
+    The two 1 kHz topics are kept as their serialized bytes (raw subscriptions: nothing is
+    deserialized while the loop runs), so that the listener costs the machine little;
+    :meth:`decode` turns them into arrays after the run.
+    """
+
+    def __init__(self, domain: int) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64MultiArray
+        from trajectory_msgs.msg import JointTrajectory
+
+        from beatup_common.interfaces import (
+            DIAGNOSTICS,
+            IMPACT,
+            JOINT_STATES,
+            QOS,
+            REFERENCE,
+            decode_impact,
+        )
+        from beatup_common.ros.executors import make_executor
+
+        self._rclpy = rclpy
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain)
+        self.node = rclpy.create_node('bench_gap_listener', context=self.context)
+        self.states: list[bytes] = []
+        self.references: list[bytes] = []
+        self.impacts: list[Any] = []
+        self.status: dict[str, dict[str, str]] = {}
+        deep = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        self.node.create_subscription(JointState, JOINT_STATES, self.states.append, deep,
+                                      raw=True)
+        self.node.create_subscription(JointTrajectory, REFERENCE, self.references.append,
+                                      deep, raw=True)
+        self.node.create_subscription(
+            Float64MultiArray, IMPACT, lambda m: self.impacts.append(decode_impact(m)),
+            QOS[IMPACT])
+        self.node.create_subscription(DiagnosticArray, DIAGNOSTICS, self._diag, 10)
+        self.executor = make_executor(self.context)
+        self.executor.add_node(self.node)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _diag(self, msg: Any) -> None:
+        for status in msg.status:
+            self.status[status.name.rsplit('/', 1)[-1].rsplit('.', 1)[-1]] = {
+                kv.key: kv.value for kv in status.values}
+
+    def _spin(self) -> None:
+        while not self._stop.is_set() and self.context.ok():
+            self.executor.spin_once(timeout_sec=0.1)
+
+    def close(self) -> None:
+        """Stop spinning and shut the context down."""
+        self._stop.set()
+        self._thread.join()
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self._rclpy.try_shutdown(context=self.context)
+
+    def decode(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """Return the states and the nominal reference as arrays, in stamp order.
+
+        States: ``stamp`` [ns], ``theta``, ``omega``, ``effort``, ``shaft`` (the beater's and
+        the shaft's joints picked by name); reference: ``stamp`` [ns], the nominal DRRD
+        position and velocity (``points[1]``; NaN when absent).
+        """
+        from rclpy.serialization import deserialize_message
+        from sensor_msgs.msg import JointState
+        from trajectory_msgs.msg import JointTrajectory
+
+        from beatup_common.interfaces import BEATER_JOINT, SHAFT_JOINT
+
+        rows = []
+        for raw in self.states:
+            m = deserialize_message(raw, JointState)
+            names = list(m.name)
+            b, s = names.index(BEATER_JOINT), names.index(SHAFT_JOINT)
+            rows.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
+                         m.position[b], m.velocity[b], m.effort[b], m.position[s]))
+        st = np.array(rows, dtype=object).reshape(-1, 5)
+        stamp = st[:, 0].astype(np.int64)
+        stamp, first = np.unique(stamp, return_index=True)  # sorted, a resend once
+        cols = st[first, 1:].astype(float)
+        states = {'stamp': stamp, 'theta': cols[:, 0], 'omega': cols[:, 1],
+                  'effort': cols[:, 2], 'shaft': cols[:, 3]}
+        rows = []
+        for raw in self.references:
+            m = deserialize_message(raw, JointTrajectory)
+            p = m.points[1] if len(m.points) > 1 else None
+            rows.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
+                         p.positions[0] if p is not None and p.positions else np.nan,
+                         p.velocities[0] if p is not None and p.velocities else np.nan))
+        rf = np.array(rows, dtype=object).reshape(-1, 3)
+        rstamp, first = np.unique(rf[:, 0].astype(np.int64), return_index=True)
+        rcols = rf[first, 1:].astype(float)
+        return states, {'stamp': rstamp, 'position': rcols[:, 0], 'velocity': rcols[:, 1]}
+
+
+def on_stamps(stamps: np.ndarray, src: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``values`` (at the sorted stamps ``src``) at ``stamps``: the same stamp, else NaN."""
+    out = np.full(stamps.size, np.nan)
+    if src.size == 0:
+        return out
+    pos = np.clip(np.searchsorted(src, stamps), 0, src.size - 1)
+    hit = src[pos] == stamps
+    out[hit] = values[pos[hit]]
+    return out
+
+
+def score(states: dict[str, np.ndarray], reference: dict[str, np.ndarray], impacts: list[Any],
+          base_ns: int, gap: int, every: int, target: float, window_ns: tuple[int, int]
+          ) -> dict[str, Any]:
+    """Score every injected gap of one realtime run like a phase of the lockstep study.
+
+    The per-pick metrics are :func:`beatup_control.metrics.pick_metrics` of the states
+    received, with the nominal reference matched by stamp and the torque the loom applied.
+    The gap starting at state ``k0 = n every`` (the loom's
+    :class:`beatup_sim.faults.GapInjector`: the commands answering ``k0 ... k0 + gap - 1``
+    are lost) scores the worst impact error and settling time of the pick it starts in and
+    the next, when both lie in ``window_ns`` (stamps); a pick without an impact counts as an
+    infinite error. With ``gap`` 0 the same states are scored, nothing being lost there: the
+    jitter floor. The picks in the window that no gap touches are counted apart.
+    """
+    stamp = states['stamp']
+    m = pick_metrics(stamp * 1e-9, states['theta'], states['omega'],
+                     on_stamps(stamp, reference['stamp'], reference['position']),
+                     on_stamps(stamp, reference['stamp'], reference['velocity']),
+                     states['effort'], states['shaft'], impacts)
+    with np.errstate(invalid='ignore'):
+        err = np.abs(m.impact_velocity / target - 1.0)
+    err = np.where(np.isnan(err), np.inf, err)
+    settle = np.where(np.isnan(m.settling_time), np.inf, m.settling_time)
+    k_start = np.round((m.start * 1e9 - base_ns) / PERIOD_NS).astype(np.int64)
+    k_end = k_start + np.round(m.period * 1e9 / PERIOD_NS).astype(np.int64)
+    w0 = (window_ns[0] - base_ns) // PERIOD_NS
+    w1 = (window_ns[1] - base_ns) // PERIOD_NS
+    inside = (k_start >= w0) & (k_end <= w1)
+    phases, errors, settling, touched = [], [], [], np.zeros(len(m), bool)
+    if len(m) > 1:
+        for k0 in range(-(-int(k_start[0]) // every) * every, int(k_end[-1]), every):
+            i = int(np.searchsorted(k_start, k0, side='right')) - 1
+            if i < 0 or i + 1 >= len(m) or not (inside[i] and inside[i + 1]):
+                continue
+            phases.append(int(k0 - k_start[i]))
+            errors.append(float(max(err[i], err[i + 1])))
+            settling.append(float(max(settle[i], settle[i + 1])))
+            touched[i:i + 2] = True
+    errors_a, settle_a = np.array(errors), np.array(settling)
+    rest = inside & ~touched
+    n = errors_a.size
+    return {
+        'picks': int(inside.sum()), 'gaps_scored': int(n),
+        'phases_tried': len(set(phases)),
+        'per_pick': int(np.median(k_end - k_start)) if len(m) else 0,
+        'worst_error': float(errors_a.max()) if n else None,
+        'median_error': float(np.median(errors_a)) if n else None,
+        'within_1pct': int((errors_a <= 0.01).sum()),
+        'worst_phase': phases[int(np.argmax(errors_a))] if n else None,
+        'worst_settling': float(settle_a.max()) if n else None,
+        'median_settling': float(np.median(settle_a)) if n else None,
+        'untouched_picks': int(rest.sum()),
+        'untouched_off_1pct': int((err[rest] > 0.01).sum()),
+        'all_off_1pct': int((err[inside] > 0.01).sum()),
+        'all_worst_error': float(err[inside].max()) if inside.any() else None,
+        'states_received': int(stamp.size),
+        'phase': phases, 'error': errors, 'settling': settling,
+    }
+
+
+def _int(text: str | None) -> int | None:
+    try:
+        return int(float(text)) if text is not None else None
+    except ValueError:
+        return None
+
+
+def _wait_for(path: Path, text: str, timeout: float, procs: list[Any]) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.exists() and text in path.read_text(errors='replace'):
+            return
+        if any(p.poll() is not None for p in procs):
+            raise RuntimeError(f'a node ended before "{text}"')
+        time.sleep(0.1)
+    raise TimeoutError(f'"{text}" not seen within {timeout:g} s')
+
+
+def run_realtime(ppm: float, gap: int, horizon: int, seconds: float, every: int,
+                 label: str) -> dict[str, Any]:
+    """One realtime loom and controller with ``gap`` commands lost every ``every`` periods."""
+    domain = random_domain()
+    with tempfile.TemporaryDirectory(prefix='beatup-gaps-') as tmp:
+        trace = Path(tmp) / 'trace'
+        env = ros_env(domain, BEATUP_TRACE=str(trace))
+        listener = Listener(domain)
+        try:
+            with Processes() as procs:
+                speed = {'picks_per_minute': ppm}
+                sim = procs.start(node_command(SIM_MODULE, {
+                    'mode': 'realtime', **speed, 'drop_commands': gap,
+                    'drop_commands_every': every}), env)
+                errlog = Path(tmp) / 'controller.log'
+                with open(errlog, 'w') as err:
+                    ctl = subprocess.Popen(
+                        node_command(CONTROLLER_MODULE, {**speed, 'command_horizon': horizon}),
+                        env=env, stdout=subprocess.DEVNULL, stderr=err)
+                procs.procs.append(ctl)
+                with Sampler([sim.pid, ctl.pid]) as sampler:
+                    _wait_for(errlog, READY, 90.0, [sim, ctl])
+                    t0 = time.monotonic()
+                    end, shown = t0 + WARMUP + seconds + 1.5, t0
+                    while time.monotonic() < end:
+                        time.sleep(0.2)
+                        if any(p.poll() is not None for p in (sim, ctl)):
+                            raise RuntimeError('a node ended early')
+                        if time.monotonic() - shown >= 10.0:
+                            shown = time.monotonic()
+                            log(f'    {label}: {shown - t0 - WARMUP:4.0f}/{seconds:g} s, '
+                                f'{len(listener.impacts)} impacts, '
+                                f'load {sampler.samples[-1].load1:.2f}')
+                    status = {k: dict(v) for k, v in listener.status.items()}
+                    procs.stop()
+            traces = load_traces(trace)
+        finally:
+            listener.close()
+        states, reference = listener.decode()
+        impacts = list(listener.impacts)
+    sim_t = traces.get('loom_sim')
+    if sim_t is None:
+        raise RuntimeError(f'no loom trace ({sorted(traces)})')
+    stats = loop_stats(sim_t, None, skip=WARMUP, seconds=seconds)
+    base_stamp, base_wall = int(sim_t['meta_stamp_base_ns']), int(sim_t['meta_wall_base_ns'])
+    window = tuple(round(x * 1e9) - base_wall + base_stamp
+                   for x in (stats['t_start'], stats['t_end']))
+    loom, control = status.get('loom_sim', {}), status.get('beatup_controller', {})
+    target = float(control.get('beat_up_velocity [rad/s]', ProfileParams().beat_up_velocity))
+    out = {'ppm': ppm, 'gap': gap, 'horizon': horizon, 'every': every,
+           'window_s': stats['window_s'], 'set_point': target}
+    out.update(score(states, reference, impacts, base_stamp, gap, every, target, window))
+    load = sampler.window(stats['t_start'], stats['t_end'])
+    out.update({
+        'late_by_nature': stats['unserved'], 'longest_late_run': stats['longest_unserved_run'],
+        'periods': stats['periods'], 'references_received': int(reference['stamp'].size),
+        'watchdog_trips': _int(loom.get('watchdog_trips')),
+        'commands_dropped': _int(loom.get('commands_dropped')),
+        'forecast_periods': _int(loom.get('forecast_periods')),
+        'overruns': _int(loom.get('overruns')),
+        'skipped_periods': _int(loom.get('skipped_periods')),
+        'load1': load['load1'], 'others': load['others'], 'ours': load['ours']})
+    return out
+
+
+def _pct(x: float | None, digits: int = 2) -> str:
+    if x is None:
+        return '—'
+    return '∞' if not np.isfinite(x) else f'{100 * x:.{digits}f}'
+
+
+def _ms(x: float | None) -> str:
+    if x is None:
+        return '—'
+    return 'never' if not np.isfinite(x) else f'{1e3 * x:.0f}'
+
+
+def realtime_markdown(rows: list[dict[str, Any]], command: str, seconds: float) -> str:
+    """Return the realtime table, one line per speed, horizon and gap (0: no injection)."""
+    hold = 2  # periods a plain command is held within command_timeout (3 ms)
+    lines = [
+        f'Realtime loom and controller, two processes, {seconds:g} s a run after a '
+        f'{WARMUP:g} s warm-up; `drop_commands: g` consecutive commands lost every '
+        f'`drop_commands_every: {rows[0]["every"] if rows else EVERY}` periods, so the gaps '
+        'start at every phase of the pick in turn. Each gap is scored by the worst of the '
+        'pick it starts in and the next (as the lockstep table); gap 0: the same scoring '
+        'with nothing injected, the jitter floor of the machine in the same invocation. A '
+        'command that arrives late is, to the drive, a lost one (it takes the latest command '
+        'at the entry of the period), so a delay of g periods is this table\'s gap g; the '
+        'loom\'s own late commands are counted in "late by nature". Impact error against the '
+        'set point; settling against the nominal DRRD (`beatup_control.metrics`).',
+        f'Command: `{command}`.',
+        '',
+        '| ppm | horizon | gap | drive | gaps (phases) | impact error worst / median % | '
+        'gaps within 1 % | worst at phase | settling worst / median ms | other picks off '
+        '> 1 % | watchdog trips | late by nature (longest run) | load |',
+        '|---|---|---|---|---|---|---|---|---|---|---|---|---|']
+    for r in rows:
+        if 'failed' in r:
+            lines.append(f"| {r['ppm']:g} | {r['horizon']} | {r['gap']} | failed: "
+                         f"{r['failed']} |" + ' |' * 9)
+            continue
+        g, h = r['gap'], r['horizon']
+        drive_ = '—' if g == 0 else drive(g > max(h, hold), h)
+        lines.append(
+            f"| {r['ppm']:g} | {h} | {g} | {drive_} | {r['gaps_scored']} "
+            f"({r['phases_tried']}/{r['per_pick']}) | {_pct(r['worst_error'], 3)} / "
+            f"{_pct(r['median_error'], 3)} | {r['within_1pct']}/{r['gaps_scored']} | "
+            f"{'—' if r['worst_phase'] is None else r['worst_phase']} | "
+            f"{_ms(r['worst_settling'])} / {_ms(r['median_settling'])} | "
+            f"{r['untouched_off_1pct']}/{r['untouched_picks']} | {r['watchdog_trips']} | "
+            f"{r['late_by_nature']} ({r['longest_late_run']}) | {r['load1']:.1f} |")
+    return '\n'.join(lines) + '\n'
+
+
+def realtime(args: argparse.Namespace, argv: list[str]) -> int:
+    """Run the realtime matrix; write the table and the JSON after every run."""
+    runs = [(ppm, h, g) for ppm in args.ppm for h in args.horizons for g in args.gaps]
+    log(f'{len(runs)} runs of {args.seconds:g} s (+ {WARMUP:g} s warm-up and start-up): '
+        f'about {len(runs) * (args.seconds + WARMUP + 10) / 60:.0f} min')
+    command = ' '.join(['.venv/bin/python bench/command_gaps.py', *argv])
+    rows: list[dict[str, Any]] = []
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    t_all = time.monotonic()
+    for i, (ppm, horizon, gap) in enumerate(runs, 1):
+        label = f'[{i}/{len(runs)}] {ppm:g} ppm, horizon {horizon}, gap {gap}'
+        log(label)
+        t0 = time.monotonic()
+        try:
+            row = run_realtime(ppm, gap, horizon, args.seconds, args.every, label)
+        except Exception as exc:  # noqa: BLE001 (a failed run is reported, the rest go on)
+            row = {'ppm': ppm, 'gap': gap, 'horizon': horizon, 'failed': repr(exc)[:200]}
+            log(f'  failed: {exc!r}')
+        rows.append(row)
+        if 'gaps_scored' in row:
+            log(f"  -> {row['gaps_scored']} gaps, worst {_pct(row['worst_error'], 3)} %, "
+                f"within 1 % {row['within_1pct']}, settling worst "
+                f"{_ms(row['worst_settling'])} ms, trips {row['watchdog_trips']}, late by "
+                f"nature {row['late_by_nature']}, load {row['load1']:.1f} "
+                f"({time.monotonic() - t0:.0f} s; {(time.monotonic() - t_all) / 60:.1f} min)")
+        table = realtime_markdown(rows, command, args.seconds)
+        args.out.with_suffix('.md').write_text(table)
+        args.out.with_suffix('.json').write_text(json.dumps(
+            {'machine': machine(), 'command': command, 'seconds': args.seconds,
+             'warmup': WARMUP, 'rows': rows}, indent=1))
+    print(table)
+    return 0
 
 if __name__ == '__main__':
     sys.exit(main())
