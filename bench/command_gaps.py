@@ -61,7 +61,7 @@ import numpy as np
 
 from beatup_control.gaps import GapResult, command_gaps
 from beatup_control.metrics import pick_metrics
-from beatup_control.params import ProfileParams
+from beatup_control.params import LearningParams, ProfileParams
 from beatup_control.ros.node_params import ControllerNodeParams
 from beatup_sim.model import ShaftParams
 
@@ -82,6 +82,8 @@ def main(argv: list[str] | None = None) -> int:
                         help='loom speeds [picks/min]')
     parser.add_argument('--out', type=Path, default=None,
                         help='output stem (default bench/results/command_gaps[_realtime])')
+    parser.add_argument('--no-learning', action='store_true',
+                        help="lockstep: the controller's learning of J, c, K off")
     parser.add_argument('--realtime', action='store_true',
                         help='two realtime processes per gap, horizon and speed (ROS)')
     parser.add_argument('--seconds', type=float, default=40.0,
@@ -95,23 +97,25 @@ def main(argv: list[str] | None = None) -> int:
         args.out = args.out or REPO / 'bench' / 'results' / 'command_gaps_realtime'
         return realtime(args, argv if argv is not None else sys.argv[1:])
     args.out = args.out or REPO / 'bench' / 'results' / 'command_gaps'
+    learning = LearningParams(learning=False) if args.no_learning else None
     rows = []
     for ppm in args.ppm:
         shaft = ShaftParams(picks_per_minute=ppm)
         for horizon in args.horizons:
             for gap in GAPS:
                 t0 = time.perf_counter()
-                r = command_gaps(gap, horizon, shaft=shaft, phases=slice(0, None, args.stride))
+                r = command_gaps(gap, horizon, shaft=shaft, phases=slice(0, None, args.stride),
+                                 learning=learning)
                 rows.append(lockstep_row(ppm, r))
                 log(f'{ppm:g} ppm, horizon {horizon:2d}, gap {gap:2d}: worst '
                     f'{100 * r.worst_error:.3f} %, settling {1e3 * r.settling_time.max():.1f} '
                     f'ms ({time.perf_counter() - t0:.0f} s)')
-    table = lockstep_markdown(rows, args.stride)
+    table = lockstep_markdown(rows, args.stride, args.no_learning)
     print(table)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix('.md').write_text(table)
-    args.out.with_suffix('.json').write_text(json.dumps({'stride': args.stride,
-                                                          'rows': rows}, indent=1))
+    args.out.with_suffix('.json').write_text(json.dumps(
+        {'stride': args.stride, 'learning': not args.no_learning, 'rows': rows}, indent=1))
     return 0
 
 
@@ -133,14 +137,17 @@ def drive(braked: bool, horizon: int) -> str:
     return 'brakes' if braked else ('forecast' if horizon else 'holds')
 
 
-def lockstep_markdown(rows: list[dict[str, Any]], stride: int) -> str:
+def lockstep_markdown(rows: list[dict[str, Any]], stride: int, no_learning: bool = False
+                      ) -> str:
     """Return the lockstep table, one line per speed, horizon and gap."""
     speeds = ' '.join(f'{p:g}' for p in dict.fromkeys(r['ppm'] for r in rows))
     lines = [
         f'Command gaps started at every {stride}. phase of a steady pick (command_timeout '
         '3 ms, safe_damping 5 N*m*s/rad), worst of the two picks after the gap; impact error '
         'against the set point (3 rad/s). Lockstep core (`beatup_control.gaps`), deterministic.',
-        f'Command: `.venv/bin/python bench/command_gaps.py --stride {stride} --ppm {speeds}`.',
+        ('Learning of J, c, K off. ' if no_learning else '')
+        + f'Command: `.venv/bin/python bench/command_gaps.py --stride {stride} --ppm {speeds}'
+        + (' --no-learning' if no_learning else '') + '`.',
         '',
         '| ppm | horizon | gap (periods) | drive | impact error worst / median % | phases '
         'within 1 % | worst at phase | settling worst ms (no gap) |',

@@ -28,7 +28,7 @@ import dataclasses
 import numpy as np
 
 from beatup_control.offline import run
-from beatup_control.params import FeedbackParams, ProfileParams
+from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_sim.faults import GapInjector, hold_limit
 from beatup_sim.model import BeaterParams, ShaftParams
 
@@ -66,12 +66,13 @@ def command_gaps(gap: int, horizon: int, *, beater: BeaterParams | None = None,
                  shaft: ShaftParams | None = None, profile: ProfileParams | None = None,
                  feedback: FeedbackParams | None = None, command_timeout: float = 0.003,
                  warm_picks: int = 3, measured_picks: int = 2,
-                 phases: slice | None = None) -> GapResult:
+                 phases: slice | None = None,
+                 learning: LearningParams | None = None) -> GapResult:
     """Lose ``gap`` commands from each phase of pick ``warm_picks``; see the module docstring.
 
     The picks ``warm_picks`` to ``warm_picks + measured_picks - 1`` are measured (a gap late
     in a pick shows in the next). ``command_timeout`` and the brake are the loom node's
-    defaults unless given.
+    defaults unless given, and so is the controller's learning (``learning``: on).
     """
     beater = beater or BeaterParams()
     shaft = shaft or ShaftParams()
@@ -85,7 +86,7 @@ def command_gaps(gap: int, horizon: int, *, beater: BeaterParams | None = None,
 
     def measure(lose: GapInjector | None) -> tuple[float, float]:
         r = run(beater, shaft, profile, feedback, picks=picks, horizon=horizon, lose=lose,
-                command_timeout=command_timeout)
+                command_timeout=command_timeout, learning=learning)
         m = r.metrics()
         v = m.impact_velocity[measured]
         err = float(np.nanmax(np.abs(v / target - 1.0))) if v.size else float('nan')
