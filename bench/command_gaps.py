@@ -63,6 +63,7 @@ from beatup_control.gaps import GapResult, command_gaps
 from beatup_control.metrics import pick_metrics
 from beatup_control.params import LearningParams, ProfileParams
 from beatup_control.ros.node_params import ControllerNodeParams
+from beatup_sim.faults import hold_limit
 from beatup_sim.model import ShaftParams
 
 GAPS = (1, 2, 5, 10)
@@ -177,6 +178,7 @@ class Listener:
         import rclpy
         from rclpy.context import Context
         from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from rclpy.signals import SignalHandlerOptions
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64MultiArray
         from trajectory_msgs.msg import JointTrajectory
@@ -193,7 +195,9 @@ class Listener:
 
         self._rclpy = rclpy
         self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain)
+        # No rclpy SIGINT handler: Ctrl-C stops the bench (and, on the way out, its nodes).
+        rclpy.init(context=self.context, domain_id=domain,
+                   signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node('bench_gap_listener', context=self.context)
         self.states: list[bytes] = []
         self.references: list[bytes] = []
@@ -250,7 +254,8 @@ class Listener:
             names = list(m.name)
             b, s = names.index(BEATER_JOINT), names.index(SHAFT_JOINT)
             rows.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
-                         m.position[b], m.velocity[b], m.effort[b], m.position[s]))
+                         _at(m.position, b), _at(m.velocity, b), _at(m.effort, b),
+                         _at(m.position, s)))
         st = np.array(rows, dtype=object).reshape(-1, 5)
         stamp = st[:, 0].astype(np.int64)
         stamp, first = np.unique(stamp, return_index=True)  # sorted, a resend once
@@ -262,12 +267,16 @@ class Listener:
             m = deserialize_message(raw, JointTrajectory)
             p = m.points[1] if len(m.points) > 1 else None
             rows.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
-                         p.positions[0] if p is not None and p.positions else np.nan,
-                         p.velocities[0] if p is not None and p.velocities else np.nan))
+                         _at(p.positions, 0) if p is not None else np.nan,
+                         _at(p.velocities, 0) if p is not None else np.nan))
         rf = np.array(rows, dtype=object).reshape(-1, 3)
         rstamp, first = np.unique(rf[:, 0].astype(np.int64), return_index=True)
         rcols = rf[first, 1:].astype(float)
         return states, {'stamp': rstamp, 'position': rcols[:, 0], 'velocity': rcols[:, 1]}
+
+
+def _at(values: Any, i: int) -> float:
+    return float(values[i]) if i < len(values) else np.nan
 
 
 def on_stamps(stamps: np.ndarray, src: np.ndarray, values: np.ndarray) -> np.ndarray:
@@ -438,7 +447,7 @@ def _ms(x: float | None) -> str:
 
 def realtime_markdown(rows: list[dict[str, Any]], command: str, seconds: float) -> str:
     """Return the realtime table, one line per speed, horizon and gap (0: no injection)."""
-    hold = 2  # periods a plain command is held within command_timeout (3 ms)
+    hold = hold_limit(3_000_000, PERIOD_NS)  # periods held within command_timeout (3 ms)
     lines = [
         f'Realtime loom and controller, two processes, {seconds:g} s a run after a '
         f'{WARMUP:g} s warm-up; `drop_commands: g` consecutive commands lost every '
@@ -490,8 +499,11 @@ def realtime(args: argparse.Namespace, argv: list[str]) -> int:
         try:
             row = run_realtime(ppm, gap, horizon, args.seconds, args.every, label)
         except Exception as exc:  # noqa: BLE001 (a failed run is reported, the rest go on)
-            row = {'ppm': ppm, 'gap': gap, 'horizon': horizon, 'failed': repr(exc)[:200]}
-            log(f'  failed: {exc!r}')
+            import traceback
+            where = traceback.extract_tb(exc.__traceback__)[-1]
+            row = {'ppm': ppm, 'gap': gap, 'horizon': horizon,
+                   'failed': f'{exc!r} (line {where.lineno})'[:200]}
+            log(f'  failed: {row["failed"]}')
         rows.append(row)
         if 'gaps_scored' in row:
             log(f"  -> {row['gaps_scored']} gaps, worst {_pct(row['worst_error'], 3)} %, "
