@@ -153,6 +153,33 @@ def test_gaps_inside_the_horizon_keep_the_pick_on_target(gap):
     assert np.isfinite(with_forecast.settling_time).all()
 
 
+FAST = ShaftParams(picks_per_minute=600.0)
+
+
+@pytest.mark.parametrize('gap', [2, 5])
+def test_gaps_inside_the_horizon_at_600_ppm_without_learning(gap):
+    """Every 10th phase of a 100-period pick, the impact (phase 50) among them.
+
+    The forecast cannot know the impact: a gap from it leaves the drive on pre-impact torques
+    for ``gap`` periods, which the controller's feedback corrects in the pick.
+    """
+    fixed = LearningParams(learning=False)
+    r = command_gaps(gap, H, shaft=FAST, phases=slice(0, None, 10), learning=fixed)
+    assert not r.braked and r.phase.size == 10
+    assert r.worst_error <= 0.01, r.impact_error
+    assert command_gaps(gap, 0, shaft=FAST, phases=slice(50, 51), learning=fixed).braked
+
+
+@pytest.mark.xfail(strict=True, reason='the learner fits J, c, K to the torque the controller '
+                   'commanded, not the forecast entry the drive applied over a gap: a gap at '
+                   'the impact shifts the model and the next picks (docs/realtime.md)')
+def test_a_gap_at_the_impact_at_600_ppm_with_learning():
+    """The requirement, which the learning breaks at 600 ppm: within 1 % inside the horizon."""
+    r = command_gaps(5, H, shaft=FAST, phases=slice(50, 51))
+    assert not r.braked
+    assert r.worst_error <= 0.01, r.impact_error
+
+
 # -- ROS ----------------------------------------------------------------------------------
 
 
