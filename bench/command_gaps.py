@@ -93,6 +93,9 @@ def main(argv: list[str] | None = None) -> int:
                         help='realtime: gap lengths (0: no injection, the jitter floor)')
     parser.add_argument('--every', type=int, default=EVERY,
                         help='realtime: drop_commands_every [periods]')
+    parser.add_argument('--set', action='append', default=[], type=lambda s: s.split('=', 1),
+                        metavar='NAME=VALUE',
+                        help='realtime: a parameter of both nodes (as -p): thread_priority=50')
     args = parser.parse_args(argv)
     if args.realtime:
         args.out = args.out or REPO / 'bench' / 'results' / 'command_gaps_realtime'
@@ -320,7 +323,7 @@ def score(states: dict[str, np.ndarray], reference: dict[str, np.ndarray], impac
     inside = (k_start >= w0) & (k_end <= w1)
     phases, errors, settling, touched = [], [], [], np.zeros(len(m), bool)
     if len(m) > 1:
-        for k0 in range(-(-int(k_start[0]) // every) * every, int(k_end[-1]), every):
+        for k0 in range(-(-int(w0) // every) * every, int(w1), every):
             i = int(np.searchsorted(k_start, k0, side='right')) - 1
             if i < 0 or i + 1 >= len(m) or not (inside[i] and inside[i + 1]):
                 continue
@@ -369,7 +372,7 @@ def _wait_for(path: Path, text: str, timeout: float, procs: list[Any]) -> None:
 
 
 def run_realtime(ppm: float, gap: int, horizon: int, seconds: float, every: int,
-                 label: str) -> dict[str, Any]:
+                 label: str, both: dict[str, str] | None = None) -> dict[str, Any]:
     """One realtime loom and controller with ``gap`` commands lost every ``every`` periods."""
     domain = random_domain()
     with tempfile.TemporaryDirectory(prefix='beatup-gaps-') as tmp:
@@ -378,7 +381,7 @@ def run_realtime(ppm: float, gap: int, horizon: int, seconds: float, every: int,
         listener = Listener(domain)
         try:
             with Processes() as procs:
-                speed = {'picks_per_minute': ppm}
+                speed = {'picks_per_minute': ppm, **(both or {})}
                 sim = procs.start(node_command(SIM_MODULE, {
                     'mode': 'realtime', **speed, 'drop_commands': gap,
                     'drop_commands_every': every}), env)
@@ -411,6 +414,10 @@ def run_realtime(ppm: float, gap: int, horizon: int, seconds: float, every: int,
     sim_t = traces.get('loom_sim')
     if sim_t is None:
         raise RuntimeError(f'no loom trace ({sorted(traces)})')
+    # Only the states this loom sent (a random domain may be shared with another run).
+    own = np.isin(states['stamp'], sim_t['state'][:, 0])
+    foreign = int((~own).sum())
+    states = {k: v[own] for k, v in states.items()}
     stats = loop_stats(sim_t, None, skip=WARMUP, seconds=seconds)
     base_stamp, base_wall = int(sim_t['meta_stamp_base_ns']), int(sim_t['meta_wall_base_ns'])
     window = tuple(round(x * 1e9) - base_wall + base_stamp
@@ -418,7 +425,7 @@ def run_realtime(ppm: float, gap: int, horizon: int, seconds: float, every: int,
     loom, control = status.get('loom_sim', {}), status.get('beatup_controller', {})
     target = float(control.get('beat_up_velocity [rad/s]', ProfileParams().beat_up_velocity))
     out = {'ppm': ppm, 'gap': gap, 'horizon': horizon, 'every': every,
-           'window_s': stats['window_s'], 'set_point': target}
+           'window_s': stats['window_s'], 'set_point': target, 'foreign_states': foreign}
     out.update(score(states, reference, impacts, base_stamp, gap, every, target, window))
     load = sampler.window(stats['t_start'], stats['t_end'])
     out.update({
@@ -472,8 +479,9 @@ def realtime_markdown(rows: list[dict[str, Any]], command: str, seconds: float) 
             continue
         g, h = r['gap'], r['horizon']
         drive_ = '—' if g == 0 else drive(g > max(h, hold), h)
+        shared = ' (domain shared)' if r.get('foreign_states') else ''
         lines.append(
-            f"| {r['ppm']:g} | {h} | {g} | {drive_} | {r['gaps_scored']} "
+            f"| {r['ppm']:g}{shared} | {h} | {g} | {drive_} | {r['gaps_scored']} "
             f"({r['phases_tried']}/{r['per_pick']}) | {_pct(r['worst_error'], 3)} / "
             f"{_pct(r['median_error'], 3)} | {r['within_1pct']}/{r['gaps_scored']} | "
             f"{'—' if r['worst_phase'] is None else r['worst_phase']} | "
@@ -497,7 +505,8 @@ def realtime(args: argparse.Namespace, argv: list[str]) -> int:
         log(label)
         t0 = time.monotonic()
         try:
-            row = run_realtime(ppm, gap, horizon, args.seconds, args.every, label)
+            row = run_realtime(ppm, gap, horizon, args.seconds, args.every, label,
+                               dict(args.set))
         except Exception as exc:  # noqa: BLE001 (a failed run is reported, the rest go on)
             import traceback
             where = traceback.extract_tb(exc.__traceback__)[-1]

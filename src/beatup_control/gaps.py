@@ -15,8 +15,9 @@ that has arrived, at the offset of the period (a command late by ``d`` periods i
 from its entry ``d``), so a burst of ``g`` late commands overtaken by a fresh one is a gap
 of ``g``.
 
-``bench/command_gaps.py`` sweeps the gap and the horizon and writes the table of
-docs/realtime.md; ``tests/test_gaps.py`` holds a sample of phases to the same bounds.
+``bench/command_gaps.py`` sweeps the gap, the horizon and the speed and writes the table of
+docs/realtime.md (``--realtime``: the same gaps injected into a realtime loom);
+``tests/test_realtime.py`` holds a sample of phases to the same bounds.
 
 This module imports nothing from ROS.
 """
