@@ -72,6 +72,7 @@ GAPS = (1, 2, 5, 10)
 EVERY = 211
 WARMUP = 3.0  # s after the controller is active before the window opens
 READY = 'active: DRRD starts'  # the controller's log line once it controls
+SKIP_PICKS = 3  # picks after the first impact before the window opens
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -230,6 +231,16 @@ class Listener:
         while not self._stop.is_set() and self.context.ok():
             self.executor.spin_once(timeout_sec=0.1)
 
+    def caught_up(self, stamp: float) -> bool:
+        """Return True once a state and an impact stamped ``stamp`` [s] or later arrived."""
+        from rclpy.serialization import deserialize_message
+        from sensor_msgs.msg import JointState
+
+        if not self.states or not self.impacts or self.impacts[-1].time < stamp:
+            return False
+        h = deserialize_message(self.states[-1], JointState).header.stamp
+        return h.sec + 1e-9 * h.nanosec >= stamp
+
     def close(self) -> None:
         """Stop spinning and shut the context down."""
         self._stop.set()
@@ -303,7 +314,8 @@ def score(states: dict[str, np.ndarray], reference: dict[str, np.ndarray], impac
     The gap starting at state ``k0 = n every`` (the loom's
     :class:`beatup_sim.faults.GapInjector`: the commands answering ``k0 ... k0 + gap - 1``
     are lost) scores the worst impact error and settling time of the pick it starts in and
-    the next, when both lie in ``window_ns`` (stamps); a pick without an impact counts as an
+    the next, when both lie in ``window_ns`` (stamps) and start :data:`SKIP_PICKS` picks or
+    more after the first impact (the controller's run-up); a pick without an impact counts as an
     infinite error. With ``gap`` 0 the same states are scored, nothing being lost there: the
     jitter floor. The picks in the window that no gap touches are counted apart.
     """
@@ -320,6 +332,15 @@ def score(states: dict[str, np.ndarray], reference: dict[str, np.ndarray], impac
     k_end = k_start + np.round(m.period * 1e9 / PERIOD_NS).astype(np.int64)
     w0 = (window_ns[0] - base_ns) // PERIOD_NS
     w1 = (window_ns[1] - base_ns) // PERIOD_NS
+    if impacts and len(m):
+        # The controller runs up after its first commands: the window opens SKIP_PICKS picks
+        # after the first impact (as bench/realtime_quality.py counts).
+        first = round((min(r.time for r in impacts) * 1e9 - base_ns) / PERIOD_NS)
+        w0 = max(w0, first + SKIP_PICKS * int(np.median(k_end - k_start)))
+        # ...and closes at the last impact received (a listener starved by the load is
+        # behind when the nodes stop: later picks would lack their impacts).
+        last = round((max(r.time for r in impacts) * 1e9 - base_ns) / PERIOD_NS)
+        w1 = min(w1, last)
     inside = (k_start >= w0) & (k_end <= w1)
     phases, errors, settling, touched = [], [], [], np.zeros(len(m), bool)
     if len(m) > 1:
@@ -404,6 +425,11 @@ def run_realtime(ppm: float, gap: int, horizon: int, seconds: float, every: int,
                             log(f'    {label}: {shown - t0 - WARMUP:4.0f}/{seconds:g} s, '
                                 f'{len(listener.impacts)} impacts, '
                                 f'load {sampler.samples[-1].load1:.2f}')
+                    # The listener (default priority) may be behind: let it catch up with
+                    # the end of the window before the nodes stop.
+                    due, wait = time.time() - 1.0, time.monotonic() + 20.0
+                    while not listener.caught_up(due) and time.monotonic() < wait:
+                        time.sleep(0.2)
                     status = {k: dict(v) for k, v in listener.status.items()}
                     procs.stop()
             traces = load_traces(trace)
