@@ -309,67 +309,80 @@ def score(states: dict[str, np.ndarray], reference: dict[str, np.ndarray], impac
           ) -> dict[str, Any]:
     """Score every injected gap of one realtime run like a phase of the lockstep study.
 
-    The per-pick metrics are :func:`beatup_control.metrics.pick_metrics` of the states
-    received, with the nominal reference matched by stamp and the torque the loom applied.
-    The gap starting at state ``k0 = n every`` (the loom's
-    :class:`beatup_sim.faults.GapInjector`: the commands answering ``k0 ... k0 + gap - 1``
-    are lost) scores the worst impact error and settling time of the pick it starts in and
-    the next, when both lie in ``window_ns`` (stamps) and start :data:`SKIP_PICKS` picks or
-    more after the first impact (the controller's run-up); a pick without an impact counts as an
-    infinite error. With ``gap`` 0 the same states are scored, nothing being lost there: the
-    jitter floor. The picks in the window that no gap touches are counted apart.
+    The impact velocity of pick n is ``velocity_before`` of its first impact message (the
+    record carries its pick); the settling time is that of
+    :func:`beatup_control.metrics.pick_metrics` over the states received, with the nominal
+    reference matched by stamp and the torque the loom applied, for the picks the listener
+    holds 90 % of the states of (a listener starved by the load loses states, never an
+    impact: that topic keeps 1000). Pick n starts at state ``n P + offset`` (P periods a
+    pick, the shaft turning at its set speed; the offset from the states received). The gap
+    starting at state ``k0 = n every`` (the loom's :class:`beatup_sim.faults.GapInjector`: the
+    commands answering ``k0 ... k0 + gap - 1`` are lost) scores the worst impact error and
+    settling time of the pick it starts in and the next, when both lie in ``window_ns``
+    (stamps), from :data:`SKIP_PICKS` picks after the first impact to the last impact; a pick
+    without an impact counts as an infinite error. With ``gap`` 0 the same instants are scored,
+    nothing being lost: the jitter floor. The picks no gap touches are counted apart.
     """
     stamp = states['stamp']
+    k = np.round((stamp - base_ns) / PERIOD_NS).astype(np.int64)
+    turns = states['shaft'] / (2.0 * np.pi)
     m = pick_metrics(stamp * 1e-9, states['theta'], states['omega'],
                      on_stamps(stamp, reference['stamp'], reference['position']),
                      on_stamps(stamp, reference['stamp'], reference['velocity']),
                      states['effort'], states['shaft'], impacts)
-    with np.errstate(invalid='ignore'):
-        err = np.abs(m.impact_velocity / target - 1.0)
-    err = np.where(np.isnan(err), np.inf, err)
-    settle = np.where(np.isnan(m.settling_time), np.inf, m.settling_time)
-    k_start = np.round((m.start * 1e9 - base_ns) / PERIOD_NS).astype(np.int64)
-    k_end = k_start + np.round(m.period * 1e9 / PERIOD_NS).astype(np.int64)
+    out: dict[str, Any] = {'states_received': int(stamp.size)}
+    if len(m) < 2 or not impacts:
+        return {**out, 'picks': 0, 'gaps_scored': 0, 'note': 'no complete picks or impacts'}
+    per_pick = int(np.median(m.samples[m.samples > 0.9 * np.median(m.samples)]))
+    offset = float(np.median(k - turns * per_pick))
+    whole = m.samples >= 0.9 * per_pick
+    settle_of = {int(p): (float(x) if np.isfinite(x) else np.inf)
+                 for p, x, ok in zip(m.pick, m.settling_time, whole) if ok and not np.isnan(x)}
+    first: dict[int, float] = {}
+    for r in sorted(impacts, key=lambda r: r.time):
+        first.setdefault(int(r.pick), abs(r.velocity_before) / target - 1.0)
     w0 = (window_ns[0] - base_ns) // PERIOD_NS
     w1 = (window_ns[1] - base_ns) // PERIOD_NS
-    if impacts and len(m):
-        # The controller runs up after its first commands: the window opens SKIP_PICKS picks
-        # after the first impact (as bench/realtime_quality.py counts).
-        first = round((min(r.time for r in impacts) * 1e9 - base_ns) / PERIOD_NS)
-        w0 = max(w0, first + SKIP_PICKS * int(np.median(k_end - k_start)))
-        # ...and closes at the last impact received (a listener starved by the load is
-        # behind when the nodes stop: later picks would lack their impacts).
-        last = round((max(r.time for r in impacts) * 1e9 - base_ns) / PERIOD_NS)
-        w1 = min(w1, last)
-    inside = (k_start >= w0) & (k_end <= w1)
-    phases, errors, settling, touched = [], [], [], np.zeros(len(m), bool)
-    if len(m) > 1:
-        for k0 in range(-(-int(w0) // every) * every, int(w1), every):
-            i = int(np.searchsorted(k_start, k0, side='right')) - 1
-            if i < 0 or i + 1 >= len(m) or not (inside[i] and inside[i + 1]):
-                continue
-            phases.append(int(k0 - k_start[i]))
-            errors.append(float(max(err[i], err[i + 1])))
-            settling.append(float(max(settle[i], settle[i + 1])))
-            touched[i:i + 2] = True
+    k_first = round((min(r.time for r in impacts) * 1e9 - base_ns) / PERIOD_NS)
+    k_last = round((max(r.time for r in impacts) * 1e9 - base_ns) / PERIOD_NS)
+    w0, w1 = max(w0, k_first + SKIP_PICKS * per_pick), min(w1, k_last)
+
+    def start(n: int) -> float:
+        return n * per_pick + offset
+
+    n0 = int(np.ceil((w0 - offset) / per_pick))
+    n1 = int(np.floor((w1 - offset) / per_pick))  # picks n0 .. n1 - 1 lie in the window
+    picks = range(n0, n1)
+    err = {n: abs(first[n]) if n in first else np.inf for n in picks}
+    phases, errors, settling, touched = [], [], [], set()
+    for k0 in range(-(-int(start(n0)) // every) * every, int(start(n1)), every):
+        n = int(np.floor((k0 - offset) / per_pick))
+        if n < n0 or n + 1 >= n1:
+            continue
+        phases.append(int(round(k0 - start(n))))
+        errors.append(float(max(err[n], err[n + 1])))
+        st = [settle_of[j] for j in (n, n + 1) if j in settle_of]
+        settling.append(float(max(st)) if st else np.nan)
+        touched.update((n, n + 1))
     errors_a, settle_a = np.array(errors), np.array(settling)
-    rest = inside & ~touched
+    settle_ok = settle_a[np.isfinite(settle_a) | np.isinf(settle_a)]
+    rest = [n for n in picks if n not in touched]
+    all_err = np.array([err[n] for n in picks]) if len(picks) else np.zeros(0)
     n = errors_a.size
     return {
-        'picks': int(inside.sum()), 'gaps_scored': int(n),
-        'phases_tried': len(set(phases)),
-        'per_pick': int(np.median(k_end - k_start)) if len(m) else 0,
+        **out, 'picks': len(picks), 'gaps_scored': int(n), 'phases_tried': len(set(phases)),
+        'per_pick': per_pick, 'picks_without_impact': int(sum(n not in first for n in picks)),
+        'picks_settling_scored': int(sum(n in settle_of for n in picks)),
         'worst_error': float(errors_a.max()) if n else None,
         'median_error': float(np.median(errors_a)) if n else None,
         'within_1pct': int((errors_a <= 0.01).sum()),
         'worst_phase': phases[int(np.argmax(errors_a))] if n else None,
-        'worst_settling': float(settle_a.max()) if n else None,
-        'median_settling': float(np.median(settle_a)) if n else None,
-        'untouched_picks': int(rest.sum()),
-        'untouched_off_1pct': int((err[rest] > 0.01).sum()),
-        'all_off_1pct': int((err[inside] > 0.01).sum()),
-        'all_worst_error': float(err[inside].max()) if inside.any() else None,
-        'states_received': int(stamp.size),
+        'worst_settling': float(settle_ok.max()) if settle_ok.size else None,
+        'median_settling': float(np.median(settle_ok)) if settle_ok.size else None,
+        'untouched_picks': len(rest),
+        'untouched_off_1pct': int(sum(err[j] > 0.01 for j in rest)),
+        'all_off_1pct': int((all_err > 0.01).sum()),
+        'all_worst_error': float(all_err.max()) if all_err.size else None,
         'phase': phases, 'error': errors, 'settling': settling,
     }
 
@@ -495,13 +508,14 @@ def realtime_markdown(rows: list[dict[str, Any]], command: str, seconds: float) 
         f'Command: `{command}`.',
         '',
         '| ppm | horizon | gap | drive | gaps (phases) | impact error worst / median % | '
-        'gaps within 1 % | worst at phase | settling worst / median ms | other picks off '
+        'gaps within 1 % | worst at phase | settling worst / median ms (picks) | other picks off '
         '> 1 % | watchdog trips | late by nature (longest run) | load |',
         '|---|---|---|---|---|---|---|---|---|---|---|---|---|']
     for r in rows:
-        if 'failed' in r:
-            lines.append(f"| {r['ppm']:g} | {r['horizon']} | {r['gap']} | failed: "
-                         f"{r['failed']} |" + ' |' * 9)
+        if 'failed' in r or not r.get('gaps_scored'):
+            why = r.get('failed') or r.get('note', 'no gap scored')
+            lines.append(f"| {r['ppm']:g} | {r['horizon']} | {r['gap']} | failed: {why} |"
+                         + ' |' * 9)
             continue
         g, h = r['gap'], r['horizon']
         drive_ = '—' if g == 0 else drive(g > max(h, hold), h)
@@ -511,7 +525,8 @@ def realtime_markdown(rows: list[dict[str, Any]], command: str, seconds: float) 
             f"({r['phases_tried']}/{r['per_pick']}) | {_pct(r['worst_error'], 3)} / "
             f"{_pct(r['median_error'], 3)} | {r['within_1pct']}/{r['gaps_scored']} | "
             f"{'—' if r['worst_phase'] is None else r['worst_phase']} | "
-            f"{_ms(r['worst_settling'])} / {_ms(r['median_settling'])} | "
+            f"{_ms(r['worst_settling'])} / {_ms(r['median_settling'])} "
+            f"({r['picks_settling_scored']}/{r['picks']}) | "
             f"{r['untouched_off_1pct']}/{r['untouched_picks']} | {r['watchdog_trips']} | "
             f"{r['late_by_nature']} ({r['longest_late_run']}) | {r['load1']:.1f} |")
     return '\n'.join(lines) + '\n'
@@ -540,7 +555,7 @@ def realtime(args: argparse.Namespace, argv: list[str]) -> int:
                    'failed': f'{exc!r} (line {where.lineno})'[:200]}
             log(f'  failed: {row["failed"]}')
         rows.append(row)
-        if 'gaps_scored' in row:
+        if row.get('gaps_scored'):
             log(f"  -> {row['gaps_scored']} gaps, worst {_pct(row['worst_error'], 3)} %, "
                 f"within 1 % {row['within_1pct']}, settling worst "
                 f"{_ms(row['worst_settling'])} ms, trips {row['watchdog_trips']}, late by "
