@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--stride', type=int, default=1, help='try every n-th phase')
     parser.add_argument('--horizons', type=int, nargs='+',
-                        default=[0, ControllerNodeParams().command_horizon, 10])
+                        default=sorted({0, 5, ControllerNodeParams().command_horizon, 10}))
     parser.add_argument('--ppm', type=float, nargs='+', default=[300.0, 600.0],
                         help='loom speeds [picks/min]')
     parser.add_argument('--out', type=Path, default=None,

@@ -171,12 +171,15 @@ def test_gaps_inside_the_horizon_at_600_ppm_without_learning(gap):
     assert command_gaps(gap, 0, shaft=FAST, phases=slice(50, 51), learning=fixed).braked
 
 
-@pytest.mark.xfail(strict=True, reason='the learner fits J, c, K to the torque the controller '
-                   'commanded, not the forecast entry the drive applied over a gap: a gap at '
-                   'the impact shifts the model and the next picks (docs/realtime.md)')
 def test_a_gap_at_the_impact_at_600_ppm_with_learning():
-    """The requirement, which the learning breaks at 600 ppm: within 1 % inside the horizon."""
-    r = command_gaps(5, H, shaft=FAST, phases=slice(50, 51))
+    """Within 1 % inside the horizon with the learning on, for a gap that holds the impact.
+
+    The learner leaves out the periods the drive did not apply its command (it reads the
+    reported effort) and the estimator predicts under what was applied: a gap of 5 from the
+    periods just before the impact stays within 1 % (measured 0.60 % at phase 50). A gap of
+    10 from there does not quite (1.07-1.45 % at phases 47-50; docs/realtime.md).
+    """
+    r = command_gaps(5, H, shaft=FAST, phases=slice(44, 51))
     assert not r.braked
     assert r.worst_error <= 0.01, r.impact_error
 
