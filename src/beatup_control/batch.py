@@ -55,7 +55,7 @@ from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_control.profile import DrrdGenerator, RefPoint, Segment
 from beatup_sim.model import BeaterParams, ImpactRecord, LoomModel, ShaftParams
 
-__all__ = ['BatchRun', 'run_batch', 'segment_pieces', 'PieceTable']
+__all__ = ['BatchRun', 'BatchPickMap', 'run_batch', 'segment_pieces', 'PieceTable']
 
 #: Columns of a piece: start time (inclusive), origin, two offsets, p0, v0, a0, jerk, scale.
 _T, _ORIGIN, _OFFSET, _OFFSET2, _P, _V, _A, _J, _SCALE = range(9)
@@ -241,10 +241,96 @@ class BatchRun:
     """Same, torque applied over the period from state k (command k-1) [N·m]."""
     reference_position: np.ndarray | None = None
     """Same, the tracked reference at the state [rad]."""
+    state: np.ndarray | None = None
+    """(looms, 6) the closed-loop map state ``(θ, θ', θ̂⁻, θ̂'⁻, I, v)`` at each loom's last
+    state (:class:`BatchPickMap`: the next section); None from :func:`run_batch`."""
+    hints: list[tuple[float, float]] | None = None
+    """Each loom's join hint after its last period (:class:`BatchPickMap`)."""
+    clean: np.ndarray | None = None
+    """(looms,) False where an impact fell in the last period (its record still pending)."""
+    peak_theta: np.ndarray | None = None
+    """(looms,) largest beater angle at the control instants [rad] (:class:`BatchPickMap`)."""
 
     def impact_velocity(self) -> list[np.ndarray]:
         """Per loom, the velocity just before each impact [rad/s]."""
         return [np.array([r.velocity_before for r in rec]) for rec in self.impacts]
+
+
+def _check(shafts: Sequence[ShaftParams], feedbacks: Sequence[FeedbackParams], n: int) -> None:
+    if len(shafts) != n:
+        raise ValueError('one ShaftParams per loom')
+    rates = {f.control_rate for f in feedbacks}
+    if len(rates) != 1:
+        raise ValueError(f'the looms must share one control rate, not {sorted(rates)}')
+    if any(f.mode != 'closed_loop' for f in feedbacks):
+        raise ValueError('run_batch runs the closed loop only')
+    if any(s.run_up_time != 0.0 for s in shafts):
+        raise ValueError('run_batch runs looms at constant speed (run_up_time = 0)')
+
+
+class _Looms:
+    """The per-loom objects and constants of a batch, built once (the designs are slow).
+
+    ``copies`` looms stand for each (beater, shaft, profile, feedback) given: they share its
+    controller's constants (design, model) and have a generator and a model each.
+    """
+
+    _COLUMNS = ('mp11', 'mp12', 'mp21', 'mp22', 'mg1', 'mg2', 'fell', 'limit', 'speed',
+                'lp11', 'lp12', 'lp21', 'lp22', 'lg1', 'lg2', 'kt', 'kw', 'ku', 'kq', 'm11',
+                'm12', 'm21', 'm22', 'int_limit', 'law_period', 'J', 'c', 'K', 'detect',
+                'relock', 'back')
+
+    def __init__(self, beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
+                 profiles: Sequence[ProfileParams], feedbacks: Sequence[FeedbackParams],
+                 sim_rate: float, copies: int = 1) -> None:
+        T = feedbacks[0].period
+        self.T = T
+        self.rate = feedbacks[0].control_rate
+        self.substeps = model_substeps(sim_rate, feedbacks[0])
+        self.dt = T / self.substeps
+        dt = self.dt
+        with _shared_designs():
+            ctrls = [BeatupController(b, p, f, shaft_speed=s.speed, learning=_NO_LEARNING)
+                     for b, p, f, s in zip(beaters, profiles, feedbacks, shafts)]
+        rep = [i for i in range(len(ctrls)) for _ in range(copies)]
+        self.models = [LoomModel(beaters[i], shafts[i], dt) for i in rep]
+        if copies == 1:
+            self.gens = [c.generator for c in ctrls]
+            self.counters = [c.counters for c in ctrls]
+        else:
+            self.gens = [DrrdGenerator(ctrls[i]._profile, ctrls[i]._beater, T) for i in rep]
+            self.counters = [{'impacts': 0, 'replans': 0, 'detected': 0} for _ in rep]
+        laws = [c._law for c in ctrls]
+        steps = [LoomModel(b, s, dt)._step for b, s in zip(beaters, shafts)]
+        cols: dict[str, list[float]] = {
+            'fell': [b.fell_position for b in beaters],
+            'limit': [b.torque_limit for b in beaters],
+            'speed': [s.speed for s in shafts],
+            'int_limit': [x._int_limit for x in laws], 'law_period': [x._period for x in laws],
+            'J': [c._J for c in ctrls], 'c': [c._c for c in ctrls], 'K': [c._K for c in ctrls],
+            'detect': [f.impact_detection for f in feedbacks],
+            'relock': [p.relock_tolerance for p in profiles],
+            'back': [p.back_position for p in profiles]}
+        for k in ('p11', 'p12', 'p21', 'p22', 'g1', 'g2'):
+            cols['m' + k] = [getattr(x, k) for x in steps]
+            cols['l' + k] = [getattr(x, '_' + k) for x in laws]
+        for k in ('kt', 'kw', 'ku', 'kq', 'm11', 'm12', 'm21', 'm22'):
+            cols[k] = [getattr(x, '_' + k) for x in laws]
+        idx = np.array(rep, dtype=np.int64)
+        self.columns = {k: np.array(cols[k], dtype=float)[idx] for k in self._COLUMNS}
+
+    def __len__(self) -> int:
+        return len(self.gens)
+
+    def take(self, looms: np.ndarray) -> '_Looms':
+        """Return the looms ``looms`` (indices) as a batch of their own (shared objects)."""
+        out = object.__new__(_Looms)
+        out.T, out.rate, out.substeps, out.dt = self.T, self.rate, self.substeps, self.dt
+        out.models = [self.models[i] for i in looms]
+        out.gens = [self.gens[i] for i in looms]
+        out.counters = [self.counters[i] for i in looms]
+        out.columns = {k: v[looms] for k, v in self.columns.items()}
+        return out
 
 
 def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
@@ -260,69 +346,140 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
     ``progress(done, total)`` is called about every 1000 periods with the looms done.
     """
     n = len(beaters)
-    if len(shafts) != n:
-        raise ValueError('one ShaftParams per loom')
     profiles = list(profiles) if profiles is not None else [ProfileParams()] * n
     feedbacks = list(feedbacks) if feedbacks is not None else [FeedbackParams()] * n
-    rates = {f.control_rate for f in feedbacks}
-    if len(rates) != 1:
-        raise ValueError(f'the looms must share one control rate, not {sorted(rates)}')
-    if any(f.mode != 'closed_loop' for f in feedbacks):
-        raise ValueError('run_batch runs the closed loop only')
-    if any(s.run_up_time != 0.0 for s in shafts):
-        raise ValueError('run_batch runs looms at constant speed (run_up_time = 0)')
-    T = feedbacks[0].period
-    rate = feedbacks[0].control_rate
-    substeps = model_substeps(sim_rate, feedbacks[0])
-    dt = T / substeps
-
+    _check(shafts, feedbacks, n)
     # Per-loom objects, used at events only; looms with the same beater and feedback share
     # one design (the design is the slow part of building a controller).
     t_build = time.perf_counter()
-    models = [LoomModel(b, s, dt) for b, s in zip(beaters, shafts)]
-    with _shared_designs():
-        ctrls = [BeatupController(b, p, f, shaft_speed=s.speed, learning=_NO_LEARNING)
-                 for b, p, f, s in zip(beaters, profiles, feedbacks, shafts)]
-    gens = [c.generator for c in ctrls]
-    laws = [c._law for c in ctrls]
+    looms = _Looms(beaters, shafts, profiles, feedbacks, sim_rate)
+    return _step(looms, time.perf_counter() - t_build, picks=picks, record=record,
+                 progress=progress)
 
-    def col(values: Sequence[float]) -> np.ndarray:
-        return np.array(values, dtype=float)
 
+class BatchPickMap:
+    """The closed-loop pick map of N looms at once: re-armed at the section, one pick each.
+
+    Parameters
+    ----------
+    beaters, profiles, feedbacks : sequences
+        One per cell (``closed_loop`` feedbacks sharing one control rate).
+    periods : sequence of int
+        Control periods of each cell's pick (its loom speed is ``60 · control_rate /
+        periods`` ppm).
+    copies : int
+        Looms per cell (e.g. 13: a state and its 12 central-difference neighbours); loom
+        ``copies · i + j`` is copy j of cell i.
+    sim_rate : float
+        Model step rate [Hz].
+
+    Notes
+    -----
+    Each call re-arms the looms it is given as :class:`beatup_control.stability.PickMap`
+    re-arms its one loom: the model at time 0, shaft angle 0, with ``(θ, θ')``; the
+    generator waiting for pick 0 from rest at ``back_position`` with the join hint; the law
+    started, with the prior ``(θ̂⁻, θ̂'⁻)``, the integral ``I``, the delay state ``v`` and the
+    torque being applied ``u_ff + v`` (``u_ff`` the dwell's held feedforward,
+    ``K · back_position``). Then it steps them with :func:`run_batch`'s loop for exactly
+    their ``periods`` control periods and returns the state at the next section.
+
+    """
+
+    def __init__(self, beaters: Sequence[BeaterParams], periods: Sequence[int],
+                 profiles: Sequence[ProfileParams] | None = None,
+                 feedbacks: Sequence[FeedbackParams] | None = None, copies: int = 1,
+                 sim_rate: float = 2000.0) -> None:
+        n = len(beaters)
+        profiles = list(profiles) if profiles is not None else [ProfileParams()] * n
+        feedbacks = list(feedbacks) if feedbacks is not None else [FeedbackParams()] * n
+        rate = feedbacks[0].control_rate
+        shafts = [ShaftParams(picks_per_minute=60.0 * rate / int(m)) for m in periods]
+        _check(shafts, feedbacks, n)
+        t_build = time.perf_counter()
+        self.copies = int(copies)
+        self.cells = n
+        self.looms = _Looms(beaters, shafts, profiles, feedbacks, sim_rate, self.copies)
+        self.periods = np.repeat(np.asarray(periods, dtype=np.int64), self.copies)
+        self.construct_seconds = time.perf_counter() - t_build
+        col = self.looms.columns
+        b, T = col['back'], self.looms.T
+        #: The feedforward of the dwell (the torque fed forward at the section), per loom.
+        self.dwell_feedforward = held_feedforward(col['J'], col['c'], col['K'], T, b, 0.0, b,
+                                                  b, 0.0)
+
+    def __len__(self) -> int:
+        return len(self.looms)
+
+    def __call__(self, states: np.ndarray, hints: Sequence[tuple[float, float]],
+                 looms: np.ndarray | None = None) -> BatchRun:
+        """Return one pick of the looms ``looms`` (all by default) from ``states`` (L, 6).
+
+        ``hints`` holds each loom's join hint. The returned :attr:`BatchRun.state` is the
+        state at the next section, :attr:`BatchRun.hints` the hints after the pick,
+        :attr:`BatchRun.impacts` the pick's impacts (times from its start).
+        """
+        idx = np.arange(len(self.looms)) if looms is None else np.asarray(looms, np.int64)
+        states = np.asarray(states, dtype=float)
+        if states.shape != (idx.size, 6):
+            raise ValueError(f'the states must be ({idx.size}, 6), not {states.shape}')
+        sub = self.looms.take(idx)
+        for g, h, back in zip(sub.gens, hints, sub.columns['back']):
+            g.start(float(back))
+            g._join_hint = (float(h[0]), float(h[1]))
+        return _step(sub, 0.0, section=(states, self.dwell_feedforward[idx] + states[:, 5],
+                                        self.periods[idx]))
+
+
+def _step(looms: _Looms, construct: float, picks: int | None = None, record: bool = False,
+          progress: Callable[[int, int], None] | None = None,
+          section: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> BatchRun:
+    """Step ``looms`` as :func:`beatup_control.offline.run` steps one loom.
+
+    From rest until each loom's shaft completed ``picks`` (:func:`run_batch`), or, with
+    ``section = (states, applied, periods)``, from the section states (generators already
+    started) for ``periods`` control periods each (:class:`BatchPickMap`).
+    """
+    n = len(looms)
+    T, rate, substeps, dt = looms.T, looms.rate, looms.substeps, looms.dt
+    models, gens, counters = looms.models, looms.gens, looms.counters
+    col = looms.columns
     # Model constants and state.
-    tr = [m._step for m in models]
-    mp11, mp12, mp21, mp22, mg1, mg2 = (col([getattr(x, k) for x in tr])
-                                        for k in ('p11', 'p12', 'p21', 'p22', 'g1', 'g2'))
-    fell = col([b.fell_position for b in beaters])
-    limit = col([b.torque_limit for b in beaters])
-    speed = col([s.speed for s in shafts])
-    theta = np.zeros(n)
-    omega = np.zeros(n)
+    mp11, mp12, mp21, mp22, mg1, mg2 = (col[k] for k in ('mp11', 'mp12', 'mp21', 'mp22',
+                                                         'mg1', 'mg2'))
+    fell, limit, speed = col['fell'], col['limit'], col['speed']
     angle = np.zeros(n)
     mtime = np.zeros(n)
     # Law constants (from each loom's own ControlLaw, as loaded from its design).
-    lp11, lp12, lp21, lp22 = (col([getattr(x, k) for x in laws])
-                              for k in ('_p11', '_p12', '_p21', '_p22'))
-    lg1, lg2 = col([x._g1 for x in laws]), col([x._g2 for x in laws])
-    kt, kw, ku, kq = (col([getattr(x, k) for x in laws]) for k in ('_kt', '_kw', '_ku', '_kq'))
-    m11, m12, m21, m22 = (col([getattr(x, k) for x in laws])
-                          for k in ('_m11', '_m12', '_m21', '_m22'))
-    int_limit = col([x._int_limit for x in laws])
-    law_period = col([x._period for x in laws])
-    J = col([c._J for c in ctrls])
-    c_ = col([c._c for c in ctrls])
-    K = col([c._K for c in ctrls])
-    detect = col([f.impact_detection for f in feedbacks])
-    relock = col([p.relock_tolerance for p in profiles])
+    lp11, lp12, lp21, lp22, lg1, lg2 = (col[k] for k in ('lp11', 'lp12', 'lp21', 'lp22',
+                                                         'lg1', 'lg2'))
+    kt, kw, ku, kq = col['kt'], col['kw'], col['ku'], col['kq']
+    m11, m12, m21, m22 = col['m11'], col['m12'], col['m21'], col['m22']
+    int_limit, law_period = col['int_limit'], col['law_period']
+    J, c_, K = col['J'], col['c'], col['K']
+    detect, relock = col['detect'], col['relock']
     th_hat = np.zeros(n)
     om_hat = np.zeros(n)
-    prior_t = np.zeros(n)
-    prior_w = np.zeros(n)
-    integral = np.zeros(n)
-    fb_prev = np.zeros(n)
-    applied = np.zeros(n)
     innovation = np.zeros(n)
-    held = np.zeros(n)
+    if section is None:
+        theta = np.zeros(n)
+        omega = np.zeros(n)
+        prior_t = np.zeros(n)
+        prior_w = np.zeros(n)
+        integral = np.zeros(n)
+        fb_prev = np.zeros(n)
+        applied = np.zeros(n)
+        held = np.zeros(n)
+        stop = None
+        started = False
+    else:
+        z, applied, stop = section
+        theta, omega, prior_t, prior_w, integral, fb_prev = (z[:, j].copy() for j in range(6))
+        held = applied.copy()
+        started = True
+        out_state = np.full((n, 6), np.nan)
+        out_hints: list[tuple[float, float]] = [(0.0, 0.0)] * n
+        clean = np.ones(n, bool)
+        peak = np.full(n, -_INF)
     # Controller bookkeeping.
     last_replan = np.full(n, -_INF)
     pending_impacts: list[list[ImpactRecord]] = [[] for _ in range(n)]
@@ -357,20 +514,30 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
         over_t1[i] = g._override.t1 if g._override is not None else _INF
 
     t_loop = time.perf_counter()
-    construct = t_loop - t_build
     done = np.zeros(n, bool)
     periods = np.zeros(n, dtype=np.int64)
     rows: list[np.ndarray] = []
     k = 0
-    started = False
-    while not done.all():
+    while True:
         stamp = k / rate  # as offline.run: the ROS stamp k * period_ns / 1e9
+        if stop is not None:
+            # The next section: a loom that ran its pick keeps the state it reached.
+            ending = ~done & (stop <= k)
+            if ending.any():
+                out_state[ending] = np.column_stack(
+                    [theta, omega, prior_t, prior_w, integral, fb_prev])[ending]
+                clean[ending] = ~has_queued[ending]
+                for i in np.nonzero(ending)[0]:
+                    out_hints[i] = tuple(gens[i]._join_hint)
+                done |= ending
+                if done.all():
+                    break
         active = ~done
         # 1. The impact records of the last period, before the state (impacts_first).
-        for i in np.nonzero(has_queued)[0]:
+        for i in np.nonzero(has_queued & active)[0]:
             has_queued[i] = False
             for record in queued[i]:
-                ctrls[i].counters['impacts'] += 1
+                counters[i]['impacts'] += 1
                 if 0.0 <= last_replan[i] - record.time <= T * (1.0 + 1e-9):
                     continue  # already re-planned from the state
                 pending_impacts[i].append(record)
@@ -383,8 +550,6 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
             th, om = theta.copy(), omega.copy()
             for i in range(n):
                 gens[i].start(float(th[i]))
-                ctrls[i]._state = 'running'
-                ctrls[i]._start_requested = False
             started = True
         else:
             rt, rw = theta - prior_t, omega - prior_w
@@ -392,6 +557,8 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
             th_hat = prior_t + m11 * rt + m12 * rw
             om_hat = prior_w + m21 * rt + m22 * rw
             th, om = th_hat, om_hat
+        if stop is not None:
+            peak = np.where(active & (theta > peak), theta, peak)
         # advance(): only looms with something to do call their generator.
         t_r0 = stamp + (angles[0] - angle) / speed
         need = (stage == 1) & (t_r0 <= stamp + 2.0 * T) | (k == 0)  # k = 0: choose the pick
@@ -409,7 +576,7 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
             sync(i)
         # Impacts: a record due, or one inferred from the velocity innovation.
         replan = np.zeros(n, bool)
-        for i in np.nonzero(has_pending)[0]:
+        for i in np.nonzero(has_pending & active)[0]:
             q = pending_impacts[i]
             if q[0].time <= stamp + 1e-12:
                 while q and q[0].time <= stamp + 1e-12:
@@ -421,7 +588,7 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
                     & ((stage == 2) | (stage == 3)) & active)
         if inferred.any():
             for i in np.nonzero(inferred)[0]:
-                ctrls[i].counters['detected'] += 1
+                counters[i]['detected'] += 1
         replan |= inferred
         if replan.any():
             th_hat = np.where(replan, theta, th_hat)
@@ -432,7 +599,7 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
             pth, pom = zoh_predict(lp11, lp12, lp21, lp22, lg1, lg2, th_hat, om_hat, applied)
             acc = (applied - c_ * pom - K * pth) / J
             for i in np.nonzero(replan)[0]:
-                ctrls[i].counters['replans'] += 1
+                counters[i]['replans'] += 1
                 gens[i].replan(stamp + T, float(pth[i]), float(pom[i]), float(acc[i]),
                                float(speed[i]))
                 sync(i)
@@ -482,10 +649,11 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
                                   np.where(active, held, np.nan),
                                   np.where(active, ref[0], np.nan)]))
         periods += active
-        finished = active & (np.floor_divide(angle, 2.0 * math.pi) >= picks)
-        done |= finished
-        if done.all():
-            break
+        if picks is not None:
+            finished = active & (np.floor_divide(angle, 2.0 * math.pi) >= picks)
+            done |= finished
+            if done.all():
+                break
         # 3. The model steps k -> k+1 with command k-1 held; command k is kept.
         torque = np.where(held > limit, limit, np.where(held < -limit, -limit, held))
         for _ in range(substeps):
@@ -515,11 +683,13 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
     loop = time.perf_counter() - t_loop
     if progress is not None:
         progress(n, n)
-    arrays = {}
+    arrays: dict = {}
     if record:
         data = np.stack(rows, axis=2)  # (5, looms, periods)
         arrays = dict(theta=data[0], omega=data[1], command=data[2], torque=data[3],
                       reference_position=data[4])
+    if section is not None:
+        arrays.update(state=out_state, hints=out_hints, clean=clean, peak_theta=peak)
     return BatchRun(impacts, periods, float(periods.sum() * T), construct, loop, **arrays)
 
 
