@@ -4,8 +4,10 @@ Parts (``--parts``, all by default):
 
 - ``heat``: spectral radius of the 1-pick orbit over loom speed x damping and over fell
   position x shaft stiffness (at ``--heat-ppm``), for ``feedforward_only`` (Newton on the
-  numpy batch of the open-loop map, all cells at once) and ``closed_loop`` (Newton on
-  :class:`beatup_control.stability.PickMap`, cell by cell); wall time of each map;
+  numpy batch of the open-loop map, all cells at once) and ``closed_loop`` (Newton on the
+  numpy batch of the closed-loop map, :func:`beatup_control.stability.
+  closed_loop_batch_orbits`, all cells at once; ``--cells`` also runs it cell by cell on
+  :class:`beatup_control.stability.PickMap` and reports the agreement); wall time of each;
 - ``bif``: impact velocity of the last 50 of 400 picks from rest against loom speed
   (150 ppm to the feasible maximum, speeds of a whole number of control periods a pick),
   open loop (numpy batch of the open-loop map) and closed loop
@@ -42,6 +44,7 @@ from beatup_control.stability import (
     PickMap,
     batch_orbits,
     branch_end,
+    closed_loop_batch_orbits,
     continuation,
     feedforward_batch_map,
     feedforward_torques,
@@ -102,7 +105,24 @@ def ff_map(beaters: list[BeaterParams], periods: list[int]) -> np.ndarray:
 
 
 def cl_map(beaters: list[BeaterParams], periods: list[int]) -> np.ndarray:
-    """Spectral radius of the closed-loop orbit of each cell (PickMap, Newton); NaN: none."""
+    """Spectral radius of the closed-loop orbit of each cell; NaN: none found.
+
+    All cells at once on the numpy batch (:func:`closed_loop_batch_orbits`, 13 looms a cell).
+    """
+    ok = [feasible(b, m) for b, m in zip(beaters, periods)]
+    idx = [i for i, x in enumerate(ok) if x]
+    out = np.full(len(beaters), np.nan)
+    out[[i for i, x in enumerate(ok) if not x]] = -1.0  # infeasible profile
+    if idx:
+        got = closed_loop_batch_orbits([beaters[i] for i in idx], [periods[i] for i in idx],
+                                       PROFILE, CL, transient=4,
+                                       progress=lambda msg: log(f'  batch Newton: {msg}'))
+        out[idx] = got['spectral_radius']
+    return out
+
+
+def cl_map_cells(beaters: list[BeaterParams], periods: list[int]) -> np.ndarray:
+    """Return the same cell by cell on PickMap (find_orbit): what the batch is compared with."""
     out = np.full(len(beaters), np.nan)
     with _shared_designs():
         for i, (b, m) in enumerate(zip(beaters, periods)):
@@ -119,8 +139,9 @@ def cl_map(beaters: list[BeaterParams], periods: list[int]) -> np.ndarray:
 
 
 def heat(n: int, heat_ppm: float, modes: tuple[str, ...] = ('feedforward_only', 'closed_loop'),
-         maps: tuple[str, ...] = ('speed_damping', 'fell_stiffness')) -> dict:
-    """Both heatmaps for both modes."""
+         maps: tuple[str, ...] = ('speed_damping', 'fell_stiffness'),
+         cells: bool = False) -> dict:
+    """Both heatmaps for both modes (``cells``: the closed loop cell by cell as well)."""
     ms = speed_periods(n)
     dampings = np.linspace(0.0, 0.12, n)
     fells = np.linspace(0.20, 0.34, n)
@@ -138,8 +159,11 @@ def heat(n: int, heat_ppm: float, modes: tuple[str, ...] = ('feedforward_only', 
     for name, (beaters, periods) in grids.items():
         if name not in maps:
             continue
-        for mode, fn in (('feedforward_only', ff_map), ('closed_loop', cl_map)):
-            if mode not in modes:
+        runs = [('feedforward_only', ff_map), ('closed_loop', cl_map)]
+        if cells:
+            runs.append(('closed_loop_cells', cl_map_cells))
+        for mode, fn in runs:
+            if mode.removesuffix('_cells') not in modes:
                 continue
             log(f'heatmap {name} {mode}: {len(beaters)} cells ...')
             t0, c0 = time.perf_counter(), time.process_time()
@@ -150,9 +174,24 @@ def heat(n: int, heat_ppm: float, modes: tuple[str, ...] = ('feedforward_only', 
                                      'cpu_seconds': cpu, 'cells': len(beaters),
                                      'loadavg': os.getloadavg()[0]}
             log(f'  {wall:.1f} s (CPU {cpu:.1f} s)')
+        if f'{name}/closed_loop_cells' in out and f'{name}/closed_loop' in out:
+            out[f'{name}/agreement'] = agreement(out[f'{name}/closed_loop']['rho'],
+                                                 out[f'{name}/closed_loop_cells']['rho'])
+            log(f'  batch against cell by cell: {out[f"{name}/agreement"]}')
     if len(modes) == 2 and len(maps) == 2:
         plot_heat(out)
     return out
+
+
+def agreement(batch: list, cells: list) -> dict:
+    """Batch against cell-by-cell spectral radii of the same grid."""
+    a, b = np.array(batch, dtype=float), np.array(cells, dtype=float)
+    both = np.isfinite(a) & np.isfinite(b) & (a >= 0) & (b >= 0)
+    return {'cells_compared': int(both.sum()),
+            'max_abs_delta_rho': float(np.max(np.abs(a[both] - b[both]))) if both.any()
+            else None,
+            'identical_cells': int((a[both] == b[both]).sum()),
+            'orbit_in_one_only': int((np.isfinite(a) != np.isfinite(b)).sum())}
 
 
 def plot_heat(out: dict) -> None:
@@ -418,7 +457,7 @@ def markdown(res: dict) -> str:
         lines += ['## Heatmaps: wall time', '',
                   '| map | mode | cells | wall s | CPU s | load1 |', '|---|---|---|---|---|---|']
         for name in ('speed_damping', 'fell_stiffness'):
-            for mode in ('feedforward_only', 'closed_loop'):
+            for mode in ('feedforward_only', 'closed_loop', 'closed_loop_cells'):
                 if f'{name}/{mode}' not in h:
                     continue
                 e = h[f'{name}/{mode}']
@@ -428,7 +467,16 @@ def markdown(res: dict) -> str:
                              f'{cpu:.1f} | {e["loadavg"]:.2f} |')
         lines += ['']
         for name in ('speed_damping', 'fell_stiffness'):
-            for mode in ('feedforward_only', 'closed_loop'):
+            a = h.get(f'{name}/agreement')
+            if a:
+                d = a['max_abs_delta_rho']
+                lines.append(f'- {name}, closed loop, batch against cell by cell: '
+                             f'{a["cells_compared"]} cells compared, max |delta spectral '
+                             f'radius| = {"n/a" if d is None else f"{d:.3g}"}, '
+                             f'{a["identical_cells"]} bit-identical, '
+                             f'{a["orbit_in_one_only"]} with an orbit in one only')
+        for name in ('speed_damping', 'fell_stiffness'):
+            for mode in ('feedforward_only', 'closed_loop', 'closed_loop_cells'):
                 if f'{name}/{mode}' not in h:
                     continue
                 rho = np.array(h[f'{name}/{mode}']['rho'], dtype=float)
@@ -500,6 +548,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--heat-ppm', type=float, default=300.0)
     parser.add_argument('--heat-modes', nargs='+', default=['feedforward_only', 'closed_loop'])
     parser.add_argument('--heat-maps', nargs='+', default=['speed_damping', 'fell_stiffness'])
+    parser.add_argument('--cells', action='store_true',
+                        help='heat: also run the closed loop cell by cell on PickMap and '
+                        'compare it with the batch')
     parser.add_argument('--sigma', type=float, default=1.0, help='fell σ [mrad] (1)')
     parser.add_argument('--seeds', type=int, default=16)
     parser.add_argument('--stoch-ppm', type=float, nargs='+', default=[300.0, 600.0])
@@ -520,7 +571,8 @@ def main(argv: list[str] | None = None) -> int:
     if 'env' in args.parts:
         res['env'] = envelope(args.env_step)
     if 'heat' in args.parts:
-        res['heat'] = heat(args.n, args.heat_ppm, tuple(args.heat_modes), tuple(args.heat_maps))
+        res['heat'] = heat(args.n, args.heat_ppm, tuple(args.heat_modes), tuple(args.heat_maps),
+                           args.cells)
     if 'bif' in args.parts:
         res['bif'] = bif(args.bif_n, args.bif_cl_every)
     if 'stoch' in args.parts:

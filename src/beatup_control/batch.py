@@ -162,14 +162,25 @@ def _from(pieces: list[tuple[float, ...]], t_lo: float) -> list[tuple[float, ...
     return [(t_lo, *first[1:])] + [p for p in pieces if p[_T] > t_lo]
 
 
-def tracked_pieces(gen: DrrdGenerator) -> list[tuple[float, ...]]:
-    """Return the pieces of ``gen.tracked`` (its state now) over all time."""
+def tracked_pieces(gen: DrrdGenerator, cache: dict | None = None) -> list[tuple[float, ...]]:
+    """Return the pieces of ``gen.tracked`` (its state now) over all time.
+
+    ``cache`` keeps the nominal's pieces by the identity of its segments (for generators that
+    share their planned rises, :class:`_SharedRises`).
+    """
     rise, ret = gen._rise, gen._ret
     if rise is None:
         nominal = [_hold(-_INF, gen._rest)]
     else:
-        nominal = _clip(segment_pieces(rise), rise.t1)
-        nominal += _from(segment_pieces(ret), rise.t1)  # type: ignore[arg-type]
+        key = (id(rise), id(ret))
+        hit = None if cache is None else cache.get(key)
+        if hit is not None and hit[0] is rise and hit[1] is ret:
+            nominal = hit[2]
+        else:
+            nominal = _clip(segment_pieces(rise), rise.t1)
+            nominal += _from(segment_pieces(ret), rise.t1)  # type: ignore[arg-type]
+            if cache is not None:
+                cache[key] = (rise, ret, nominal)  # (the segments keep their ids valid)
     override = gen._override
     if override is None:
         return _normalise(nominal)
@@ -185,6 +196,8 @@ class PieceTable:
     def __init__(self, n: int, width: int = 32) -> None:
         self.data = np.full((n, width, _NCOL), np.nan)
         self.data[:, :, _T] = _INF
+        #: The pieces' start times, contiguous (the lookup of :meth:`at_times`).
+        self.starts = np.full((n, width), _INF)
 
     def set(self, i: int, pieces: Sequence[tuple[float, ...]]) -> None:
         """Install loom ``i``'s pieces (the table widens when needed)."""
@@ -194,10 +207,12 @@ class PieceTable:
             grown[:, :, _T] = _INF
             grown[:, :width] = self.data
             self.data = grown
+            self.starts = np.ascontiguousarray(grown[:, :, _T])
         row = self.data[i]
         row[:] = np.nan
         row[:, _T] = _INF
         row[:len(pieces)] = pieces
+        self.starts[i] = row[:, _T]
 
     def at(self, t: np.ndarray | float, looms: np.ndarray | None = None
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -205,15 +220,26 @@ class PieceTable:
         data = self.data if looms is None else self.data[looms]
         t = np.broadcast_to(np.asarray(t, dtype=float), (data.shape[0],))
         idx = (data[:, :, _T] <= t[:, None]).sum(axis=1) - 1
-        piece = data[np.arange(data.shape[0]), idx]
-        dt = (((t - piece[:, _ORIGIN]) - piece[:, _OFFSET]) - piece[:, _OFFSET2]
-              ) * piece[:, _SCALE]
-        p0, v0, a0, j = piece[:, _P], piece[:, _V], piece[:, _A], piece[:, _J]
-        # Ruckig's integrate(): the same operations in the same order.
-        pos = p0 + dt * (v0 + dt * (a0 / 2 + dt * j / 6))
-        vel = v0 + dt * (a0 + dt * j / 2)
-        acc = a0 + dt * j
-        return pos, vel, acc
+        return _integrate(data[np.arange(data.shape[0]), idx], t)
+
+    def at_times(self, times: Sequence[float]) -> np.ndarray:
+        """Return (instants, 3, looms): position, velocity, acceleration at each instant."""
+        t = np.asarray(times, dtype=float)[:, None]
+        idx = np.count_nonzero(self.starts[None] <= t[:, :, None], axis=2) - 1
+        piece = self.data[np.arange(self.data.shape[0])[None], idx]
+        return np.stack(_integrate(piece, t), axis=1)
+
+
+def _integrate(piece: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return Ruckig's ``integrate`` of ``piece`` (..., 9) at ``t``: position, velocity, acc."""
+    dt = (((t - piece[..., _ORIGIN]) - piece[..., _OFFSET]) - piece[..., _OFFSET2]
+          ) * piece[..., _SCALE]
+    p0, v0, a0, j = piece[..., _P], piece[..., _V], piece[..., _A], piece[..., _J]
+    # Ruckig's integrate(): the same operations in the same order.
+    pos = p0 + dt * (v0 + dt * (a0 / 2 + dt * j / 6))
+    vel = v0 + dt * (a0 + dt * j / 2)
+    acc = a0 + dt * j
+    return pos, vel, acc
 
 
 @dataclasses.dataclass(frozen=True)
@@ -268,11 +294,55 @@ def _check(shafts: Sequence[ShaftParams], feedbacks: Sequence[FeedbackParams], n
         raise ValueError('run_batch runs looms at constant speed (run_up_time = 0)')
 
 
+class _MemoPlanner:
+    """A planner that answers an input it has planned before with the same segment."""
+
+    def __init__(self, planner: object) -> None:
+        self._planner = planner
+        self._memo: dict = {}
+
+    def plan(self, start: RefPoint, target: RefPoint, t0: float, duration: float | None,
+             tail: float = 0.0, head: float = 0.0) -> Segment:
+        """Return :meth:`_Planner.plan` of the arguments, planned once."""
+        key = (start, target, t0, duration, tail, head)
+        hit = self._memo.get(key)
+        if hit is None:
+            if len(self._memo) > 100000:
+                self._memo.clear()
+            hit = self._memo[key] = self._planner.plan(start, target, t0, duration, tail,
+                                                       head)
+        return hit
+
+
+class _SharedRises(DrrdGenerator):
+    """A generator whose pick plans (rise and return from rest) come from a shared memo.
+
+    The looms of a pick map start every pick from rest at the same shaft phase, so their
+    rise and return plans are the same Ruckig segments: planned once, shared (and their
+    pieces with them). Only the plans of :meth:`DrrdGenerator._start_rise` are shared; they
+    are never changed afterwards (a re-plan or re-lock plans new segments).
+    """
+
+    def __init__(self, profile: ProfileParams, beater: BeaterParams, period: float,
+                 memo: _MemoPlanner) -> None:
+        super().__init__(profile, beater, period)
+        self._memo = memo
+        self._own = self._planner
+
+    def _start_rise(self, t: float, t_r0: float, shaft_angle: float, speed: float) -> bool:
+        self._planner = self._memo  # type: ignore[assignment]
+        try:
+            return super()._start_rise(t, t_r0, shaft_angle, speed)
+        finally:
+            self._planner = self._own
+
+
 class _Looms:
     """The per-loom objects and constants of a batch, built once (the designs are slow).
 
     ``copies`` looms stand for each (beater, shaft, profile, feedback) given: they share its
-    controller's constants (design, model) and have a generator and a model each.
+    controller's constants (design, model) and have a generator and a model each (with
+    ``share_rises``, generators that share their pick plans, :class:`_SharedRises`).
     """
 
     _COLUMNS = ('mp11', 'mp12', 'mp21', 'mp22', 'mg1', 'mg2', 'fell', 'limit', 'speed',
@@ -282,7 +352,7 @@ class _Looms:
 
     def __init__(self, beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
                  profiles: Sequence[ProfileParams], feedbacks: Sequence[FeedbackParams],
-                 sim_rate: float, copies: int = 1) -> None:
+                 sim_rate: float, copies: int = 1, share_rises: bool = False) -> None:
         T = feedbacks[0].period
         self.T = T
         self.rate = feedbacks[0].control_rate
@@ -294,12 +364,17 @@ class _Looms:
                      for b, p, f, s in zip(beaters, profiles, feedbacks, shafts)]
         rep = [i for i in range(len(ctrls)) for _ in range(copies)]
         self.models = [LoomModel(beaters[i], shafts[i], dt) for i in rep]
-        if copies == 1:
+        if not share_rises:
             self.gens = [c.generator for c in ctrls]
             self.counters = [c.counters for c in ctrls]
         else:
-            self.gens = [DrrdGenerator(ctrls[i]._profile, ctrls[i]._beater, T) for i in rep]
+            memos: dict = {}
+            for c in ctrls:
+                memos.setdefault(c._profile, _MemoPlanner(c.generator._planner))
+            self.gens = [_SharedRises(ctrls[i]._profile, ctrls[i]._beater, T,
+                                      memos[ctrls[i]._profile]) for i in rep]
             self.counters = [{'impacts': 0, 'replans': 0, 'detected': 0} for _ in rep]
+        self.pieces: dict | None = {} if share_rises else None
         laws = [c._law for c in ctrls]
         steps = [LoomModel(b, s, dt)._step for b, s in zip(beaters, shafts)]
         cols: dict[str, list[float]] = {
@@ -330,6 +405,7 @@ class _Looms:
         out.gens = [self.gens[i] for i in looms]
         out.counters = [self.counters[i] for i in looms]
         out.columns = {k: v[looms] for k, v in self.columns.items()}
+        out.pieces = self.pieces
         return out
 
 
@@ -398,7 +474,8 @@ class BatchPickMap:
         t_build = time.perf_counter()
         self.copies = int(copies)
         self.cells = n
-        self.looms = _Looms(beaters, shafts, profiles, feedbacks, sim_rate, self.copies)
+        self.looms = _Looms(beaters, shafts, profiles, feedbacks, sim_rate, self.copies,
+                            share_rises=True)
         self.periods = np.repeat(np.asarray(periods, dtype=np.int64), self.copies)
         self.construct_seconds = time.perf_counter() - t_build
         col = self.looms.columns
@@ -408,6 +485,7 @@ class BatchPickMap:
                                                   b, 0.0)
 
     def __len__(self) -> int:
+        """Return the number of looms (cells × copies)."""
         return len(self.looms)
 
     def __call__(self, states: np.ndarray, hints: Sequence[tuple[float, float]],
@@ -442,6 +520,7 @@ def _step(looms: _Looms, construct: float, picks: int | None = None, record: boo
     n = len(looms)
     T, rate, substeps, dt = looms.T, looms.rate, looms.substeps, looms.dt
     models, gens, counters = looms.models, looms.gens, looms.counters
+    pieces_cache = looms.pieces
     col = looms.columns
     # Model constants and state.
     mp11, mp12, mp21, mp22, mg1, mg2 = (col[k] for k in ('mp11', 'mp12', 'mp21', 'mp22',
@@ -507,7 +586,7 @@ def _step(looms: _Looms, construct: float, picks: int | None = None, record: boo
         if g.version == version[i]:
             return
         version[i] = g.version
-        table.set(i, tracked_pieces(g))
+        table.set(i, tracked_pieces(g, pieces_cache))
         rise_t1[i] = g._rise.t1 if g._rise is not None else _INF
         ret_t1[i] = g._ret.t1 if g._ret is not None else _INF
         has_over[i] = g._override is not None
@@ -608,14 +687,11 @@ def _step(looms: _Looms, construct: float, picks: int | None = None, record: boo
         t1, t2 = stamp + T, stamp + 2.0 * T
         same = c_version == version
         reuse = same if k > 0 else np.zeros(n, bool)  # the cached t + 2T of the last update
-        r1 = np.array(table.at(t1))
+        r1, rm, r2, ref = table.at_times((t1, stamp + 1.5 * T, t2, stamp))
         if reuse.any():
             r1[:, reuse] = c_r2[:, reuse]
-        rm = table.at(stamp + 1.5 * T)
-        r2 = np.array(table.at(t2))
         ff = held_feedforward(J, c_, K, T, r1[0], r1[1], rm[0], r2[0], r2[1])
-        reuse1 = reuse  # ... and its t + T
-        ref = np.array(table.at(stamp))
+        reuse1 = reuse  # ... and its t + T (the reference at the stamp)
         if reuse1.any():
             ref[:, reuse1] = c_r1[:, reuse1]
         if replan.any():

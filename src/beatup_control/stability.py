@@ -48,6 +48,7 @@ import math
 import numpy as np
 
 from beatup_common.schema import replace
+from beatup_control.batch import BatchPickMap
 from beatup_control.controller import BeatupController
 from beatup_control.law import held_feedforward
 from beatup_control.offline import model_substeps
@@ -57,8 +58,9 @@ from beatup_sim.model import BeaterParams, ImpactRecord, LoomModel, ShaftParams,
 __all__ = [
     'PickMap', 'Pick', 'Orbit', 'periods_per_pick', 'section_ppm', 'jacobian', 'step_study',
     'newton', 'find_orbit', 'continuation', 'classify', 'feedforward_torques',
-    'feedforward_batch_map', 'iterate_batch', 'batch_orbits', 'attractor', 'converges',
-    'branch_end', 'analyse', 'STATE_NAMES', 'STATE_SCALES', 'GRAZING_VELOCITY', 'GRAZING_GAP',
+    'feedforward_batch_map', 'iterate_batch', 'batch_orbits', 'closed_loop_batch_orbits',
+    'attractor', 'converges', 'branch_end', 'analyse', 'STATE_NAMES', 'STATE_SCALES',
+    'GRAZING_VELOCITY', 'GRAZING_GAP',
 ]
 
 #: Names of the map's state components, by mode.
@@ -655,6 +657,134 @@ def batch_orbits(beaters: Sequence[BeaterParams], periods: Sequence[int],
     rho = np.where(ok, rho, np.nan)
     return {'state': z, 'spectral_radius': rho, 'multipliers': mu,
             'impact_velocity': vel[0], 'residual': residual}
+
+
+# -- the closed loop on arrays -----------------------------------------------------------
+
+
+def closed_loop_batch_orbits(beaters: Sequence[BeaterParams], periods: Sequence[int],
+                             profile: ProfileParams | None = None,
+                             feedback: FeedbackParams | None = None, transient: int = 4,
+                             rel_step: float = 1e-5, max_iter: int = 12, hint_rounds: int = 4,
+                             sim_rate: float = 2000.0,
+                             progress: Callable[[str], None] | None = None
+                             ) -> dict[str, np.ndarray]:
+    """Newton for the closed-loop 1-pick orbits of N cells at once (6-D state).
+
+    The steps of :func:`find_orbit` on :class:`PickMap`, for every cell together on the
+    numpy batch (:class:`beatup_control.batch.BatchPickMap`, 13 looms a cell): ``transient``
+    picks from the zero state, then Newton's method at the join hint reached, each iteration
+    one batch of the state and its 12 central-difference neighbours (relative step
+    ``rel_step`` of :data:`STATE_SCALES`) for every cell still iterating; once a cell has
+    converged, the batch at its fixed point gives the Jacobian and the pick, and the hint
+    is checked (a changed hint restarts Newton there, up to ``hint_rounds`` times).
+
+    Returns arrays over the cells: ``state`` (N, 6), ``spectral_radius``, ``multipliers``
+    (N, 6) complex (largest modulus first), ``jacobian`` (N, 6, 6), ``impact_velocity``,
+    ``impacts`` (per pick), ``residual``, ``iterations``, ``hint`` (N, 2) and ``clean``; a
+    cell whose Newton did not converge has NaN radius and state.
+    """
+    profile = profile or ProfileParams()
+    feedback = feedback or FeedbackParams()
+    n = len(beaters)
+    dim = 6
+    scales = np.array(STATE_SCALES['closed_loop'])
+    h = rel_step * scales
+    shifts = np.zeros((2 * dim + 1, dim))
+    for i in range(dim):
+        shifts[2 * i + 1, i] = h[i]
+        shifts[2 * i + 2, i] = -h[i]
+    copies = shifts.shape[0]
+    bm = BatchPickMap(beaters, periods, [profile] * n, [feedback] * n, copies=copies,
+                      sim_rate=sim_rate)
+    z = np.zeros((n, dim))
+    z[:, 0] = z[:, 2] = profile.back_position  # PickMap.zero_state
+    hint = [(0.0, 0.0)] * n
+    centre = np.arange(n) * copies
+    for _ in range(transient):
+        r = bm(z, hint, centre)
+        z, hint = r.state, list(r.hints)
+    # Newton, all cells in step: 'iterating' (it: Newton iterations at this hint) or
+    # 'final' (converged: the next batch is at the fixed point) until 'done' or failed.
+    it = np.zeros(n, dtype=np.int64)
+    total = np.zeros(n, dtype=np.int64)
+    rounds = np.zeros(n, dtype=np.int64)
+    final = np.zeros(n, bool)
+    finished = np.zeros(n, bool)
+    failed = np.zeros(n, bool)
+    jac_out = np.full((n, dim, dim), np.nan)
+    state = np.full((n, dim), np.nan)
+    vel = np.full(n, np.nan)
+    count = np.zeros(n, dtype=np.int64)
+    residual = np.full(n, np.nan)
+    clean = np.zeros(n, bool)
+    hint_out = np.full((n, 2), np.nan)
+    scale = np.maximum(h * 1e4, 1e-12)
+    eye = np.eye(dim)
+    while True:
+        cells = np.nonzero(~finished & ~failed)[0]
+        if cells.size == 0:
+            break
+        if progress is not None:
+            progress(f'{cells.size} cells, {cells.size * copies} looms')
+        looms = (cells[:, None] * copies + np.arange(copies)[None]).ravel()
+        zz = (z[cells][:, None, :] + shifts[None]).reshape(-1, dim)
+        r = bm(zz, [hint[i] for i in cells for _ in range(copies)], looms)
+        f = r.state.reshape(cells.size, copies, dim)
+        # jacobian(): column i is (F(z + h e_i) - F(z - h e_i)) / (2 h_i)
+        jac = np.stack([(f[:, 2 * i + 1] - f[:, 2 * i + 2]) / (2.0 * h[i])
+                        for i in range(dim)], axis=2)
+        fz = f[:, 0]
+        for a, i in enumerate(cells):
+            if not final[i]:
+                continue
+            # the batch at the fixed point: its Jacobian and its pick; is the hint fixed too?
+            p_hint = r.hints[a * copies]
+            rounds[i] += 1
+            if p_hint == hint[i] or rounds[i] >= hint_rounds:
+                j = a * copies
+                finished[i] = True
+                state[i] = z[i]
+                jac_out[i] = jac[a]
+                residual[i] = float(np.max(np.abs(fz[a] - z[i])))
+                imp = r.impacts[j]
+                vel[i] = imp[0].velocity_before if imp else np.nan
+                count[i] = len(imp)
+                clean[i] = r.clean[j]
+                hint_out[i] = hint[i]
+            else:
+                hint[i] = p_hint
+                it[i] = 0
+            final[i] = False
+        # newton(): one iteration for the cells iterating
+        for a, i in enumerate(cells):
+            if finished[i]:
+                continue
+            it[i] += 1
+            total[i] += 1
+            res = fz[a] - z[i]
+            try:
+                dz = np.linalg.solve(jac[a] - eye, -res)
+            except np.linalg.LinAlgError:
+                failed[i] = True
+                continue
+            z[i] = z[i] + dz
+            if not np.all(np.isfinite(z[i])):
+                failed[i] = True
+            elif np.max(np.abs(dz) / scale) < 1e-11 * 1e4 and np.max(np.abs(res) / scale) < 1e-6:
+                final[i] = True
+            elif it[i] >= max_iter:
+                failed[i] = True
+    mu = np.full((n, dim), np.nan, dtype=complex)
+    ok = finished & np.all(np.isfinite(jac_out), axis=(1, 2))
+    if ok.any():
+        m = np.linalg.eigvals(jac_out[ok])
+        order = np.argsort(-np.abs(m), axis=1, kind='stable')
+        mu[ok] = np.take_along_axis(m, order, axis=1)
+    rho = np.where(ok, np.max(np.abs(mu), axis=1), np.nan)
+    return {'state': state, 'spectral_radius': rho, 'multipliers': mu, 'jacobian': jac_out,
+            'impact_velocity': vel, 'impacts': count, 'residual': residual,
+            'iterations': total, 'hint': hint_out, 'clean': clean}
 
 
 
