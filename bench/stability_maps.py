@@ -115,7 +115,7 @@ def cl_map(beaters: list[BeaterParams], periods: list[int]) -> np.ndarray:
     out[[i for i, x in enumerate(ok) if not x]] = -1.0  # infeasible profile
     if idx:
         got = closed_loop_batch_orbits([beaters[i] for i in idx], [periods[i] for i in idx],
-                                       PROFILE, CL, transient=4,
+                                       PROFILE, CL, transient=4, check=False,
                                        progress=lambda msg: log(f'  batch Newton: {msg}'))
         out[idx] = got['spectral_radius']
     return out

@@ -44,6 +44,7 @@ def test_the_batch_closed_loop_map_is_the_pick_map():
     """Six picks of each cell, from rest and from a state off the orbit, all cells at once."""
     beaters, periods = [b for b, _ in CELLS], [m for _, m in CELLS]
     bm = BatchPickMap(beaters * 2, periods * 2)
+    bm.GROUP = 3  # the 12 looms stepped as 4 batches by speed, merged back in loom order
     maps = [PickMap(b, periods=m) for b, m in CELLS]
     rng = np.random.default_rng(1)
     z0 = [pm.zero_state() for pm in maps]

@@ -198,6 +198,7 @@ class PieceTable:
         self.data[:, :, _T] = _INF
         #: The pieces' start times, contiguous (the lookup of :meth:`at_times`).
         self.starts = np.full((n, width), _INF)
+        self.used = 1  # the most pieces of a row (columns beyond are all inf)
 
     def set(self, i: int, pieces: Sequence[tuple[float, ...]]) -> None:
         """Install loom ``i``'s pieces (the table widens when needed)."""
@@ -213,6 +214,7 @@ class PieceTable:
         row[:, _T] = _INF
         row[:len(pieces)] = pieces
         self.starts[i] = row[:, _T]
+        self.used = max(self.used, len(pieces))
 
     def at(self, t: np.ndarray | float, looms: np.ndarray | None = None
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -225,7 +227,8 @@ class PieceTable:
     def at_times(self, times: Sequence[float]) -> np.ndarray:
         """Return (instants, 3, looms): position, velocity, acceleration at each instant."""
         t = np.asarray(times, dtype=float)[:, None]
-        idx = np.count_nonzero(self.starts[None] <= t[:, :, None], axis=2) - 1
+        starts = self.starts[:, :self.used]
+        idx = np.count_nonzero(starts[None] <= t[:, :, None], axis=2) - 1
         piece = self.data[np.arange(self.data.shape[0])[None], idx]
         return np.stack(_integrate(piece, t), axis=1)
 
@@ -343,6 +346,8 @@ class _Looms:
     ``copies`` looms stand for each (beater, shaft, profile, feedback) given: they share its
     controller's constants (design, model) and have a generator and a model each (with
     ``share_rises``, generators that share their pick plans, :class:`_SharedRises`).
+    ``check`` refuses a profile infeasible at a loom's speed (InfeasibleProfile), as the
+    controller does; without it the caller has checked.
     """
 
     _COLUMNS = ('mp11', 'mp12', 'mp21', 'mp22', 'mg1', 'mg2', 'fell', 'limit', 'speed',
@@ -352,7 +357,8 @@ class _Looms:
 
     def __init__(self, beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
                  profiles: Sequence[ProfileParams], feedbacks: Sequence[FeedbackParams],
-                 sim_rate: float, copies: int = 1, share_rises: bool = False) -> None:
+                 sim_rate: float, copies: int = 1, share_rises: bool = False,
+                 check: bool = True) -> None:
         T = feedbacks[0].period
         self.T = T
         self.rate = feedbacks[0].control_rate
@@ -360,7 +366,8 @@ class _Looms:
         self.dt = T / self.substeps
         dt = self.dt
         with _shared_designs():
-            ctrls = [BeatupController(b, p, f, shaft_speed=s.speed, learning=_NO_LEARNING)
+            ctrls = [BeatupController(b, p, f, shaft_speed=s.speed if check else None,
+                                      learning=_NO_LEARNING)
                      for b, p, f, s in zip(beaters, profiles, feedbacks, shafts)]
         rep = [i for i in range(len(ctrls)) for _ in range(copies)]
         self.models = [LoomModel(beaters[i], shafts[i], dt) for i in rep]
@@ -448,6 +455,9 @@ class BatchPickMap:
         ``copies · i + j`` is copy j of cell i.
     sim_rate : float
         Model step rate [Hz].
+    check : bool
+        Refuse a cell whose profile is infeasible at its speed
+        (:class:`~beatup_control.profile.InfeasibleProfile`); False when the caller checked.
 
     Notes
     -----
@@ -464,7 +474,7 @@ class BatchPickMap:
     def __init__(self, beaters: Sequence[BeaterParams], periods: Sequence[int],
                  profiles: Sequence[ProfileParams] | None = None,
                  feedbacks: Sequence[FeedbackParams] | None = None, copies: int = 1,
-                 sim_rate: float = 2000.0) -> None:
+                 sim_rate: float = 2000.0, check: bool = True) -> None:
         n = len(beaters)
         profiles = list(profiles) if profiles is not None else [ProfileParams()] * n
         feedbacks = list(feedbacks) if feedbacks is not None else [FeedbackParams()] * n
@@ -475,7 +485,7 @@ class BatchPickMap:
         self.copies = int(copies)
         self.cells = n
         self.looms = _Looms(beaters, shafts, profiles, feedbacks, sim_rate, self.copies,
-                            share_rises=True)
+                            share_rises=True, check=check)
         self.periods = np.repeat(np.asarray(periods, dtype=np.int64), self.copies)
         self.construct_seconds = time.perf_counter() - t_build
         col = self.looms.columns
@@ -483,6 +493,9 @@ class BatchPickMap:
         #: The feedforward of the dwell (the torque fed forward at the section), per loom.
         self.dwell_feedforward = held_feedforward(col['J'], col['c'], col['K'], T, b, 0.0, b,
                                                   b, 0.0)
+
+    #: Looms a batch at least, when a call is split by speed.
+    GROUP = 4000
 
     def __len__(self) -> int:
         """Return the number of looms (cells × copies)."""
@@ -500,12 +513,42 @@ class BatchPickMap:
         states = np.asarray(states, dtype=float)
         if states.shape != (idx.size, 6):
             raise ValueError(f'the states must be ({idx.size}, 6), not {states.shape}')
-        sub = self.looms.take(idx)
-        for g, h, back in zip(sub.gens, hints, sub.columns['back']):
-            g.start(float(back))
-            g._join_hint = (float(h[0]), float(h[1]))
-        return _step(sub, 0.0, section=(states, self.dwell_feedforward[idx] + states[:, 5],
-                                        self.periods[idx]))
+        hints = list(hints)
+        # Looms of similar speed together: a batch steps until its slowest loom is done.
+        order = np.argsort(self.periods[idx], kind='stable')
+        parts = [order] if idx.size < 2 * self.GROUP else np.array_split(
+            order, idx.size // self.GROUP)
+        runs = []
+        for part in parts:
+            sub = self.looms.take(idx[part])
+            for g, a in zip(sub.gens, part):
+                g.start(float(self.looms.columns['back'][idx[a]]))
+                g._join_hint = (float(hints[a][0]), float(hints[a][1]))
+            z = states[part]
+            runs.append(_step(sub, 0.0, section=(z, self.dwell_feedforward[idx[part]] + z[:, 5],
+                                                 self.periods[idx[part]])))
+        return _merge(runs, parts, idx.size)
+
+
+def _merge(runs: list[BatchRun], parts: list[np.ndarray], n: int) -> BatchRun:
+    """Return the runs of the looms ``parts`` (indices into n) as one run, in loom order."""
+    if len(runs) == 1 and np.array_equal(parts[0], np.arange(n)):
+        return runs[0]
+    impacts: list = [None] * n
+    hints: list = [None] * n
+    periods = np.zeros(n, dtype=np.int64)
+    state = np.zeros((n, 6))
+    clean = np.zeros(n, bool)
+    peak = np.zeros(n)
+    for r, part in zip(runs, parts):
+        for j, a in enumerate(part):
+            impacts[a] = r.impacts[j]
+            hints[a] = r.hints[j]
+        periods[part], state[part], clean[part], peak[part] = (r.periods, r.state, r.clean,
+                                                               r.peak_theta)
+    return BatchRun(impacts, periods, sum(r.simulated for r in runs), 0.0,
+                    sum(r.loop_seconds for r in runs), state=state, hints=hints, clean=clean,
+                    peak_theta=peak)
 
 
 def _step(looms: _Looms, construct: float, picks: int | None = None, record: bool = False,

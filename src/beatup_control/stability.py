@@ -666,7 +666,7 @@ def closed_loop_batch_orbits(beaters: Sequence[BeaterParams], periods: Sequence[
                              profile: ProfileParams | None = None,
                              feedback: FeedbackParams | None = None, transient: int = 4,
                              rel_step: float = 1e-5, max_iter: int = 12, hint_rounds: int = 4,
-                             sim_rate: float = 2000.0,
+                             sim_rate: float = 2000.0, check: bool = True,
                              progress: Callable[[str], None] | None = None
                              ) -> dict[str, np.ndarray]:
     """Newton for the closed-loop 1-pick orbits of N cells at once (6-D state).
@@ -682,7 +682,8 @@ def closed_loop_batch_orbits(beaters: Sequence[BeaterParams], periods: Sequence[
     Returns arrays over the cells: ``state`` (N, 6), ``spectral_radius``, ``multipliers``
     (N, 6) complex (largest modulus first), ``jacobian`` (N, 6, 6), ``impact_velocity``,
     ``impacts`` (per pick), ``residual``, ``iterations``, ``hint`` (N, 2) and ``clean``; a
-    cell whose Newton did not converge has NaN radius and state.
+    cell whose Newton did not converge has NaN radius and state. ``check``: see
+    :class:`~beatup_control.batch.BatchPickMap`; ``progress`` receives a line per batch.
     """
     profile = profile or ProfileParams()
     feedback = feedback or FeedbackParams()
@@ -696,7 +697,7 @@ def closed_loop_batch_orbits(beaters: Sequence[BeaterParams], periods: Sequence[
         shifts[2 * i + 2, i] = -h[i]
     copies = shifts.shape[0]
     bm = BatchPickMap(beaters, periods, [profile] * n, [feedback] * n, copies=copies,
-                      sim_rate=sim_rate)
+                      sim_rate=sim_rate, check=check)
     z = np.zeros((n, dim))
     z[:, 0] = z[:, 2] = profile.back_position  # PickMap.zero_state
     hint = [(0.0, 0.0)] * n
