@@ -21,12 +21,19 @@ def test_pieces_evaluate_as_the_segment():
     # a start far outside the limits makes Ruckig brake first
     braking = plan(profile, RefPoint(0.28, -30.0, 0.0), RefPoint(0.0, 0.0, 0.0), None, 0.1)
     assert braking.trajectory.profiles[0][0].brake.duration > 0.0
-    for segment in (nominal.rise, nominal.ret, braking):
+    # a re-plan from a moving state, as after an impact
+    replanned = plan(profile, RefPoint(0.2640896185, -2.2493380418, -1126.3), RefPoint(
+        0.0, 0.0, 0.0), 0.0225, t0=0.076)
+    for segment in (nominal.rise, nominal.ret, braking, replanned):
         table = PieceTable(1)
         table.set(0, segment_pieces(segment))
+        # ... and at every piece's start and one ulp either side, where a phase boundary
+        # by absolute time and Ruckig's own (time since the start) can round apart
+        starts = [p[0] for p in segment_pieces(segment) if np.isfinite(p[0])]
         times = np.concatenate([
             np.linspace(segment.t0 - 0.01, segment.t1 + 0.01, 3001),
-            [segment.t0, segment._rk_t0, segment._rk_t1, segment.t1]])
+            [segment.t0, segment._rk_t0, segment._rk_t1, segment.t1], starts,
+            np.nextafter(starts, -np.inf), np.nextafter(starts, np.inf)])
         for t in times:
             p, v, a = table.at(float(t))
             assert (p[0], v[0], a[0]) == tuple(segment.at(float(t)))

@@ -22,10 +22,11 @@ from beatup_control.stability import (
 from beatup_sim.model import BeaterParams, ShaftParams
 
 #: (beater, periods a pick): the default at 300 ppm, undamped (c = 0), the far end of the
-#: envelope (87 periods: 689.7 ppm), a slow loom with another fell and stiffness, and one with
-#: more damping.
+#: envelope (87 periods: 689.7 ppm), a slow loom with another fell and stiffness, one with
+#: more damping, and 400 ppm undamped (whose re-planned reference crosses a Ruckig phase
+#: boundary where absolute and relative time round apart: the piece table must follow Ruckig).
 CELLS = [(BeaterParams(), 200), (BeaterParams(damping=0.0), 200), (BeaterParams(), 87),
-         (BeaterParams(damping=0.0), 87),
+         (BeaterParams(damping=0.0), 87), (BeaterParams(damping=0.0), 150),
          (BeaterParams(fell_position=0.25, shaft_stiffness=20.0), 400),
          (BeaterParams(damping=0.1), 120)]
 SCALES = np.array(STATE_SCALES['closed_loop'])

@@ -57,9 +57,10 @@ from beatup_sim.model import BeaterParams, ImpactRecord, LoomModel, ShaftParams
 
 __all__ = ['BatchRun', 'BatchPickMap', 'run_batch', 'segment_pieces', 'PieceTable']
 
-#: Columns of a piece: start time (inclusive), origin, two offsets, p0, v0, a0, jerk, scale.
-_T, _ORIGIN, _OFFSET, _OFFSET2, _P, _V, _A, _J, _SCALE = range(9)
-_NCOL = 9
+#: Columns of a piece: start time (inclusive), origin, two offsets, p0, v0, a0, jerk, scale,
+#: and 1.0 for a Ruckig phase that continues the piece before it (see :func:`_select`).
+_T, _ORIGIN, _OFFSET, _OFFSET2, _P, _V, _A, _J, _SCALE, _CONT = range(10)
+_NCOL = 10
 _INF = math.inf
 
 
@@ -68,8 +69,9 @@ _NO_LEARNING = LearningParams(learning=False)
 
 
 def _piece(t_lo: float, origin: float, offset: float, p: float, v: float, a: float,
-           j: float, scale: float = 1.0, offset2: float = 0.0) -> tuple[float, ...]:
-    return (t_lo, origin, offset, offset2, p, v, a, j, scale)
+           j: float, scale: float = 1.0, offset2: float = 0.0, cont: float = 0.0
+           ) -> tuple[float, ...]:
+    return (t_lo, origin, offset, offset2, p, v, a, j, scale, cont)
 
 
 def _hold(t_lo: float, point: RefPoint) -> tuple[float, ...]:
@@ -90,7 +92,7 @@ def _ruckig_pieces(segment: Segment) -> list[tuple[float, ...]]:
                           brake.j[0]))
         if bt[0] < brake.duration:
             out.append(_piece(origin + bt[0], origin, bt[0], brake.p[1], brake.v[1],
-                              brake.a[1], brake.j[1]))
+                              brake.a[1], brake.j[1], cont=1.0))
         t_pre = brake.duration
     t_sum = np.cumsum(np.asarray(profile.t, dtype=float))
     ps, vs, as_, js = list(profile.p), list(profile.v), list(profile.a), list(profile.j)
@@ -101,10 +103,10 @@ def _ruckig_pieces(segment: Segment) -> list[tuple[float, ...]]:
         if i > 0 and t_sum[i] <= t_sum[i - 1]:
             continue  # a phase of zero length
         out.append(_piece(origin + start, origin, t_pre, ps[i], vs[i], as_[i], js[i],
-                          offset2=offset))
+                          offset2=offset, cont=float(i > 0 or t_pre > 0.0)))
     end_offset = float(t_sum[-1])
     out.append(_piece(origin + t_pre + end_offset, origin, t_pre, ps[-1], vs[-1], as_[-1],
-                      0.0, offset2=end_offset))
+                      0.0, offset2=end_offset, cont=1.0))
     return out
 
 
@@ -222,15 +224,39 @@ class PieceTable:
         data = self.data if looms is None else self.data[looms]
         t = np.broadcast_to(np.asarray(t, dtype=float), (data.shape[0],))
         idx = (data[:, :, _T] <= t[:, None]).sum(axis=1) - 1
-        return _integrate(data[np.arange(data.shape[0]), idx], t)
+        return _integrate(_select(data, np.arange(data.shape[0]), idx, t), t)
 
     def at_times(self, times: Sequence[float]) -> np.ndarray:
         """Return (instants, 3, looms): position, velocity, acceleration at each instant."""
         t = np.asarray(times, dtype=float)[:, None]
         starts = self.starts[:, :self.used]
         idx = np.count_nonzero(starts[None] <= t[:, :, None], axis=2) - 1
-        piece = self.data[np.arange(self.data.shape[0])[None], idx]
+        piece = _select(self.data, np.arange(self.data.shape[0])[None], idx, t)
         return np.stack(_integrate(piece, t), axis=1)
+
+
+def _select(data: np.ndarray, rows: np.ndarray, idx: np.ndarray, t: np.ndarray
+            ) -> np.ndarray:
+    """Return the piece of each row at ``t``, found by start time (``idx``) as Ruckig finds it.
+
+    Between the phases of one Ruckig profile, Ruckig compares the time since the profile's
+    start with the phase ends (``(t - origin) - offset >= offset2``), not ``t`` with the
+    phase's absolute start; the two can round apart by one ulp at a boundary. There the
+    neighbouring piece is the one Ruckig evaluates.
+    """
+    width = data.shape[1]
+    piece = data[rows, idx]
+    prev = data[rows, np.maximum(idx - 1, 0)]
+    back = ((idx > 0) & (piece[..., _CONT] == 1.0) & (prev[..., _ORIGIN] == piece[..., _ORIGIN])
+            & ((t - piece[..., _ORIGIN]) - piece[..., _OFFSET] < piece[..., _OFFSET2]))
+    nxt = data[rows, np.minimum(idx + 1, width - 1)]
+    ahead = ((idx + 1 < width) & (nxt[..., _CONT] == 1.0) & ~back
+             & (nxt[..., _ORIGIN] == piece[..., _ORIGIN])
+             & ((t - nxt[..., _ORIGIN]) - nxt[..., _OFFSET] >= nxt[..., _OFFSET2]))
+    if back.any() or ahead.any():
+        idx = idx - back + ahead
+        piece = data[rows, idx]
+    return piece
 
 
 def _integrate(piece: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
