@@ -178,8 +178,8 @@ def heat(n: int, heat_ppm: float, modes: tuple[str, ...] = ('feedforward_only', 
             out[f'{name}/agreement'] = agreement(out[f'{name}/closed_loop']['rho'],
                                                  out[f'{name}/closed_loop_cells']['rho'])
             log(f'  batch against cell by cell: {out[f"{name}/agreement"]}')
-    if len(modes) == 2 and len(maps) == 2:
-        plot_heat(out)
+    if len(modes) == 2:
+        plot_heat(out, maps)
     return out
 
 
@@ -194,16 +194,18 @@ def agreement(batch: list, cells: list) -> dict:
             'orbit_in_one_only': int((np.isfinite(a) != np.isfinite(b)).sum())}
 
 
-def plot_heat(out: dict) -> None:
-    """docs/img/stability_heat.png."""
+def plot_heat(out: dict, maps: tuple[str, ...] = ('speed_damping', 'fell_stiffness')) -> None:
+    """docs/img/stability_heat.png (both maps), else stability_heat_<map>.png."""
     import matplotlib
     matplotlib.use('Agg')
     from matplotlib.colors import ListedColormap
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(2, 2, figsize=(12, 9), constrained_layout=True)
+    rows = [m for m in ('speed_damping', 'fell_stiffness') if m in maps]
+    fig, axes = plt.subplots(len(rows), 2, figsize=(12, 4.5 * len(rows)), squeeze=False,
+                             constrained_layout=True)
     cmap = plt.get_cmap('viridis').copy()
     cmap.set_bad('lightgrey')
-    for row, name in enumerate(('speed_damping', 'fell_stiffness')):
+    for row, name in enumerate(rows):
         for col, mode in enumerate(('feedforward_only', 'closed_loop')):
             ax = axes[row, col]
             rho = np.array(out[f'{name}/{mode}']['rho'], dtype=float)
@@ -229,8 +231,11 @@ def plot_heat(out: dict) -> None:
                          '(grey: no 1-pick orbit found; black: profile infeasible)',
                          fontsize=9)
     fig.colorbar(im, ax=axes, shrink=0.6, label='spectral radius')
-    fig.suptitle('bench/stability_maps.py --parts heat', fontsize=9)
-    fig.savefig(IMG / 'stability_heat.png', dpi=110)
+    n = len(out['damping'])
+    extra = '' if len(rows) == 2 else f' --n {n} --heat-maps {rows[0]}'
+    fig.suptitle(f'bench/stability_maps.py --parts heat{extra}', fontsize=9)
+    name = 'stability_heat.png' if len(rows) == 2 else f'stability_heat_{rows[0]}.png'
+    fig.savefig(IMG / name, dpi=110)
     plt.close(fig)
 
 
