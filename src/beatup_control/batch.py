@@ -26,6 +26,11 @@ What happens only at events stays per loom and is the project's own code: each l
 the end of a window, when an override ends, and after an impact (:meth:`DrrdGenerator.
 replan` from the state the law predicts); its piece table is rebuilt then.
 
+:class:`BatchPickMap` runs the same loop as the closed-loop pick map of
+:mod:`beatup_control.stability`: N looms re-armed at the section (shaft phase 0) with the map's
+state ``(θ, θ', θ̂⁻, θ̂'⁻, I, v)`` and join hint, stepped one pick each, bit for bit
+:class:`beatup_control.stability.PickMap` (tests/test_stability_batch.py).
+
 Scope: the controller in ``closed_loop`` mode with learning off (the model as given, as
 :func:`beatup_control.offline.run` with ``learning=LearningParams(learning=False)``), started
 at the first period, a loom at constant speed (``run_up_time = 0``), no sensor model, no
@@ -241,22 +246,34 @@ def _select(data: np.ndarray, rows: np.ndarray, idx: np.ndarray, t: np.ndarray
 
     Between the phases of one Ruckig profile, Ruckig compares the time since the profile's
     start with the phase ends (``(t - origin) - offset >= offset2``), not ``t`` with the
-    phase's absolute start; the two can round apart by one ulp at a boundary. There the
-    neighbouring piece is the one Ruckig evaluates.
+    phase's absolute start; the two can round apart by one ulp at a boundary. There (within
+    :data:`_NEAR` of a piece's start) the neighbouring piece is the one Ruckig evaluates.
     """
-    width = data.shape[1]
     piece = data[rows, idx]
-    prev = data[rows, np.maximum(idx - 1, 0)]
-    back = ((idx > 0) & (piece[..., _CONT] == 1.0) & (prev[..., _ORIGIN] == piece[..., _ORIGIN])
-            & ((t - piece[..., _ORIGIN]) - piece[..., _OFFSET] < piece[..., _OFFSET2]))
-    nxt = data[rows, np.minimum(idx + 1, width - 1)]
-    ahead = ((idx + 1 < width) & (nxt[..., _CONT] == 1.0) & ~back
-             & (nxt[..., _ORIGIN] == piece[..., _ORIGIN])
-             & ((t - nxt[..., _ORIGIN]) - nxt[..., _OFFSET] >= nxt[..., _OFFSET2]))
-    if back.any() or ahead.any():
-        idx = idx - back + ahead
-        piece = data[rows, idx]
+    width = data.shape[1]
+    nxt_t = data[rows, np.minimum(idx + 1, width - 1), _T]
+    near = (t - piece[..., _T] < _NEAR) | (nxt_t - t < _NEAR)
+    if not near.any():
+        return piece
+    at = np.nonzero(near)
+    r = np.broadcast_to(rows, idx.shape)[at]
+    i = idx[at]
+    tt = np.broadcast_to(t, idx.shape)[at]
+    cur = data[r, i]
+    prev = data[r, np.maximum(i - 1, 0)]
+    back = ((i > 0) & (cur[:, _CONT] == 1.0) & (prev[:, _ORIGIN] == cur[:, _ORIGIN])
+            & ((tt - cur[:, _ORIGIN]) - cur[:, _OFFSET] < cur[:, _OFFSET2]))
+    nxt = data[r, np.minimum(i + 1, width - 1)]
+    ahead = ((i + 1 < width) & (nxt[:, _CONT] == 1.0) & ~back
+             & (nxt[:, _ORIGIN] == cur[:, _ORIGIN])
+             & ((tt - nxt[:, _ORIGIN]) - nxt[:, _OFFSET] >= nxt[:, _OFFSET2]))
+    piece[at] = data[r, i - back + ahead]
     return piece
+
+
+#: How close to a piece's start [s] the phase is checked as Ruckig finds it (rounding of
+#: times of order 1 s is 1e-16 s).
+_NEAR = 1e-9
 
 
 def _integrate(piece: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -33,8 +33,11 @@ at which it can rejoin the nominal, starting from the join found at the previous
 ``hint``; near an orbit it is constant, and the map is smooth within it.
 
 The map is evaluated with the project's own objects, stepped exactly as
-:func:`beatup_control.offline.run` steps them (:class:`PickMap`), and, for the open loop,
-for many parameter sets at once on numpy arrays (:func:`feedforward_batch_map`).
+:func:`beatup_control.offline.run` steps them (:class:`PickMap`), and for many parameter sets
+at once on numpy arrays: the open loop by :func:`feedforward_batch_map`, the closed loop by
+:class:`beatup_control.batch.BatchPickMap` (the batch mode's loop re-armed at the section,
+bit for bit :class:`PickMap`), with Newton for all cells together in :func:`batch_orbits`
+and :func:`closed_loop_batch_orbits`.
 
 This module imports nothing from ROS.
 """
