@@ -166,13 +166,13 @@ def heat(n: int, heat_ppm: float, modes: tuple[str, ...] = ('feedforward_only', 
             if mode.removesuffix('_cells') not in modes:
                 continue
             log(f'heatmap {name} {mode}: {len(beaters)} cells ...')
-            t0, c0 = time.perf_counter(), time.process_time()
+            t0, c0, load0 = time.perf_counter(), time.process_time(), os.getloadavg()[0]
             rho = fn(beaters, periods)
             wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             cols = len(ms) if name == 'speed_damping' else n
             out[f'{name}/{mode}'] = {'rho': rho.reshape(-1, cols).tolist(), 'seconds': wall,
                                      'cpu_seconds': cpu, 'cells': len(beaters),
-                                     'loadavg': os.getloadavg()[0]}
+                                     'loadavg': os.getloadavg()[0], 'loadavg_start': load0}
             log(f'  {wall:.1f} s (CPU {cpu:.1f} s)')
         if f'{name}/closed_loop_cells' in out and f'{name}/closed_loop' in out:
             out[f'{name}/agreement'] = agreement(out[f'{name}/closed_loop']['rho'],
@@ -460,7 +460,8 @@ def markdown(res: dict) -> str:
     if 'heat' in res:
         h = res['heat']
         lines += ['## Heatmaps: wall time', '',
-                  '| map | mode | cells | wall s | CPU s | load1 |', '|---|---|---|---|---|---|']
+                  '| map | mode | cells | wall s | CPU s | load1 (start, end) |',
+                  '|---|---|---|---|---|---|']
         for name in ('speed_damping', 'fell_stiffness'):
             for mode in ('feedforward_only', 'closed_loop', 'closed_loop_cells'):
                 if f'{name}/{mode}' not in h:
@@ -468,8 +469,11 @@ def markdown(res: dict) -> str:
                 e = h[f'{name}/{mode}']
                 rho = np.array(e['rho'], dtype=float)
                 cpu = e.get('cpu_seconds', math.nan)
+                start = e.get('loadavg_start')
+                load = (f'{e["loadavg"]:.2f}' if start is None
+                        else f'{start:.2f}, {e["loadavg"]:.2f}')
                 lines.append(f'| {name} | {mode} | {e["cells"]} | {e["seconds"]:.1f} | '
-                             f'{cpu:.1f} | {e["loadavg"]:.2f} |')
+                             f'{cpu:.1f} | {load} |')
         lines += ['']
         for name in ('speed_damping', 'fell_stiffness'):
             a = h.get(f'{name}/agreement')
