@@ -26,6 +26,11 @@ What happens only at events stays per loom and is the project's own code: each l
 the end of a window, when an override ends, and after an impact (:meth:`DrrdGenerator.
 replan` from the state the law predicts); its piece table is rebuilt then.
 
+:class:`BatchPickMap` runs the same loop as the closed-loop pick map of
+:mod:`beatup_control.stability`: N looms re-armed at the section (shaft phase 0) with the map's
+state ``(θ, θ', θ̂⁻, θ̂'⁻, I, v)`` and join hint, stepped one pick each, bit for bit
+:class:`beatup_control.stability.PickMap` (tests/test_stability_batch.py).
+
 Scope: the controller in ``closed_loop`` mode with learning off (the model as given, as
 :func:`beatup_control.offline.run` with ``learning=LearningParams(learning=False)``), started
 at the first period, a loom at constant speed (``run_up_time = 0``), no sensor model, no
@@ -55,11 +60,12 @@ from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_control.profile import RISE_LEAD, DrrdGenerator, RefPoint, Segment
 from beatup_sim.model import BeaterParams, ImpactRecord, LoomModel, ShaftParams
 
-__all__ = ['BatchRun', 'run_batch', 'segment_pieces', 'PieceTable']
+__all__ = ['BatchRun', 'BatchPickMap', 'run_batch', 'segment_pieces', 'PieceTable']
 
-#: Columns of a piece: start time (inclusive), origin, two offsets, p0, v0, a0, jerk, scale.
-_T, _ORIGIN, _OFFSET, _OFFSET2, _P, _V, _A, _J, _SCALE = range(9)
-_NCOL = 9
+#: Columns of a piece: start time (inclusive), origin, two offsets, p0, v0, a0, jerk, scale,
+#: and 1.0 for a Ruckig phase that continues the piece before it (see :func:`_select`).
+_T, _ORIGIN, _OFFSET, _OFFSET2, _P, _V, _A, _J, _SCALE, _CONT = range(10)
+_NCOL = 10
 _INF = math.inf
 
 
@@ -68,8 +74,9 @@ _NO_LEARNING = LearningParams(learning=False)
 
 
 def _piece(t_lo: float, origin: float, offset: float, p: float, v: float, a: float,
-           j: float, scale: float = 1.0, offset2: float = 0.0) -> tuple[float, ...]:
-    return (t_lo, origin, offset, offset2, p, v, a, j, scale)
+           j: float, scale: float = 1.0, offset2: float = 0.0, cont: float = 0.0
+           ) -> tuple[float, ...]:
+    return (t_lo, origin, offset, offset2, p, v, a, j, scale, cont)
 
 
 def _hold(t_lo: float, point: RefPoint) -> tuple[float, ...]:
@@ -90,7 +97,7 @@ def _ruckig_pieces(segment: Segment) -> list[tuple[float, ...]]:
                           brake.j[0]))
         if bt[0] < brake.duration:
             out.append(_piece(origin + bt[0], origin, bt[0], brake.p[1], brake.v[1],
-                              brake.a[1], brake.j[1]))
+                              brake.a[1], brake.j[1], cont=1.0))
         t_pre = brake.duration
     t_sum = np.cumsum(np.asarray(profile.t, dtype=float))
     ps, vs, as_, js = list(profile.p), list(profile.v), list(profile.a), list(profile.j)
@@ -101,10 +108,10 @@ def _ruckig_pieces(segment: Segment) -> list[tuple[float, ...]]:
         if i > 0 and t_sum[i] <= t_sum[i - 1]:
             continue  # a phase of zero length
         out.append(_piece(origin + start, origin, t_pre, ps[i], vs[i], as_[i], js[i],
-                          offset2=offset))
+                          offset2=offset, cont=float(i > 0 or t_pre > 0.0)))
     end_offset = float(t_sum[-1])
     out.append(_piece(origin + t_pre + end_offset, origin, t_pre, ps[-1], vs[-1], as_[-1],
-                      0.0, offset2=end_offset))
+                      0.0, offset2=end_offset, cont=1.0))
     return out
 
 
@@ -162,14 +169,25 @@ def _from(pieces: list[tuple[float, ...]], t_lo: float) -> list[tuple[float, ...
     return [(t_lo, *first[1:])] + [p for p in pieces if p[_T] > t_lo]
 
 
-def tracked_pieces(gen: DrrdGenerator) -> list[tuple[float, ...]]:
-    """Return the pieces of ``gen.tracked`` (its state now) over all time."""
+def tracked_pieces(gen: DrrdGenerator, cache: dict | None = None) -> list[tuple[float, ...]]:
+    """Return the pieces of ``gen.tracked`` (its state now) over all time.
+
+    ``cache`` keeps the nominal's pieces by the identity of its segments (for generators that
+    share their planned rises, :class:`_SharedRises`).
+    """
     rise, ret = gen._rise, gen._ret
     if rise is None:
         nominal = [_hold(-_INF, gen._rest)]
     else:
-        nominal = _clip(segment_pieces(rise), rise.t1)
-        nominal += _from(segment_pieces(ret), rise.t1)  # type: ignore[arg-type]
+        key = (id(rise), id(ret))
+        hit = None if cache is None else cache.get(key)
+        if hit is not None and hit[0] is rise and hit[1] is ret:
+            nominal = hit[2]
+        else:
+            nominal = _clip(segment_pieces(rise), rise.t1)
+            nominal += _from(segment_pieces(ret), rise.t1)  # type: ignore[arg-type]
+            if cache is not None:
+                cache[key] = (rise, ret, nominal)  # (the segments keep their ids valid)
     override = gen._override
     if override is None:
         return _normalise(nominal)
@@ -185,6 +203,9 @@ class PieceTable:
     def __init__(self, n: int, width: int = 32) -> None:
         self.data = np.full((n, width, _NCOL), np.nan)
         self.data[:, :, _T] = _INF
+        #: The pieces' start times, contiguous (the lookup of :meth:`at_times`).
+        self.starts = np.full((n, width), _INF)
+        self.used = 1  # the most pieces of a row (columns beyond are all inf)
 
     def set(self, i: int, pieces: Sequence[tuple[float, ...]]) -> None:
         """Install loom ``i``'s pieces (the table widens when needed)."""
@@ -194,10 +215,13 @@ class PieceTable:
             grown[:, :, _T] = _INF
             grown[:, :width] = self.data
             self.data = grown
+            self.starts = np.ascontiguousarray(grown[:, :, _T])
         row = self.data[i]
         row[:] = np.nan
         row[:, _T] = _INF
         row[:len(pieces)] = pieces
+        self.starts[i] = row[:, _T]
+        self.used = max(self.used, len(pieces))
 
     def at(self, t: np.ndarray | float, looms: np.ndarray | None = None
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -205,15 +229,63 @@ class PieceTable:
         data = self.data if looms is None else self.data[looms]
         t = np.broadcast_to(np.asarray(t, dtype=float), (data.shape[0],))
         idx = (data[:, :, _T] <= t[:, None]).sum(axis=1) - 1
-        piece = data[np.arange(data.shape[0]), idx]
-        dt = (((t - piece[:, _ORIGIN]) - piece[:, _OFFSET]) - piece[:, _OFFSET2]
-              ) * piece[:, _SCALE]
-        p0, v0, a0, j = piece[:, _P], piece[:, _V], piece[:, _A], piece[:, _J]
-        # Ruckig's integrate(): the same operations in the same order.
-        pos = p0 + dt * (v0 + dt * (a0 / 2 + dt * j / 6))
-        vel = v0 + dt * (a0 + dt * j / 2)
-        acc = a0 + dt * j
-        return pos, vel, acc
+        return _integrate(_select(data, np.arange(data.shape[0]), idx, t), t)
+
+    def at_times(self, times: Sequence[float]) -> np.ndarray:
+        """Return (instants, 3, looms): position, velocity, acceleration at each instant."""
+        t = np.asarray(times, dtype=float)[:, None]
+        starts = self.starts[:, :self.used]
+        idx = np.count_nonzero(starts[None] <= t[:, :, None], axis=2) - 1
+        piece = _select(self.data, np.arange(self.data.shape[0])[None], idx, t)
+        return np.stack(_integrate(piece, t), axis=1)
+
+
+def _select(data: np.ndarray, rows: np.ndarray, idx: np.ndarray, t: np.ndarray
+            ) -> np.ndarray:
+    """Return the piece of each row at ``t``, found by start time (``idx``) as Ruckig finds it.
+
+    Between the phases of one Ruckig profile, Ruckig compares the time since the profile's
+    start with the phase ends (``(t - origin) - offset >= offset2``), not ``t`` with the
+    phase's absolute start; the two can round apart by one ulp at a boundary. There (within
+    :data:`_NEAR` of a piece's start) the neighbouring piece is the one Ruckig evaluates.
+    """
+    piece = data[rows, idx]
+    width = data.shape[1]
+    nxt_t = data[rows, np.minimum(idx + 1, width - 1), _T]
+    near = (t - piece[..., _T] < _NEAR) | (nxt_t - t < _NEAR)
+    if not near.any():
+        return piece
+    at = np.nonzero(near)
+    r = np.broadcast_to(rows, idx.shape)[at]
+    i = idx[at]
+    tt = np.broadcast_to(t, idx.shape)[at]
+    cur = data[r, i]
+    prev = data[r, np.maximum(i - 1, 0)]
+    back = ((i > 0) & (cur[:, _CONT] == 1.0) & (prev[:, _ORIGIN] == cur[:, _ORIGIN])
+            & ((tt - cur[:, _ORIGIN]) - cur[:, _OFFSET] < cur[:, _OFFSET2]))
+    nxt = data[r, np.minimum(i + 1, width - 1)]
+    ahead = ((i + 1 < width) & (nxt[:, _CONT] == 1.0) & ~back
+             & (nxt[:, _ORIGIN] == cur[:, _ORIGIN])
+             & ((tt - nxt[:, _ORIGIN]) - nxt[:, _OFFSET] >= nxt[:, _OFFSET2]))
+    piece[at] = data[r, i - back + ahead]
+    return piece
+
+
+#: How close to a piece's start [s] the phase is checked as Ruckig finds it (rounding of
+#: times of order 1 s is 1e-16 s).
+_NEAR = 1e-9
+
+
+def _integrate(piece: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return Ruckig's ``integrate`` of ``piece`` (..., 9) at ``t``: position, velocity, acc."""
+    dt = (((t - piece[..., _ORIGIN]) - piece[..., _OFFSET]) - piece[..., _OFFSET2]
+          ) * piece[..., _SCALE]
+    p0, v0, a0, j = piece[..., _P], piece[..., _V], piece[..., _A], piece[..., _J]
+    # Ruckig's integrate(): the same operations in the same order.
+    pos = p0 + dt * (v0 + dt * (a0 / 2 + dt * j / 6))
+    vel = v0 + dt * (a0 + dt * j / 2)
+    acc = a0 + dt * j
+    return pos, vel, acc
 
 
 @dataclasses.dataclass(frozen=True)
@@ -241,10 +313,150 @@ class BatchRun:
     """Same, torque applied over the period from state k (command k-1) [N·m]."""
     reference_position: np.ndarray | None = None
     """Same, the tracked reference at the state [rad]."""
+    state: np.ndarray | None = None
+    """(looms, 6) the closed-loop map state ``(θ, θ', θ̂⁻, θ̂'⁻, I, v)`` at each loom's last
+    state (:class:`BatchPickMap`: the next section); None from :func:`run_batch`."""
+    hints: list[tuple[float, float]] | None = None
+    """Each loom's join hint after its last period (:class:`BatchPickMap`)."""
+    clean: np.ndarray | None = None
+    """(looms,) False where an impact fell in the last period (its record still pending)."""
+    peak_theta: np.ndarray | None = None
+    """(looms,) largest beater angle at the control instants [rad] (:class:`BatchPickMap`)."""
 
     def impact_velocity(self) -> list[np.ndarray]:
         """Per loom, the velocity just before each impact [rad/s]."""
         return [np.array([r.velocity_before for r in rec]) for rec in self.impacts]
+
+
+def _check(shafts: Sequence[ShaftParams], feedbacks: Sequence[FeedbackParams], n: int) -> None:
+    if len(shafts) != n:
+        raise ValueError('one ShaftParams per loom')
+    rates = {f.control_rate for f in feedbacks}
+    if len(rates) != 1:
+        raise ValueError(f'the looms must share one control rate, not {sorted(rates)}')
+    if any(f.mode != 'closed_loop' for f in feedbacks):
+        raise ValueError('run_batch runs the closed loop only')
+    if any(s.run_up_time != 0.0 for s in shafts):
+        raise ValueError('run_batch runs looms at constant speed (run_up_time = 0)')
+
+
+class _MemoPlanner:
+    """A planner that answers an input it has planned before with the same segment."""
+
+    def __init__(self, planner: object) -> None:
+        self._planner = planner
+        self._memo: dict = {}
+
+    def plan(self, start: RefPoint, target: RefPoint, t0: float, duration: float | None,
+             tail: float = 0.0, head: float = 0.0) -> Segment:
+        """Return :meth:`_Planner.plan` of the arguments, planned once."""
+        key = (start, target, t0, duration, tail, head)
+        hit = self._memo.get(key)
+        if hit is None:
+            if len(self._memo) > 100000:
+                self._memo.clear()
+            hit = self._memo[key] = self._planner.plan(start, target, t0, duration, tail,
+                                                       head)
+        return hit
+
+
+class _SharedRises(DrrdGenerator):
+    """A generator whose pick plans (rise and return from rest) come from a shared memo.
+
+    The looms of a pick map start every pick from rest at the same shaft phase, so their
+    rise and return plans are the same Ruckig segments: planned once, shared (and their
+    pieces with them). Only the plans of :meth:`DrrdGenerator._start_rise` are shared; they
+    are never changed afterwards (a re-plan or re-lock plans new segments).
+    """
+
+    def __init__(self, profile: ProfileParams, beater: BeaterParams, period: float,
+                 memo: _MemoPlanner) -> None:
+        super().__init__(profile, beater, period)
+        self._memo = memo
+        self._own = self._planner
+
+    def _start_rise(self, t: float, t_r0: float, shaft_angle: float, speed: float) -> bool:
+        self._planner = self._memo  # type: ignore[assignment]
+        try:
+            return super()._start_rise(t, t_r0, shaft_angle, speed)
+        finally:
+            self._planner = self._own
+
+
+class _Looms:
+    """The per-loom objects and constants of a batch, built once (the designs are slow).
+
+    ``copies`` looms stand for each (beater, shaft, profile, feedback) given: they share its
+    controller's constants (design, model) and have a generator and a model each (with
+    ``share_rises``, generators that share their pick plans, :class:`_SharedRises`).
+    ``check`` refuses a profile infeasible at a loom's speed (InfeasibleProfile), as the
+    controller does; without it the caller has checked.
+    """
+
+    _COLUMNS = ('mp11', 'mp12', 'mp21', 'mp22', 'mg1', 'mg2', 'fell', 'limit', 'speed',
+                'lp11', 'lp12', 'lp21', 'lp22', 'lg1', 'lg2', 'kt', 'kw', 'ku', 'kq', 'm11',
+                'm12', 'm21', 'm22', 'int_limit', 'law_period', 'J', 'c', 'K', 'detect',
+                'relock', 'back')
+
+    def __init__(self, beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
+                 profiles: Sequence[ProfileParams], feedbacks: Sequence[FeedbackParams],
+                 sim_rate: float, copies: int = 1, share_rises: bool = False,
+                 check: bool = True) -> None:
+        T = feedbacks[0].period
+        self.T = T
+        self.rate = feedbacks[0].control_rate
+        self.substeps = model_substeps(sim_rate, feedbacks[0])
+        self.dt = T / self.substeps
+        dt = self.dt
+        with _shared_designs():
+            ctrls = [BeatupController(b, p, f, shaft_speed=s.speed if check else None,
+                                      learning=_NO_LEARNING)
+                     for b, p, f, s in zip(beaters, profiles, feedbacks, shafts)]
+        rep = [i for i in range(len(ctrls)) for _ in range(copies)]
+        self.models = [LoomModel(beaters[i], shafts[i], dt) for i in rep]
+        if not share_rises:
+            self.gens = [c.generator for c in ctrls]
+            self.counters = [c.counters for c in ctrls]
+        else:
+            memos: dict = {}
+            for c in ctrls:
+                memos.setdefault(c._profile, _MemoPlanner(c.generator._planner))
+            self.gens = [_SharedRises(ctrls[i]._profile, ctrls[i]._beater, T,
+                                      memos[ctrls[i]._profile]) for i in rep]
+            self.counters = [{'impacts': 0, 'replans': 0, 'detected': 0} for _ in rep]
+        self.pieces: dict | None = {} if share_rises else None
+        laws = [c._law for c in ctrls]
+        steps = [LoomModel(b, s, dt)._step for b, s in zip(beaters, shafts)]
+        cols: dict[str, list[float]] = {
+            'fell': [b.fell_position for b in beaters],
+            'limit': [b.torque_limit for b in beaters],
+            'speed': [s.speed for s in shafts],
+            'int_limit': [x._int_limit for x in laws], 'law_period': [x._period for x in laws],
+            'J': [c._J for c in ctrls], 'c': [c._c for c in ctrls], 'K': [c._K for c in ctrls],
+            'detect': [f.impact_detection for f in feedbacks],
+            'relock': [p.relock_tolerance for p in profiles],
+            'back': [p.back_position for p in profiles]}
+        for k in ('p11', 'p12', 'p21', 'p22', 'g1', 'g2'):
+            cols['m' + k] = [getattr(x, k) for x in steps]
+            cols['l' + k] = [getattr(x, '_' + k) for x in laws]
+        for k in ('kt', 'kw', 'ku', 'kq', 'm11', 'm12', 'm21', 'm22'):
+            cols[k] = [getattr(x, '_' + k) for x in laws]
+        idx = np.array(rep, dtype=np.int64)
+        self.columns = {k: np.array(cols[k], dtype=float)[idx] for k in self._COLUMNS}
+
+    def __len__(self) -> int:
+        return len(self.gens)
+
+    def take(self, looms: np.ndarray) -> '_Looms':
+        """Return the looms ``looms`` (indices) as a batch of their own (shared objects)."""
+        out = object.__new__(_Looms)
+        out.T, out.rate, out.substeps, out.dt = self.T, self.rate, self.substeps, self.dt
+        out.models = [self.models[i] for i in looms]
+        out.gens = [self.gens[i] for i in looms]
+        out.counters = [self.counters[i] for i in looms]
+        out.columns = {k: v[looms] for k, v in self.columns.items()}
+        out.pieces = self.pieces
+        return out
 
 
 def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
@@ -260,69 +472,179 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
     ``progress(done, total)`` is called about every 1000 periods with the looms done.
     """
     n = len(beaters)
-    if len(shafts) != n:
-        raise ValueError('one ShaftParams per loom')
     profiles = list(profiles) if profiles is not None else [ProfileParams()] * n
     feedbacks = list(feedbacks) if feedbacks is not None else [FeedbackParams()] * n
-    rates = {f.control_rate for f in feedbacks}
-    if len(rates) != 1:
-        raise ValueError(f'the looms must share one control rate, not {sorted(rates)}')
-    if any(f.mode != 'closed_loop' for f in feedbacks):
-        raise ValueError('run_batch runs the closed loop only')
-    if any(s.run_up_time != 0.0 for s in shafts):
-        raise ValueError('run_batch runs looms at constant speed (run_up_time = 0)')
-    T = feedbacks[0].period
-    rate = feedbacks[0].control_rate
-    substeps = model_substeps(sim_rate, feedbacks[0])
-    dt = T / substeps
-
+    _check(shafts, feedbacks, n)
     # Per-loom objects, used at events only; looms with the same beater and feedback share
     # one design (the design is the slow part of building a controller).
     t_build = time.perf_counter()
-    models = [LoomModel(b, s, dt) for b, s in zip(beaters, shafts)]
-    with _shared_designs():
-        ctrls = [BeatupController(b, p, f, shaft_speed=s.speed, learning=_NO_LEARNING)
-                 for b, p, f, s in zip(beaters, profiles, feedbacks, shafts)]
-    gens = [c.generator for c in ctrls]
-    laws = [c._law for c in ctrls]
+    looms = _Looms(beaters, shafts, profiles, feedbacks, sim_rate)
+    return _step(looms, time.perf_counter() - t_build, picks=picks, record=record,
+                 progress=progress)
 
-    def col(values: Sequence[float]) -> np.ndarray:
-        return np.array(values, dtype=float)
 
+class BatchPickMap:
+    """The closed-loop pick map of N looms at once: re-armed at the section, one pick each.
+
+    Parameters
+    ----------
+    beaters, profiles, feedbacks : sequences
+        One per cell (``closed_loop`` feedbacks sharing one control rate).
+    periods : sequence of int
+        Control periods of each cell's pick (its loom speed is ``60 · control_rate /
+        periods`` ppm).
+    copies : int
+        Looms per cell (e.g. 13: a state and its 12 central-difference neighbours); loom
+        ``copies · i + j`` is copy j of cell i.
+    sim_rate : float
+        Model step rate [Hz].
+    check : bool
+        Refuse a cell whose profile is infeasible at its speed
+        (:class:`~beatup_control.profile.InfeasibleProfile`); False when the caller checked.
+
+    Notes
+    -----
+    Each call re-arms the looms it is given as :class:`beatup_control.stability.PickMap`
+    re-arms its one loom: the model at time 0, shaft angle 0, with ``(θ, θ')``; the
+    generator waiting for pick 0 from rest at ``back_position`` with the join hint; the law
+    started, with the prior ``(θ̂⁻, θ̂'⁻)``, the integral ``I``, the delay state ``v`` and the
+    torque being applied ``u_ff + v`` (``u_ff`` the dwell's held feedforward,
+    ``K · back_position``). Then it steps them with :func:`run_batch`'s loop for exactly
+    their ``periods`` control periods and returns the state at the next section.
+
+    """
+
+    def __init__(self, beaters: Sequence[BeaterParams], periods: Sequence[int],
+                 profiles: Sequence[ProfileParams] | None = None,
+                 feedbacks: Sequence[FeedbackParams] | None = None, copies: int = 1,
+                 sim_rate: float = 2000.0, check: bool = True) -> None:
+        n = len(beaters)
+        profiles = list(profiles) if profiles is not None else [ProfileParams()] * n
+        feedbacks = list(feedbacks) if feedbacks is not None else [FeedbackParams()] * n
+        rate = feedbacks[0].control_rate
+        shafts = [ShaftParams(picks_per_minute=60.0 * rate / int(m)) for m in periods]
+        _check(shafts, feedbacks, n)
+        t_build = time.perf_counter()
+        self.copies = int(copies)
+        self.cells = n
+        self.looms = _Looms(beaters, shafts, profiles, feedbacks, sim_rate, self.copies,
+                            share_rises=True, check=check)
+        self.periods = np.repeat(np.asarray(periods, dtype=np.int64), self.copies)
+        self.construct_seconds = time.perf_counter() - t_build
+        col = self.looms.columns
+        b, T = col['back'], self.looms.T
+        #: The feedforward of the dwell (the torque fed forward at the section), per loom.
+        self.dwell_feedforward = held_feedforward(col['J'], col['c'], col['K'], T, b, 0.0, b,
+                                                  b, 0.0)
+
+    #: Looms a batch at least, when a call is split by speed.
+    GROUP = 4000
+
+    def __len__(self) -> int:
+        """Return the number of looms (cells × copies)."""
+        return len(self.looms)
+
+    def __call__(self, states: np.ndarray, hints: Sequence[tuple[float, float]],
+                 looms: np.ndarray | None = None) -> BatchRun:
+        """Return one pick of the looms ``looms`` (all by default) from ``states`` (L, 6).
+
+        ``hints`` holds each loom's join hint. The returned :attr:`BatchRun.state` is the
+        state at the next section, :attr:`BatchRun.hints` the hints after the pick,
+        :attr:`BatchRun.impacts` the pick's impacts (times from its start).
+        """
+        idx = np.arange(len(self.looms)) if looms is None else np.asarray(looms, np.int64)
+        states = np.asarray(states, dtype=float)
+        if states.shape != (idx.size, 6):
+            raise ValueError(f'the states must be ({idx.size}, 6), not {states.shape}')
+        hints = list(hints)
+        # Looms of similar speed together: a batch steps until its slowest loom is done.
+        order = np.argsort(self.periods[idx], kind='stable')
+        parts = [order] if idx.size < 2 * self.GROUP else np.array_split(
+            order, idx.size // self.GROUP)
+        runs = []
+        for part in parts:
+            sub = self.looms.take(idx[part])
+            for g, a in zip(sub.gens, part):
+                g.start(float(self.looms.columns['back'][idx[a]]))
+                g._join_hint = (float(hints[a][0]), float(hints[a][1]))
+            z = states[part]
+            runs.append(_step(sub, 0.0, section=(z, self.dwell_feedforward[idx[part]] + z[:, 5],
+                                                 self.periods[idx[part]])))
+        return _merge(runs, parts, idx.size)
+
+
+def _merge(runs: list[BatchRun], parts: list[np.ndarray], n: int) -> BatchRun:
+    """Return the runs of the looms ``parts`` (indices into n) as one run, in loom order."""
+    if len(runs) == 1 and np.array_equal(parts[0], np.arange(n)):
+        return runs[0]
+    impacts: list = [None] * n
+    hints: list = [None] * n
+    periods = np.zeros(n, dtype=np.int64)
+    state = np.zeros((n, 6))
+    clean = np.zeros(n, bool)
+    peak = np.zeros(n)
+    for r, part in zip(runs, parts):
+        for j, a in enumerate(part):
+            impacts[a] = r.impacts[j]
+            hints[a] = r.hints[j]
+        periods[part], state[part], clean[part], peak[part] = (r.periods, r.state, r.clean,
+                                                               r.peak_theta)
+    return BatchRun(impacts, periods, sum(r.simulated for r in runs), 0.0,
+                    sum(r.loop_seconds for r in runs), state=state, hints=hints, clean=clean,
+                    peak_theta=peak)
+
+
+def _step(looms: _Looms, construct: float, picks: int | None = None, record: bool = False,
+          progress: Callable[[int, int], None] | None = None,
+          section: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> BatchRun:
+    """Step ``looms`` as :func:`beatup_control.offline.run` steps one loom.
+
+    From rest until each loom's shaft completed ``picks`` (:func:`run_batch`), or, with
+    ``section = (states, applied, periods)``, from the section states (generators already
+    started) for ``periods`` control periods each (:class:`BatchPickMap`).
+    """
+    n = len(looms)
+    T, rate, substeps, dt = looms.T, looms.rate, looms.substeps, looms.dt
+    models, gens, counters = looms.models, looms.gens, looms.counters
+    pieces_cache = looms.pieces
+    col = looms.columns
     # Model constants and state.
-    tr = [m._step for m in models]
-    mp11, mp12, mp21, mp22, mg1, mg2 = (col([getattr(x, k) for x in tr])
-                                        for k in ('p11', 'p12', 'p21', 'p22', 'g1', 'g2'))
-    fell = col([b.fell_position for b in beaters])
-    limit = col([b.torque_limit for b in beaters])
-    speed = col([s.speed for s in shafts])
-    theta = np.zeros(n)
-    omega = np.zeros(n)
+    mp11, mp12, mp21, mp22, mg1, mg2 = (col[k] for k in ('mp11', 'mp12', 'mp21', 'mp22',
+                                                         'mg1', 'mg2'))
+    fell, limit, speed = col['fell'], col['limit'], col['speed']
     angle = np.zeros(n)
     mtime = np.zeros(n)
     # Law constants (from each loom's own ControlLaw, as loaded from its design).
-    lp11, lp12, lp21, lp22 = (col([getattr(x, k) for x in laws])
-                              for k in ('_p11', '_p12', '_p21', '_p22'))
-    lg1, lg2 = col([x._g1 for x in laws]), col([x._g2 for x in laws])
-    kt, kw, ku, kq = (col([getattr(x, k) for x in laws]) for k in ('_kt', '_kw', '_ku', '_kq'))
-    m11, m12, m21, m22 = (col([getattr(x, k) for x in laws])
-                          for k in ('_m11', '_m12', '_m21', '_m22'))
-    int_limit = col([x._int_limit for x in laws])
-    law_period = col([x._period for x in laws])
-    J = col([c._J for c in ctrls])
-    c_ = col([c._c for c in ctrls])
-    K = col([c._K for c in ctrls])
-    detect = col([f.impact_detection for f in feedbacks])
-    relock = col([p.relock_tolerance for p in profiles])
+    lp11, lp12, lp21, lp22, lg1, lg2 = (col[k] for k in ('lp11', 'lp12', 'lp21', 'lp22',
+                                                         'lg1', 'lg2'))
+    kt, kw, ku, kq = col['kt'], col['kw'], col['ku'], col['kq']
+    m11, m12, m21, m22 = col['m11'], col['m12'], col['m21'], col['m22']
+    int_limit, law_period = col['int_limit'], col['law_period']
+    J, c_, K = col['J'], col['c'], col['K']
+    detect, relock = col['detect'], col['relock']
     th_hat = np.zeros(n)
     om_hat = np.zeros(n)
-    prior_t = np.zeros(n)
-    prior_w = np.zeros(n)
-    integral = np.zeros(n)
-    fb_prev = np.zeros(n)
-    applied = np.zeros(n)
     innovation = np.zeros(n)
-    held = np.zeros(n)
+    if section is None:
+        theta = np.zeros(n)
+        omega = np.zeros(n)
+        prior_t = np.zeros(n)
+        prior_w = np.zeros(n)
+        integral = np.zeros(n)
+        fb_prev = np.zeros(n)
+        applied = np.zeros(n)
+        held = np.zeros(n)
+        stop = None
+        started = False
+    else:
+        z, applied, stop = section
+        theta, omega, prior_t, prior_w, integral, fb_prev = (z[:, j].copy() for j in range(6))
+        held = applied.copy()
+        started = True
+        out_state = np.full((n, 6), np.nan)
+        out_hints: list[tuple[float, float]] = [(0.0, 0.0)] * n
+        clean = np.ones(n, bool)
+        peak = np.full(n, -_INF)
     # Controller bookkeeping.
     last_replan = np.full(n, -_INF)
     pending_impacts: list[list[ImpactRecord]] = [[] for _ in range(n)]
@@ -350,27 +672,37 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
         if g.version == version[i]:
             return
         version[i] = g.version
-        table.set(i, tracked_pieces(g))
+        table.set(i, tracked_pieces(g, pieces_cache))
         rise_t1[i] = g._rise.t1 if g._rise is not None else _INF
         ret_t1[i] = g._ret.t1 if g._ret is not None else _INF
         has_over[i] = g._override is not None
         over_t1[i] = g._override.t1 if g._override is not None else _INF
 
     t_loop = time.perf_counter()
-    construct = t_loop - t_build
     done = np.zeros(n, bool)
     periods = np.zeros(n, dtype=np.int64)
     rows: list[np.ndarray] = []
     k = 0
-    started = False
-    while not done.all():
+    while True:
         stamp = k / rate  # as offline.run: the ROS stamp k * period_ns / 1e9
+        if stop is not None:
+            # The next section: a loom that ran its pick keeps the state it reached.
+            ending = ~done & (stop <= k)
+            if ending.any():
+                out_state[ending] = np.column_stack(
+                    [theta, omega, prior_t, prior_w, integral, fb_prev])[ending]
+                clean[ending] = ~has_queued[ending]
+                for i in np.nonzero(ending)[0]:
+                    out_hints[i] = tuple(gens[i]._join_hint)
+                done |= ending
+                if done.all():
+                    break
         active = ~done
         # 1. The impact records of the last period, before the state (impacts_first).
-        for i in np.nonzero(has_queued)[0]:
+        for i in np.nonzero(has_queued & active)[0]:
             has_queued[i] = False
             for record in queued[i]:
-                ctrls[i].counters['impacts'] += 1
+                counters[i]['impacts'] += 1
                 if 0.0 <= last_replan[i] - record.time <= T * (1.0 + 1e-9):
                     continue  # already re-planned from the state
                 pending_impacts[i].append(record)
@@ -383,8 +715,6 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
             th, om = theta.copy(), omega.copy()
             for i in range(n):
                 gens[i].start(float(th[i]))
-                ctrls[i]._state = 'running'
-                ctrls[i]._start_requested = False
             started = True
         else:
             rt, rw = theta - prior_t, omega - prior_w
@@ -392,6 +722,8 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
             th_hat = prior_t + m11 * rt + m12 * rw
             om_hat = prior_w + m21 * rt + m22 * rw
             th, om = th_hat, om_hat
+        if stop is not None:
+            peak = np.where(active & (theta > peak), theta, peak)
         # advance(): only looms with something to do call their generator.
         t_r0 = stamp + (angles[0] - angle) / speed
         need = (stage == 1) & (t_r0 <= stamp + RISE_LEAD * T) | (k == 0)  # k = 0: the pick
@@ -409,7 +741,7 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
             sync(i)
         # Impacts: a record due, or one inferred from the velocity innovation.
         replan = np.zeros(n, bool)
-        for i in np.nonzero(has_pending)[0]:
+        for i in np.nonzero(has_pending & active)[0]:
             q = pending_impacts[i]
             if q[0].time <= stamp + 1e-12:
                 while q and q[0].time <= stamp + 1e-12:
@@ -421,7 +753,7 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
                     & ((stage == 2) | (stage == 3)) & active)
         if inferred.any():
             for i in np.nonzero(inferred)[0]:
-                ctrls[i].counters['detected'] += 1
+                counters[i]['detected'] += 1
         replan |= inferred
         if replan.any():
             th_hat = np.where(replan, theta, th_hat)
@@ -432,7 +764,7 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
             pth, pom = zoh_predict(lp11, lp12, lp21, lp22, lg1, lg2, th_hat, om_hat, applied)
             acc = (applied - c_ * pom - K * pth) / J
             for i in np.nonzero(replan)[0]:
-                ctrls[i].counters['replans'] += 1
+                counters[i]['replans'] += 1
                 gens[i].replan(stamp + T, float(pth[i]), float(pom[i]), float(acc[i]),
                                float(speed[i]))
                 sync(i)
@@ -441,14 +773,11 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
         t1, t2 = stamp + T, stamp + 2.0 * T
         same = c_version == version
         reuse = same if k > 0 else np.zeros(n, bool)  # the cached t + 2T of the last update
-        r1 = np.array(table.at(t1))
+        r1, rm, r2, ref = table.at_times((t1, stamp + 1.5 * T, t2, stamp))
         if reuse.any():
             r1[:, reuse] = c_r2[:, reuse]
-        rm = table.at(stamp + 1.5 * T)
-        r2 = np.array(table.at(t2))
         ff = held_feedforward(J, c_, K, T, r1[0], r1[1], rm[0], r2[0], r2[1])
-        reuse1 = reuse  # ... and its t + T
-        ref = np.array(table.at(stamp))
+        reuse1 = reuse  # ... and its t + T (the reference at the stamp)
         if reuse1.any():
             ref[:, reuse1] = c_r1[:, reuse1]
         if replan.any():
@@ -482,10 +811,11 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
                                   np.where(active, held, np.nan),
                                   np.where(active, ref[0], np.nan)]))
         periods += active
-        finished = active & (np.floor_divide(angle, 2.0 * math.pi) >= picks)
-        done |= finished
-        if done.all():
-            break
+        if picks is not None:
+            finished = active & (np.floor_divide(angle, 2.0 * math.pi) >= picks)
+            done |= finished
+            if done.all():
+                break
         # 3. The model steps k -> k+1 with command k-1 held; command k is kept.
         torque = np.where(held > limit, limit, np.where(held < -limit, -limit, held))
         for _ in range(substeps):
@@ -515,11 +845,13 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
     loop = time.perf_counter() - t_loop
     if progress is not None:
         progress(n, n)
-    arrays = {}
+    arrays: dict = {}
     if record:
         data = np.stack(rows, axis=2)  # (5, looms, periods)
         arrays = dict(theta=data[0], omega=data[1], command=data[2], torque=data[3],
                       reference_position=data[4])
+    if section is not None:
+        arrays.update(state=out_state, hints=out_hints, clean=clean, peak_theta=peak)
     return BatchRun(impacts, periods, float(periods.sum() * T), construct, loop, **arrays)
 
 
