@@ -267,6 +267,8 @@ def run_batch(beaters: Sequence[BeaterParams], shafts: Sequence[ShaftParams],
     rates = {f.control_rate for f in feedbacks}
     if len(rates) != 1:
         raise ValueError(f'the looms must share one control rate, not {sorted(rates)}')
+    if any(f.encoder_counts for f in feedbacks):
+        raise ValueError('run_batch has no sensor model: encoder_counts must be 0')
     if any(f.mode != 'closed_loop' for f in feedbacks):
         raise ValueError('run_batch runs the closed loop only')
     if any(s.run_up_time != 0.0 for s in shafts):

@@ -190,6 +190,7 @@ class BeatupController:
         self._beater = beater
         self._learning = learning if learning is not None else LearningParams()
         self._feedback = feedback
+        self._angle_offset = feedback.position_offset
         self._design: Design = design(beater, feedback)
         if shaft_speed is not None:
             nominal_drrd(profile, beater, shaft_speed)
@@ -339,6 +340,7 @@ class BeatupController:
     def _install(self, new: Design, feedback: FeedbackParams) -> None:
         self._design = new
         self._feedback = feedback
+        self._angle_offset = feedback.position_offset
         self._law.swap(new)
         self._law.integral_limit = feedback.integral_limit
         if self._state == 'running':
@@ -449,7 +451,9 @@ class BeatupController:
         stamp : float
             Time of the state [s] (sim time in lockstep).
         theta, omega : float
-            Measured beater angle [rad] and velocity [rad/s].
+            Measured beater angle [rad] and velocity [rad/s]; the angle as the sensor
+            reports it (its last count passed): half a count,
+            :attr:`FeedbackParams.position_offset`, is added here.
         shaft_angle, shaft_speed : float
             Unwrapped main-shaft angle [rad] and speed [rad/s].
 
@@ -459,6 +463,7 @@ class BeatupController:
         T = self._period
         counters = self.counters
         counters['updates'] += 1
+        theta += self._angle_offset  # the middle of the count (FeedbackParams.position_offset)
         self._stamp = stamp
         self._forecast = ()
         learner = self._learner

@@ -70,7 +70,7 @@ from beatup_sim.model import BeaterParams
 
 __all__ = [
     'Design', 'DesignReport', 'DesignRefused', 'design', 'plant', 'loop_transfer',
-    'frequency_grid',
+    'frequency_grid', 'measurement_noise',
 ]
 
 #: Points of the frequency grid on which the margins are computed: 80 a decade up to Nyquist.
@@ -169,6 +169,16 @@ class Design:
     """Margins, poles and bandwidth of this design."""
     feedback: FeedbackParams
     """The parameters it was designed from."""
+
+
+def measurement_noise(feedback: FeedbackParams) -> np.ndarray:
+    """Return the Kalman filter's measurement-noise covariance R [rad², (rad/s)²], 2x2.
+
+    ``diag(position_noise² + q²/12, velocity_noise²)`` with q the sensor's count
+    (:attr:`FeedbackParams.position_variance`): derived from the sensor's datasheet values, so
+    a coarser encoder makes the filter trust the angle less without a hand-tuned weight.
+    """
+    return np.diag([feedback.position_variance, feedback.velocity_noise**2])
 
 
 def plant(beater: BeaterParams, period: float) -> control.StateSpace:
@@ -307,7 +317,7 @@ def design(beater: BeaterParams, feedback: FeedbackParams) -> Design:
     k, _, reg_poles = control.dlqr(a, b, q, np.array([[feedback.weight_torque]]))
     k = np.asarray(k).ravel()
     if feedback.observer == 'kalman':
-        rn = np.diag([feedback.position_noise**2, feedback.velocity_noise**2])
+        rn = measurement_noise(feedback)
         # Process noise enters through the torque input: Q = Γ Γᵀ σ², symmetrised (dlqe
         # checks symmetry exactly, and the product's rounding breaks it for some σ).
         g = np.asarray(gamma).reshape(2, 1)

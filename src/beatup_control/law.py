@@ -78,6 +78,7 @@ class ControlLaw:
     __slots__ = (
         '_design', '_pending', '_limit', '_int_limit', '_mode', '_p11', '_p12', '_p21', '_p22',
         '_g1', '_g2', '_kt', '_kw', '_ku', '_kq', '_m11', '_m12', '_m21', '_m22', '_period',
+        '_half',
         'theta_hat', 'omega_hat', 'prior_theta', 'prior_omega', 'integral', 'feedback_prev',
         'applied', 'saturated', 'clamped', 'innovation', '_old', '_started', 'demand', '_model')
 
@@ -121,6 +122,9 @@ class ControlLaw:
             self._p11, self._p12, self._p21, self._p22, self._g1, self._g2 = self._model
         self._kt, self._kw, self._ku, self._kq = design.gain
         self._m11, self._m12, self._m21, self._m22 = design.observer_gain
+        fb = design.feedback
+        self._half = (0.5 * fb.position_resolution if fb is not None and fb.observer == 'kalman'
+                      else 0.0)
 
     def set_model(self, model: tuple[float, float, float, float, float, float] | None
                   ) -> None:
@@ -227,6 +231,12 @@ class ControlLaw:
             return theta, omega
         pt, pw = self.prior_theta, self.prior_omega
         rt, rw = theta - pt, omega - pw
+        half = self._half
+        if half:
+            # A quantised angle (``theta`` the middle of its count) says only that the angle
+            # lies within half a count of it: a prior inside the count is not corrected, one
+            # outside is corrected by its distance to the count's edge.
+            rt = rt - half if rt > half else rt + half if rt < -half else 0.0
         self.innovation = rw
         pending = self._pending
         if pending is not None:

@@ -19,6 +19,7 @@ This module imports nothing from ROS.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from beatup_common.schema import ParameterError, param, validate
 
@@ -152,13 +153,20 @@ class FeedbackParams:
         'kalman', '', 'State for the feedback: kalman (steady-state Kalman filter fusing the '
         'measured angle and velocity with the model) or none (measurements used directly)',
         choices=OBSERVERS, live=True)
+    encoder_counts: int = param(
+        0, 'counts/rev', 'Resolution of the angle sensor, from its datasheet: counts per '
+        'revolution (0: not quantised). The Kalman filter takes the quantisation as noise of '
+        'variance q^2/12 (q = 2 pi / counts) on top of position_noise, and reads a count at '
+        'its middle (the sensor reports the last count passed, q/2 below the angle on '
+        'average)', low=0, high=2**31 - 1, live=True)
     position_noise: float = param(
-        1e-4, 'rad', 'Standard deviation of the angle measurement (encoder quantisation) '
-        'assumed by the Kalman filter', low=1e-9, high=1.0, live=True)
+        1e-4, 'rad', 'Standard deviation of the angle measurement besides the quantisation '
+        '(jitter, interpolation error) assumed by the Kalman filter', low=1e-9, high=1.0,
+        live=True)
     velocity_noise: float = param(
-        0.05, 'rad/s', 'Standard deviation of the velocity measurement assumed by the Kalman '
-        'filter (large: the filter estimates velocity from the angle alone)', low=1e-9,
-        high=1e6, live=True)
+        0.05, 'rad/s', 'Standard deviation of the velocity measurement, from the sensor\'s '
+        'datasheet, assumed by the Kalman filter (large: the filter estimates velocity from '
+        'the angle alone)', low=1e-9, high=1e6, live=True)
     process_noise: float = param(
         1.0, 'N*m', 'Standard deviation of the unmodelled torque per period assumed by the '
         'Kalman filter (larger: faster, noisier estimate)', low=1e-9, high=1e4, live=True)
@@ -184,6 +192,33 @@ class FeedbackParams:
     def period(self) -> float:
         """Control period T = 1/control_rate [s]."""
         return 1.0 / self.control_rate
+
+    @property
+    def position_resolution(self) -> float:
+        """One count of the angle sensor, q = 2π / encoder_counts [rad] (0: not quantised)."""
+        return 2.0 * math.pi / self.encoder_counts if self.encoder_counts else 0.0
+
+    @property
+    def position_variance(self) -> float:
+        """Variance of the angle measurement the Kalman filter assumes [rad²].
+
+        ``position_noise² + q²/12``: a quantisation error uniform over one count (once the
+        reading is taken at the middle of its count, :attr:`position_offset`) has variance
+        q²/12, and it is independent of the other angle noise.
+        """
+        q = self.position_resolution
+        return self.position_noise**2 + q * q / 12.0
+
+    @property
+    def position_offset(self) -> float:
+        """What the controller adds to every measured angle: half a count, q/2 [rad].
+
+        The sensor reports the last count passed (``floor(θ / q) q``), so the angle lies in
+        ``[reading, reading + q)``; its middle is the unbiased reading. Without it the
+        reading is q/2 low while the beater moves and anything between 0 and q low at rest,
+        an error the filter cannot tell from the motion (see docs/control.md).
+        """
+        return 0.5 * self.position_resolution
 
 
 @dataclasses.dataclass(frozen=True)
