@@ -6,7 +6,9 @@ defaults (``BeaterParams()``, the paper's impact law) while the loom is:
 
 J ±30 %, K ±30 %, c ×10, the fell ±5 mrad, a restitution impact (``newton``, e = 0.3 and 0.7),
 a real sensor (encoder 2^17 counts with 0.05 rad/s velocity noise, and 2^12 counts with the
-same noise), and the nominal loom for reference.
+same noise: the controller not told, told the datasheet values ``encoder_counts`` and
+``velocity_noise``, and told them with a smaller ``process_noise``; the sensor cases also over
+``--seeds`` noise seeds, a second table), and the nominal loom for reference.
 
 The scenario of every run:
 
@@ -22,7 +24,7 @@ Goals (``beatup_control.metrics.goals``) are checked on windows: "learned" = pic
 against the set velocity, the issue's bound 1 %), "speed" = from 20 picks after the speed
 change to the end. The starting-mark goal counts in the windows that start from rest only.
 
-Usage: ``python bench/learning.py [--picks 1000] [--out bench/results/learning.md]``
+Usage: ``python bench/learning.py [--picks 1000] [--seeds 10] [--out bench/results/learning.md]``
 (writes the markdown table and a JSON with every number).
 """
 
@@ -32,6 +34,7 @@ import argparse
 import dataclasses
 import json
 import math
+import multiprocessing
 from pathlib import Path
 import sys
 import time
@@ -48,10 +51,15 @@ from beatup_sim.sensor import Sensor
 NOMINAL = BeaterParams()
 J0 = NOMINAL.inertia
 R = dataclasses.replace
-#: The observer set for a real sensor (what commissioning would set, not learned): trust the
-#: model more (process_noise 0.1 N*m) and the angle as its quantisation (q / sqrt(12)).
-def _observer(counts: int) -> FeedbackParams:
-    return FeedbackParams(process_noise=0.1, position_noise=2 * math.pi / counts / math.sqrt(12))
+
+
+def _datasheet(counts: int, process_noise: float | None = None) -> FeedbackParams:
+    """Return the feedback told the sensor's datasheet values (counts, 0.05 rad/s) only.
+
+    ``process_noise`` None: the default (1 N*m); a value: the model trusted more.
+    """
+    extra = {} if process_noise is None else {'process_noise': process_noise}
+    return FeedbackParams(encoder_counts=counts, velocity_noise=0.05, **extra)
 
 
 #: name -> (the loom's truth, sensor settings or None[, the controller's feedback])
@@ -66,12 +74,22 @@ CASES: dict[str, tuple[Any, ...]] = {
     'fell -5 mrad': (R(NOMINAL, fell_position=NOMINAL.fell_position - 0.005), None),
     'newton e=0.3': (R(NOMINAL, impact_model='newton', restitution=0.3), None),
     'newton e=0.7': (R(NOMINAL, impact_model='newton', restitution=0.7), None),
-    'encoder 2^17, 0.05 rad/s': (NOMINAL, (2**17, 0.05)),
-    'encoder 2^12, 0.05 rad/s': (NOMINAL, (2**12, 0.05)),
-    'encoder 2^17, 0.05 rad/s; observer set for it': (NOMINAL, (2**17, 0.05),
-                                                      _observer(2**17)),
-    'encoder 2^12, 0.05 rad/s; observer set for it': (NOMINAL, (2**12, 0.05),
-                                                      _observer(2**12)),
+    'encoder 2^17, 0.05 rad/s; controller not told': (NOMINAL, (2**17, 0.05)),
+    'encoder 2^12, 0.05 rad/s; controller not told': (NOMINAL, (2**12, 0.05)),
+    'encoder 2^17, 0.05 rad/s; datasheet': (NOMINAL, (2**17, 0.05), _datasheet(2**17)),
+    'encoder 2^12, 0.05 rad/s; datasheet': (NOMINAL, (2**12, 0.05), _datasheet(2**12)),
+    'encoder 2^17, 0.05 rad/s; datasheet, process_noise 0.1': (
+        NOMINAL, (2**17, 0.05), _datasheet(2**17, 0.1)),
+    'encoder 2^12, 0.05 rad/s; datasheet, process_noise 0.1': (
+        NOMINAL, (2**12, 0.05), _datasheet(2**12, 0.1)),
+    'encoder 2^12, 0.05 rad/s; datasheet, process_noise 0.03': (
+        NOMINAL, (2**12, 0.05), _datasheet(2**12, 0.03)),
+    'J +30 %, encoder 2^12; datasheet, process_noise 0.1': (
+        R(NOMINAL, beater_inertia=NOMINAL.beater_inertia + 0.3 * J0), (2**12, 0.05),
+        _datasheet(2**12, 0.1)),
+    'J -30 %, encoder 2^12; datasheet, process_noise 0.1': (
+        R(NOMINAL, beater_inertia=NOMINAL.beater_inertia - 0.3 * J0), (2**12, 0.05),
+        _datasheet(2**12, 0.1)),
 }
 STOP_PICK, SPEED_PICK, LEARNED_FROM, SPEED_GRACE, RESTART_WINDOW = 400, 700, 50, 20, 100
 RUN_UP = 1.0
@@ -119,20 +137,21 @@ def check(m: PickMetrics, v_set: float, from_rest: bool, limit: float) -> dict[s
             'failed': [SHORT[GOALS.index(g)] for g, ok in met.items() if not ok]}
 
 
-def one(case: str, ppm: float, learning: bool, picks: int) -> dict[str, Any]:
+def one(case: str, ppm: float, learning: bool, picks: int, seed: int = 0) -> dict[str, Any]:
     """Run one case at one speed, learning on or off; return the windows' numbers."""
     truth, sensor, *rest = CASES[case]
     feedback = rest[0] if rest else FeedbackParams()
     scen = Scenario(ppm, STOP_PICK, SPEED_PICK if ppm == 300.0 else None)
     t0 = time.perf_counter()
     r = run(truth, ShaftParams(picks_per_minute=ppm, run_up_time=RUN_UP), picks=picks,
-            sensor=None if sensor is None else Sensor(sensor[0], sensor[1], 0),
+            sensor=None if sensor is None else Sensor(sensor[0], sensor[1], seed),
             controller_beater=NOMINAL, learning=LearningParams(learning=learning),
             feedback=feedback, hook=scen)
     wall = time.perf_counter() - t0
     m = r.metrics()
     v_set, limit = r.profile.beat_up_velocity, truth.torque_limit
     out: dict[str, Any] = {'case': case, 'ppm': ppm, 'learning': learning, 'seconds': wall,
+                           'seed': seed,
                            'model_end': list(r.learning['model']) if r.learning else None}
     out['first'] = check(window(m, 0, LEARNED_FROM), v_set, True, limit)
     out['learned'] = check(window(m, LEARNED_FROM, STOP_PICK), v_set, False, limit)
@@ -140,6 +159,7 @@ def one(case: str, ppm: float, learning: bool, picks: int) -> dict[str, Any]:
     end = scen.speed_changed if scen.speed_changed is not None else len(m)
     out['restart_pick'] = rp
     out['restart'] = check(window(m, rp, min(rp + RESTART_WINDOW, end)), v_set, True, limit)
+    out['restart_first_deviation'] = float(abs(m.impact_velocity[rp] - v_set) / v_set)
     if scen.speed_changed is not None:
         s = scen.speed_changed
         out['speed_pick'] = s
@@ -147,6 +167,10 @@ def one(case: str, ppm: float, learning: bool, picks: int) -> dict[str, Any]:
         dev = np.abs(m.impact_velocity[s:s + SPEED_GRACE] - v_set) / v_set
         out['speed_transient_max_dev'] = float(np.nanmax(dev))
     return out
+
+
+def _one(task: tuple[str, float, bool, int, int]) -> dict[str, Any]:
+    return one(*task)
 
 
 def table(results: list[dict[str, Any]]) -> str:
@@ -172,6 +196,29 @@ def table(results: list[dict[str, Any]]) -> str:
     return '\n'.join(lines) + '\n'
 
 
+def seeds_table(results: list[dict[str, Any]]) -> str:
+    """Return the table over the sensor's noise seeds: the restart mark's mean and max."""
+    lines = ['| loom | ppm | learning | seeds | picks 50-399: CV [%] mean / max | restart: mark '
+             '[%] over its 100 picks, mean / max (bound 1 %) | restart: first pick, abs. dev. [%] '
+             'mean / max | seeds failing a goal (learned; restart) |',
+             '|---|---:|---|---:|---:|---:|---:|---|']
+    for r in results:
+        runs = [r] + r.get('seeds', [])
+        if len(runs) < 2:
+            continue
+        cv = np.array([100 * x['learned']['summary']['impact_velocity_cv'] for x in runs])
+        mark = np.array([100 * x['restart']['summary']['starting_mark'] for x in runs])
+        first = np.array([100 * x['restart_first_deviation'] for x in runs])
+        bad_l = sum(1 for x in runs if x['learned']['failed'])
+        bad_r = sum(1 for x in runs if x['restart']['failed'] or
+                    x['restart']['summary']['starting_mark'] > 0.01)
+        lines.append(
+            f"| {r['case']} | {r['ppm']:g} | {'on' if r['learning'] else 'off'} | {len(runs)} | "
+            f"{cv.mean():.3f} / {cv.max():.3f} | {mark.mean():.2f} / {mark.max():.2f} | "
+            f"{first.mean():.2f} / {first.max():.2f} | {bad_l}; {bad_r} |")
+    return '\n'.join(lines) + '\n'
+
+
 def _jsonable(x: Any) -> Any:
     if isinstance(x, dict):
         return {k: _jsonable(v) for k, v in x.items()}
@@ -191,30 +238,48 @@ def main(argv: list[str] | None = None) -> int:
                    metavar='CASE')
     p.add_argument('--out', type=Path, default=Path(__file__).parent / 'results'
                    / 'learning.md')
+    p.add_argument('--seeds', type=int, default=10,
+                   help='noise seeds for the sensor cases the controller is told of, learning '
+                   'on, to the end of the restart window (seed 0 is the first table)')
+    p.add_argument('--jobs', type=int, default=2, help='runs in parallel (processes)')
     p.add_argument('--merge', action='store_true',
                    help='keep the other runs of the existing JSON next to --out')
     args = p.parse_args(argv)
-    results = []
     kept = []
     if args.merge and args.out.with_suffix('.json').exists():
         kept = [r for r in json.loads(args.out.with_suffix('.json').read_text())
-                if r['case'] not in args.cases or r['ppm'] not in args.ppm]
-    total = len(args.cases) * len(args.ppm) * 2
+                if (r['case'] not in args.cases or r['ppm'] not in args.ppm)
+                and r['case'] in CASES]
+    # Seeds after the first: learning on (the default) and up to the end of the restart window
+    # only (what the second table reads), for the sensor cases the controller is told of.
+    short = STOP_PICK + RESTART_WINDOW + 20
+    tasks = [(case, ppm, learning, args.picks if seed == 0 else min(short, args.picks), seed)
+             for case in args.cases for ppm in args.ppm for learning in (False, True)
+             for seed in range(args.seeds if len(CASES[case]) > 2 and learning else 1)]
     t0 = time.perf_counter()
-    for case in args.cases:
-        for ppm in args.ppm:
-            for learning in (False, True):
-                r = one(case, ppm, learning, args.picks)
-                results.append(r)
-                print(f'[{len(results)}/{total}] {case} {ppm:g} ppm learning '
-                      f'{"on " if learning else "off"}: learned-window failed '
-                      f'{r["learned"]["failed"] or "-"}, restart mark '
-                      f'{100 * r["restart"]["summary"]["starting_mark"]:.2f} % '
-                      f'({r["seconds"]:.1f} s; {time.perf_counter() - t0:.0f} s so far)',
-                      file=sys.stderr, flush=True)
+    done: dict[tuple[str, float, bool], dict[str, Any]] = {}
+    with multiprocessing.Pool(args.jobs) as pool:
+        for i, r in enumerate(pool.imap(_one, tasks)):
+            key = (r['case'], r['ppm'], r['learning'])
+            if r['seed'] == 0:
+                done[key] = r
+            else:
+                done[key].setdefault('seeds', []).append(r)
+            print(f'[{i + 1}/{len(tasks)}] {r["case"]} {r["ppm"]:g} ppm learning '
+                  f'{"on " if r["learning"] else "off"} seed {r["seed"]}: learned-window '
+                  f'failed {r["learned"]["failed"] or "-"}, restart mark '
+                  f'{100 * r["restart"]["summary"]["starting_mark"]:.2f} % '
+                  f'({r["seconds"]:.1f} s; {time.perf_counter() - t0:.0f} s so far)',
+                  file=sys.stderr, flush=True)
+    results = list(done.values())
     order = {c: i for i, c in enumerate(CASES)}
     results = sorted(kept + results, key=lambda r: (order[r['case']], r['ppm'], r['learning']))
     text = table(results)
+    over = seeds_table(results)
+    if over.count('\n') > 2:
+        text += ('\nThe sensor cases over the noise seeds 0 to n - 1 of the sensor (the table '
+                 'above is seed 0); the restart mark is, as above, the largest deviation over '
+                 'the 100 picks from the restart, the first pick its first:\n\n' + over)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     cmd = 'python bench/learning.py' + ('' if not args.merge else
                                         ' (then --merge --cases for the added cases)')

@@ -30,6 +30,7 @@ beatup_controller:
     weight_integral: 100000000.0    # 1/(rad*s)^2 (live)
     weight_torque: 1.0              # 1/(N*m)^2 (live)
     observer: kalman                # kalman | none (live)
+    encoder_counts: 0               # counts/rev (live)
     position_noise: 0.0001          # rad (live)
     velocity_noise: 0.05            # rad/s (live)
     process_noise: 1.0              # N*m (live)

@@ -158,7 +158,7 @@ class FeedbackParams:
         'revolution (0: not quantised). The Kalman filter takes the quantisation as noise of '
         'variance q^2/12 (q = 2 pi / counts) on top of position_noise, and reads a count at '
         'its middle (the sensor reports the last count passed, q/2 below the angle on '
-        'average)', low=0, high=2**31 - 1, live=True)
+        'average)', low=0, high=2**30, live=True)
     position_noise: float = param(
         1e-4, 'rad', 'Standard deviation of the angle measurement besides the quantisation '
         '(jitter, interpolation error) assumed by the Kalman filter', low=1e-9, high=1.0,
