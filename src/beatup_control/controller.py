@@ -88,7 +88,7 @@ from typing import NamedTuple, Protocol
 from beatup_common.schema import ParameterError
 from beatup_control.design import Design, DesignReport, design
 from beatup_control.law import ControlLaw, held_feedforward
-from beatup_control.learning import ModelLearner
+from beatup_control.learning import SPEED_TOLERANCE, ModelLearner
 from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_control.profile import DrrdGenerator, NominalDrrd, RefPoint, nominal_drrd
 from beatup_sim.model import TWO_PI, BeaterParams, transition
@@ -454,6 +454,25 @@ class BeatupController:
             Unwrapped main-shaft angle [rad] and speed [rad/s].
 
         """
+        torque, rp, rv, ra, ff, np_, nv, na, flags, _ = self.update_values(
+            stamp, theta, omega, shaft_angle, shaft_speed)
+        # tuple.__new__: the NamedTuples without their Python-level __new__ (same objects).
+        return _tuple_new(Command, (
+            torque, _tuple_new(ReferencePoint, (rp, rv, ra, ff)),
+            _tuple_new(ReferencePoint, (np_, nv, na,
+                                        self._J * na + self._c * nv + self._K * np_)), flags))
+
+    def update_values(self, stamp: float, theta: float, omega: float, shaft_angle: float,
+                      shaft_speed: float) -> tuple[float, float, float, float, float, float,
+                                                   float, float, int, float]:
+        """:meth:`update` as plain values, without building the :class:`Command`.
+
+        Returns ``(torque, reference position, velocity, acceleration, feedforward, nominal
+        position, velocity, acceleration, flags, demand)``: the fields of the command (the
+        nominal's feedforward left out) and :attr:`demand`; the same numbers as
+        :meth:`update`, which is this and the command built from it (the offline loop
+        calls this one).
+        """
         law = self._law
         gen = self._generator
         T = self._period
@@ -462,10 +481,24 @@ class BeatupController:
         self._stamp = stamp
         self._forecast = ()
         learner = self._learner
-        if learner is not None and learner.pick(int(shaft_angle // TWO_PI), shaft_speed,
-                                                self._state == 'running'):
-            self._use_estimate()
-        th, om = law.observe(theta, omega)
+        if learner is not None:
+            pick = int(shaft_angle // TWO_PI)
+            # ModelLearner.pick, its common case inlined: the same pick, the speed steady.
+            if pick != learner._pick:
+                if learner.pick(pick, shaft_speed, self._state == 'running'):
+                    self._use_estimate()
+            elif not learner._frozen and (self._state != 'running' or abs(
+                    shaft_speed - learner._speed0) > SPEED_TOLERANCE * abs(learner._speed0)):
+                learner._frozen = True
+        if law._started and law._pending is None:
+            # ControlLaw.observe, inlined (no swap pending): the current estimate.
+            pt, pw = law.prior_theta, law.prior_omega
+            rt, rw = theta - pt, omega - pw
+            law.innovation = rw
+            th = law.theta_hat = pt + law._m11 * rt + law._m12 * rw
+            om = law.omega_hat = pw + law._m21 * rt + law._m22 * rw
+        else:
+            th, om = law.observe(theta, omega)
         # Impact records due at this state (taken in every state and mode: none piles up).
         impacts = self._impacts
         recorded = False
@@ -515,9 +548,9 @@ class BeatupController:
         flags |= _STATE_FLAGS[state]
         # References: the tracked one at the stamp (feedback) and over [t + T, t + 2T], the
         # period the command is held over (feedforward, averaged over that period).
-        J, c, K = self._J, self._c, self._K
         if state == 'idle' or state == 'stopped':
-            ref = nom = RefPoint(th, om, 0.0)
+            rp, rv, ra = th, om, 0.0
+            np_, nv, na = rp, rv, ra
             ff = 0.0
         else:
             # The last update evaluated t + T and t + 2T of its own stamp: reuse them when the
@@ -529,17 +562,21 @@ class BeatupController:
             tol = 1e-6 * T
             same = c_version == version
             r1 = c_r2 if same and abs(c_t2 - t1) < tol else tracked(t1)
-            rm = tracked(stamp + 1.5 * T)
+            pm = tracked(stamp + 1.5 * T)[0]
             r2 = tracked(t2)
             self._cache = (version, t1, r1, t2, r2)
-            ff = held_feedforward(J, c, K, T, r1[0], r1[1], rm[0], r2[0], r2[1])
+            p1, p2 = r1[0], r2[0]
+            # held_feedforward(J, c, K, T, p1, v1, pm, p2, v2), inlined: the same operations.
+            ff = (self._J * (r2[1] - r1[1]) / T + self._c * (p2 - p1) / T
+                  + self._K * (p1 + 4.0 * pm + p2) / 6.0)
             if replanned:
-                th, om = law.theta_hat, law.omega_hat
-                ref = RefPoint(th, om, (law.applied - c * om - K * th) / J)
+                rp, rv = th, om = law.theta_hat, law.omega_hat
+                ra = (law.applied - self._c * om - self._K * th) / self._J
+                np_, nv, na = gen.nominal(stamp)
             else:
-                ref = c_r1 if same and abs(c_t1 - stamp) < tol else tracked(stamp)
-            nom = ref if gen._override is None and not replanned else gen.nominal(stamp)
-        rp, rv, ra = ref
+                rp, rv, ra = ref = (c_r1 if same and abs(c_t1 - stamp) < tol
+                                    else tracked(stamp))
+                np_, nv, na = ref if gen._override is None else gen.nominal(stamp)
         if learner is not None:
             # The period that ended at this state was free motion: running, no impact taken,
             # away from the fell. law.applied is the torque held over the next period.
@@ -551,11 +588,7 @@ class BeatupController:
             counters['saturated'] += 1
         if law.clamped:
             flags |= _CLAMPED
-        np_, nv, na = nom
-        # tuple.__new__: the NamedTuples without their Python-level __new__ (same objects).
-        return _tuple_new(Command, (
-            torque, _tuple_new(ReferencePoint, (rp, rv, ra, ff)),
-            _tuple_new(ReferencePoint, (np_, nv, na, J * na + c * nv + K * np_)), flags))
+        return torque, rp, rv, ra, ff, np_, nv, na, flags, law.demand
 
     def forecast(self, periods: int) -> tuple[float, ...]:
         """Return the commands predicted for the ``periods`` states after the last update.

@@ -218,9 +218,10 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
     lost = 0
     k = 0
     shown = -1
-    update = ctrl.update
+    update = ctrl.update_values  # update() without building the Command
     on_impact = ctrl.on_impact
     step = model.step
+    steps_held = model.steps
     shaft_ = model.shaft
     steps = range(substeps)
     rate = feedback.control_rate
@@ -241,7 +242,7 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
             dropped = True
             torque, flags = (0.0 if held is None else held), 0
             demand = torque
-            ref, nom = ctrl.generator.tracked(stamp), ctrl.nominal(stamp)
+            (rp, rv, _), (np_, nv, _) = ctrl.generator.tracked(stamp), ctrl.nominal(stamp)
         else:
             dropped = False
             if lost:
@@ -260,20 +261,24 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
                 for record in pending:
                     on_impact(record)
             pending = []
-            torque, ref, nom, flags = cmd
-            demand = ctrl.demand
+            torque, rp, rv, _, _, np_, nv, _, flags, demand = cmd
         if held is None:
             applied = brake_torque(model.omega, safe_torque, safe_damping, limit)
         else:
             applied = held
-        row_((stamp, true_theta, true_omega, ref[0], ref[1], nom[0], nom[1], applied, torque,
-              angle, speed, flags, demand))
+        row_((stamp, true_theta, true_omega, rp, rv, np_, nv, applied, torque, angle, speed,
+              flags, demand))
         if shaft_.angle // TWO_PI >= picks:  # shaft_.pick, inlined
             break  # this first sample of pick `picks` completes the last pick
-        for _ in steps:
-            if held is None:
+        if held is None:
+            for _ in steps:
                 applied = brake_torque(model.omega, safe_torque, safe_damping, limit)
-            records = step(applied)
+                records = step(applied)
+                if records:
+                    pending.extend(records)
+                    impacts.extend(records)
+        else:
+            records = steps_held(held, substeps)  # substeps x step(held), in one call
             if records:
                 pending.extend(records)
                 impacts.extend(records)
@@ -287,9 +292,11 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
                 offset = 0
             held = 0.0 if entries is None else drive_torque(entries, offset, hold)
         k += 1
-        if progress is not None and shaft_.pick != shown:
-            shown = shaft_.pick
-            progress(shown, picks)
+        if progress is not None:
+            pick = int(shaft_.angle // TWO_PI)  # shaft_.pick, inlined
+            if pick != shown:
+                shown = pick
+                progress(shown, picks)
     # (np.fromiter over the flattened rows: a quarter of the time of np.array(rows))
     a = np.fromiter(chain.from_iterable(rows), dtype=float,
                     count=len(rows) * len(rows[0])).reshape(len(rows), -1).T.copy()

@@ -336,6 +336,61 @@ class LoomModel:
             self._pending_due = not self._apply_pending()
         return impacts
 
+    def steps(self, torque: float, n: int) -> list[ImpactRecord]:
+        """Make ``n`` calls of :meth:`step` with ``torque`` held; return all their impacts.
+
+        The same arithmetic as the calls one by one (the same bits), in one call: the free
+        steps that cross no fell run on local floats, the rest through :meth:`step`.
+        """
+        if self._pending:
+            out: list[ImpactRecord] = []
+            for _ in range(n):
+                out += self.step(torque)
+            return out
+        torque = float(torque)
+        if not math.isfinite(torque):
+            raise ValueError(f'torque {torque!r} N*m is not finite; it never enters the state')
+        limit = self._limit
+        u = limit if torque > limit else -limit if torque < -limit else torque
+        self.applied_torque = u
+        dt = self.dt
+        shaft = self.shaft
+        target = shaft._target
+        steady = shaft.speed == target  # the shaft at its set speed stays there
+        p11, p12, p21, p22, g1, g2 = self._step
+        fell, fell_limit = self._fell, self._fell_limit
+        theta, omega = self.theta, self.omega
+        angle, time = shaft.angle, self.time
+        for i in range(n):
+            th1 = p11 * theta + p12 * omega + g1 * u
+            if th1 > fell_limit:
+                # This step crosses the fell: the rest one by one, as step() makes them.
+                self.theta, self.omega, self.time = theta, omega, time
+                if steady:
+                    shaft.angle = angle
+                impacts = self._advance_through_fell(u, dt)
+                if shaft.speed == target:
+                    shaft.angle += target * dt
+                else:
+                    shaft.advance(dt)
+                self.time += dt
+                for _ in range(n - i - 1):
+                    impacts += self.step(torque)
+                return impacts
+            om1 = p21 * theta + p22 * omega + g2 * u
+            if th1 > fell:  # within tolerance: rest on the fell
+                th1, om1 = fell, min(om1, 0.0)
+            theta, omega = th1, om1
+            if steady:
+                angle += target * dt
+            else:
+                shaft.advance(dt)
+            time += dt
+        self.theta, self.omega, self.time = theta, omega, time
+        if steady:
+            shaft.angle = angle
+        return []
+
     # -- beater stepping with the unilateral fell --------------------------------------
 
     def _advance_beater(self, u: float, h: float) -> list[ImpactRecord]:
