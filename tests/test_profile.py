@@ -269,37 +269,3 @@ def test_run_up_relocks_the_windows_to_the_shaft_phase():
     end = gen.nominal(contact_time)
     assert end.position == pytest.approx(BEATER.fell_position, abs=1e-9)
     assert end.velocity == pytest.approx(PROFILE.beat_up_velocity, abs=1e-9)
-
-
-def test_segment_evaluation_is_ruckigs_at_time_bit_for_bit():
-    # Segment.at evaluates the Ruckig part in Python (Ruckig's own steps and operations):
-    # every sample equals Trajectory.at_time's to the last bit, across the phase boundaries,
-    # past the end and through a brake pre-trajectory (a start beyond the limits).
-    fast = dataclasses.replace(PROFILE, max_velocity=10.0)
-    cases = [
-        (PROFILE, RefPoint(0.0, 0.0, 0.0), RefPoint(0.3, 2.0, 0.0), 0.07),
-        (PROFILE, RefPoint(0.3, 2.0, 0.0), RefPoint(0.0, 0.0, 0.0), 0.077),
-        (PROFILE, RefPoint(0.05, -1.0, 30.0), RefPoint(0.3, 2.0, 0.0), None),
-        (fast, RefPoint(0.28, -13.0, 0.0), RefPoint(0.0, 0.0, 0.0), None),
-        (fast, RefPoint(0.1, 12.0, -500.0), RefPoint(0.0, 0.0, 0.0), 0.2),
-    ]
-    braked = 0
-    for profile, start, target, duration in cases:
-        seg = plan(profile, start, target, duration, t0=0.123456789)
-        assert seg._phases is not None  # evaluated in Python, not by at_time
-        traj = seg.trajectory
-        braked += traj.profiles[0][0].brake.duration > 0.0
-        ends = [seg.t0 + x for x in (0.0, *np.cumsum(traj.profiles[0][0].t), traj.duration)]
-        times = list(np.linspace(seg.t0, seg._rk_t1, 3001))
-        times += [math.nextafter(x, d) for x in ends for d in (-1.0, 2.0)] + ends
-        seen = 0
-        for t in times:
-            dt = t - seg._rk_t0
-            if dt < 0.0 or t >= seg._rk_t1:
-                continue  # (held points: not Ruckig's)
-            p, v, a = traj.at_time(dt)
-            got = seg.at(t)
-            assert (got.position, got.velocity, got.acceleration) == (p[0], v[0], a[0]), t
-            seen += 1
-        assert seen > 3000
-    assert braked >= 1  # the brake path was exercised

@@ -90,7 +90,7 @@ from beatup_control.design import Design, DesignReport, design
 from beatup_control.law import ControlLaw, held_feedforward
 from beatup_control.learning import SPEED_TOLERANCE, ModelLearner
 from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
-from beatup_control.profile import DrrdGenerator, NominalDrrd, RefPoint, nominal_drrd
+from beatup_control.profile import DrrdGenerator, NominalDrrd, RefPoint, Segment, nominal_drrd
 from beatup_sim.model import TWO_PI, BeaterParams, transition
 
 __all__ = ['BeatupController', 'Command', 'ReferencePoint', 'Flags', 'ImpactLike']
@@ -562,8 +562,27 @@ class BeatupController:
             tol = 1e-6 * T
             same = c_version == version
             r1 = c_r2 if same and abs(c_t2 - t1) < tol else tracked(t1)
-            pm = tracked(stamp + 1.5 * T)[0]
-            r2 = tracked(t2)
+            tm = stamp + 1.5 * T
+            # tracked(tm) and tracked(t2) by one dispatch: the segment (or the point) that
+            # answers for both; within its Ruckig part, Segment.at inlined (at_time).
+            src = gen.tracked_source(tm, t2)
+            if src is None:
+                pm = tracked(tm)[0]
+                r2 = tracked(t2)
+            elif isinstance(src, Segment):
+                rk0 = src._rk_t0
+                dtm = tm - rk0
+                if dtm >= 0.0 and t2 < src._rk_t1:
+                    at_time = src.trajectory.at_time
+                    pm = at_time(dtm)[0][0]
+                    p, v, a = at_time(t2 - rk0)
+                    r2 = (p[0], v[0], a[0])
+                else:
+                    pm = src.at(tm)[0]
+                    r2 = src.at(t2)
+            else:
+                pm = src[0]
+                r2 = src
             self._cache = (version, t1, r1, t2, r2)
             p1, p2 = r1[0], r2[0]
             # held_feedforward(J, c, K, T, p1, v1, pm, p2, v2), inlined: the same operations.

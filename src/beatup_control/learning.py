@@ -140,10 +140,12 @@ class ModelLearner:
         ``valid``: the period that ended at this state was free motion (no impact in it,
         not near the fell, the controller running).
         """
+        th = self._th
         if not valid:
-            self._restart_window()
+            if th:  # _restart_window(), inlined (every period outside the window)
+                self._restart_window()
             return
-        th, om = self._th, self._om
+        om = self._om
         if not th:  # a clean state: a window starts here
             self._theta_last, self._u_last = theta, applied
             th.append(theta)

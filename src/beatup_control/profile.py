@@ -35,8 +35,6 @@ This module imports nothing from ROS.
 
 from __future__ import annotations
 
-from bisect import bisect_right
-from itertools import accumulate
 import math
 from typing import NamedTuple
 
@@ -104,7 +102,7 @@ class Segment:
     """
 
     __slots__ = ('trajectory', 't0', 'duration', 't1', 'start', 'end', 'head', 'tail',
-                 '_rk_t0', '_rk_t1', '_tail_p0', 'before', '_phases')
+                 '_rk_t0', '_rk_t1', '_tail_p0', 'before')
 
     def __init__(self, trajectory: Trajectory, t0: float, start: RefPoint, end: RefPoint,
                  head: float = 0.0, tail: float = 0.0) -> None:
@@ -121,7 +119,6 @@ class Segment:
         self._tail_p0 = end.position - end.velocity * tail
         self.before: Segment | None = None
         """The segment this one replaced, still answering for times before ``t0``."""
-        self._phases = _phases(trajectory)
 
     def follows(self, previous: Segment) -> Segment:
         """Let ``previous`` answer for times before ``t0`` (one level kept); return self."""
@@ -146,59 +143,8 @@ class Segment:
                 return _tuple_new(RefPoint, (start.position + v * (t - self.t0), v, 0.0))
             before = self.before
             return start if before is None or t == self.t0 else before.at(t)
-        phases = self._phases
-        if phases is None:
-            p, v, a = self.trajectory.at_time(dt)
-            return _tuple_new(RefPoint, (p[0], v[0], a[0]))  # RefPoint(...) without __new__
-        # Trajectory.at_time(dt), written out: Ruckig's own steps and operations (the same
-        # bits, tests/test_profile.py), without the call into the extension and its lists.
-        duration, t_sum, t_end, ps, vs, as_, js, brake = phases
-        if dt >= duration:
-            t = dt - (t_end if brake is None else brake[0] + t_end)
-            p0, v0, a0, j = ps[-1], vs[-1], as_[-1], 0.0
-        else:
-            t = dt
-            if brake is not None and t < brake[0]:
-                i = 0 if t < brake[1] else 1
-                if i:
-                    t -= brake[1]
-                _, _, ps, vs, as_, js = brake
-                p0, v0, a0, j = ps[i], vs[i], as_[i], js[i]
-                return _tuple_new(RefPoint, (p0 + t * (v0 + t * (a0 / 2 + t * j / 6)),
-                                             v0 + t * (a0 + t * j / 2), a0 + t * j))
-            if brake is not None:
-                t -= brake[0]
-            if t >= t_end:
-                t -= t_end
-                p0, v0, a0, j = ps[-1], vs[-1], as_[-1], 0.0
-            else:
-                i = bisect_right(t_sum, t)
-                if i:
-                    t -= t_sum[i - 1]
-                p0, v0, a0, j = ps[i], vs[i], as_[i], js[i]
-        # Ruckig's integrate()
-        return _tuple_new(RefPoint, (p0 + t * (v0 + t * (a0 / 2 + t * j / 6)),
-                                     v0 + t * (a0 + t * j / 2), a0 + t * j))
-
-
-def _phases(trajectory: Trajectory) -> tuple | None:
-    """Return what :meth:`Segment.at` needs of a one-DoF, one-section Ruckig trajectory.
-
-    ``(duration, t_sum, t_sum[-1], p, v, a, j, brake)``, ``brake`` None or ``(duration,
-    t[0], p, v, a, j)`` of the brake pre-trajectory; None for any other trajectory (then
-    ``at_time`` is called). ``t_sum`` is summed in Ruckig's order (``t_sum[i+1] = t_sum[i]
-    + t[i+1]``).
-    """
-    profiles = trajectory.profiles
-    if len(profiles) != 1 or len(profiles[0]) != 1:
-        return None
-    prof = profiles[0][0]
-    t_sum = tuple(accumulate(prof.t))
-    b = prof.brake
-    brake = ((b.duration, b.t[0], tuple(b.p), tuple(b.v), tuple(b.a), tuple(b.j))
-             if b.duration > 0 else None)
-    return (trajectory.duration, t_sum, t_sum[-1], tuple(prof.p), tuple(prof.v),
-            tuple(prof.a), tuple(prof.j), brake)
+        p, v, a = self.trajectory.at_time(dt)
+        return _tuple_new(RefPoint, (p[0], v[0], a[0]))  # RefPoint(...) without its __new__
 
 
 class _Planner:
@@ -504,6 +450,29 @@ class DrrdGenerator:
         if t < rise.t1:
             return rise.at(t)
         return self._ret.at(t)  # type: ignore[union-attr]
+
+    def tracked_source(self, ta: float, tb: float) -> Segment | RefPoint | None:
+        """Return what answers :meth:`tracked` at every ``t`` in ``[ta, tb]`` (``ta <= tb``).
+
+        A :class:`Segment` (``tracked(t)`` is its ``at(t)``), the rest point held, or None
+        when the answer changes between ``ta`` and ``tb`` (call :meth:`tracked`). The
+        controller evaluates the held period's reference through it: one dispatch for two
+        instants.
+        """
+        override = self._override
+        if override is not None:
+            if tb < override.t1 or self._stage == _STOP:
+                return override
+            if ta < override.t1:
+                return None
+        rise = self._rise
+        if rise is None:
+            return self._rest
+        if tb < rise.t1:
+            return rise
+        if ta >= rise.t1:
+            return self._ret
+        return None
 
     @property
     def stopped(self) -> bool:
