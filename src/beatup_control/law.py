@@ -79,7 +79,8 @@ class ControlLaw:
         '_design', '_pending', '_limit', '_int_limit', '_mode', '_p11', '_p12', '_p21', '_p22',
         '_g1', '_g2', '_kt', '_kw', '_ku', '_kq', '_m11', '_m12', '_m21', '_m22', '_period',
         'theta_hat', 'omega_hat', 'prior_theta', 'prior_omega', 'integral', 'feedback_prev',
-        'applied', 'saturated', 'clamped', 'innovation', '_old', '_started', 'demand', '_model')
+        'applied', 'saturated', 'clamped', 'innovation', '_old', '_started', 'demand', '_model',
+        '_kq_step')
 
     def __init__(self, design: Design, torque_limit: float, integral_limit: float,
                  mode: str = 'closed_loop') -> None:
@@ -120,6 +121,7 @@ class ControlLaw:
         if self._model is not None:
             self._p11, self._p12, self._p21, self._p22, self._g1, self._g2 = self._model
         self._kt, self._kw, self._ku, self._kq = design.gain
+        self._kq_step = -self._kq * self._period  # the integral's step is this times e_θ
         self._m11, self._m12, self._m21, self._m22 = design.observer_gain
 
     def set_model(self, model: tuple[float, float, float, float, float, float] | None
@@ -318,7 +320,7 @@ class ControlLaw:
             integral = self.integral
             raw = feedforward + states + integral
             u = limit if raw > limit else -limit if raw < -limit else raw
-            step = -self._kq * self._period * et
+            step = self._kq_step * et  # -k_q T e_θ
             if (raw > limit and step > 0.0) or (raw < -limit and step < 0.0):
                 step = 0.0
                 self.clamped = True

@@ -226,77 +226,113 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
     steps = range(substeps)
     rate = feedback.control_rate
     clock = update_clock
-    while True:
-        if hook is not None:
-            hook(k, ctrl, model)
-        stamp = k / rate  # as the ROS stamp k * period_ns / 1e9
-        theta = true_theta = model.theta
-        omega = true_omega = model.omega
-        if sensor is not None:
-            theta, omega = sensor.position(theta), sensor.velocity(omega)
-        angle, speed = shaft_.angle, shaft_.speed
-        if drop is not None and k > 0 and drop():
-            # Lost: no answer; the period passes with the command held, and the impacts of
-            # the periods before wait for the next state that gets through.
-            lost += 1
-            dropped = True
-            torque, flags = (0.0 if held is None else held), 0
-            demand = torque
-            (rp, rv, _), (np_, nv, _) = ctrl.generator.tracked(stamp), ctrl.nominal(stamp)
-        else:
-            dropped = False
-            if lost:
-                ctrl.skip(lost)
-                lost = 0
-            if pending and impacts_first:
-                for record in pending:
-                    on_impact(record)
-            if time_updates:
-                t0 = clock()
+    if (hook is None and sensor is None and drop is None and lose is None and not horizon
+            and not time_updates):
+        # The plain loop (no hook, sensor, lost state or command, forecast or timing): the
+        # general loop below with those branches taken out; the same calls in the same order.
+        while True:
+            stamp = k / rate
+            theta, omega = model.theta, model.omega
+            angle, speed = shaft_.angle, shaft_.speed
+            if pending:
+                if impacts_first:
+                    for record in pending:
+                        on_impact(record)
                 cmd = update(stamp, theta, omega, angle, speed)
-                ut_(clock() - t0)
+                if not impacts_first:
+                    for record in pending:
+                        on_impact(record)
+                pending = []
             else:
                 cmd = update(stamp, theta, omega, angle, speed)
-            if pending and not impacts_first:
-                for record in pending:
-                    on_impact(record)
-            pending = []
             torque, rp, rv, _, _, np_, nv, _, flags, demand = cmd
-        if held is None:
-            applied = brake_torque(model.omega, safe_torque, safe_damping, limit)
-        else:
-            applied = held
-        row_((stamp, true_theta, true_omega, rp, rv, np_, nv, applied, torque, angle, speed,
-              flags, demand))
-        if shaft_.angle // TWO_PI >= picks:  # shaft_.pick, inlined
-            break  # this first sample of pick `picks` completes the last pick
-        if held is None:
-            for _ in steps:
-                applied = brake_torque(model.omega, safe_torque, safe_damping, limit)
-                records = step(applied)
-                if records:
-                    pending.extend(records)
-                    impacts.extend(records)
-        else:
-            records = steps_held(held, substeps)  # substeps x step(held), in one call
+            row_((stamp, theta, omega, rp, rv, np_, nv, held, torque, angle, speed, flags,
+                  demand))
+            if angle // TWO_PI >= picks:  # shaft_.pick, inlined
+                break  # this first sample of pick `picks` completes the last pick
+            records = steps_held(held, substeps)
             if records:
                 pending.extend(records)
                 impacts.extend(records)
-        if lose is None and not horizon:
             held = torque
-        else:
-            if dropped or (lose is not None and lose(k)):
-                offset += 1
+            k += 1
+            if progress is not None:
+                pick = int(shaft_.angle // TWO_PI)
+                if pick != shown:
+                    shown = pick
+                    progress(shown, picks)
+    else:
+        while True:
+            if hook is not None:
+                hook(k, ctrl, model)
+            stamp = k / rate  # as the ROS stamp k * period_ns / 1e9
+            theta = true_theta = model.theta
+            omega = true_omega = model.omega
+            if sensor is not None:
+                theta, omega = sensor.position(theta), sensor.velocity(omega)
+            angle, speed = shaft_.angle, shaft_.speed
+            if drop is not None and k > 0 and drop():
+                # Lost: no answer; the period passes with the command held, and the impacts of
+                # the periods before wait for the next state that gets through.
+                lost += 1
+                dropped = True
+                torque, flags = (0.0 if held is None else held), 0
+                demand = torque
+                (rp, rv, _), (np_, nv, _) = ctrl.generator.tracked(stamp), ctrl.nominal(stamp)
             else:
-                entries = (torque, *forecast(horizon)) if horizon else (torque,)
-                offset = 0
-            held = 0.0 if entries is None else drive_torque(entries, offset, hold)
-        k += 1
-        if progress is not None:
-            pick = int(shaft_.angle // TWO_PI)  # shaft_.pick, inlined
-            if pick != shown:
-                shown = pick
-                progress(shown, picks)
+                dropped = False
+                if lost:
+                    ctrl.skip(lost)
+                    lost = 0
+                if pending and impacts_first:
+                    for record in pending:
+                        on_impact(record)
+                if time_updates:
+                    t0 = clock()
+                    cmd = update(stamp, theta, omega, angle, speed)
+                    ut_(clock() - t0)
+                else:
+                    cmd = update(stamp, theta, omega, angle, speed)
+                if pending and not impacts_first:
+                    for record in pending:
+                        on_impact(record)
+                pending = []
+                torque, rp, rv, _, _, np_, nv, _, flags, demand = cmd
+            if held is None:
+                applied = brake_torque(model.omega, safe_torque, safe_damping, limit)
+            else:
+                applied = held
+            row_((stamp, true_theta, true_omega, rp, rv, np_, nv, applied, torque, angle, speed,
+                  flags, demand))
+            if shaft_.angle // TWO_PI >= picks:  # shaft_.pick, inlined
+                break  # this first sample of pick `picks` completes the last pick
+            if held is None:
+                for _ in steps:
+                    applied = brake_torque(model.omega, safe_torque, safe_damping, limit)
+                    records = step(applied)
+                    if records:
+                        pending.extend(records)
+                        impacts.extend(records)
+            else:
+                records = steps_held(held, substeps)  # substeps x step(held), in one call
+                if records:
+                    pending.extend(records)
+                    impacts.extend(records)
+            if lose is None and not horizon:
+                held = torque
+            else:
+                if dropped or (lose is not None and lose(k)):
+                    offset += 1
+                else:
+                    entries = (torque, *forecast(horizon)) if horizon else (torque,)
+                    offset = 0
+                held = 0.0 if entries is None else drive_torque(entries, offset, hold)
+            k += 1
+            if progress is not None:
+                pick = int(shaft_.angle // TWO_PI)  # shaft_.pick, inlined
+                if pick != shown:
+                    shown = pick
+                    progress(shown, picks)
     # (np.fromiter over the flattened rows: a quarter of the time of np.array(rows))
     a = np.fromiter(chain.from_iterable(rows), dtype=float,
                     count=len(rows) * len(rows[0])).reshape(len(rows), -1).T.copy()

@@ -526,7 +526,9 @@ class DrrdGenerator:
             elif (shaft_speed >= self._profile.min_shaft_speed and t > rise.t0
                   and t < rise.t1 - rise.tail - 5.0 * self._period):
                 predicted = t + (self._angles[1] - shaft_angle) / shaft_speed
-                if self._drifted(predicted, rise.t1, t, rise.duration):
+                # (_drifted's first test inlined: most periods have not drifted)
+                if (not abs(predicted - rise.t1) <= self._profile.relock_tolerance
+                        and self._drifted(predicted, rise.t1, t, rise.duration)):
                     late = self._relock_rise(t, predicted, shaft_speed)
         if self._stage == _RETURN:
             ret = self._ret
@@ -536,7 +538,8 @@ class DrrdGenerator:
             elif (shaft_speed >= self._profile.min_shaft_speed and t < ret.t1
                   and t + self._period > ret.t0 + ret.head):
                 predicted = t + (self._angles[2] - shaft_angle) / shaft_speed
-                if self._drifted(predicted, ret.t1, t, ret.duration):
+                if (not abs(predicted - ret.t1) <= self._profile.relock_tolerance
+                        and self._drifted(predicted, ret.t1, t, ret.duration)):
                     late = self._relock_return(t, predicted)
         if late:
             self.late += 1
