@@ -195,6 +195,9 @@ class BeatupController:
             nominal_drrd(profile, beater, shaft_speed)
         self._profile = profile
         self._period = feedback.period
+        T = self._period
+        # (stamp + 1.5 T, stamp + 2 T and the cache's tolerance, the products formed once)
+        self._T15, self._T2, self._tol = 1.5 * T, 2.0 * T, 1e-6 * T
         self._generator = DrrdGenerator(profile, beater, self._period)
         self._law = ControlLaw(self._design, beater.torque_limit, feedback.integral_limit,
                                'off')
@@ -482,10 +485,10 @@ class BeatupController:
         self._forecast = ()
         learner = self._learner
         if learner is not None:
-            pick = int(shaft_angle // TWO_PI)
+            pick = shaft_angle // TWO_PI  # (a whole float: compared with the int as is)
             # ModelLearner.pick, its common case inlined: the same pick, the speed steady.
             if pick != learner._pick:
-                if learner.pick(pick, shaft_speed, self._state == 'running'):
+                if learner.pick(int(pick), shaft_speed, self._state == 'running'):
                     self._use_estimate()
             elif not learner._frozen and (self._state != 'running' or abs(
                     shaft_speed - learner._speed0) > SPEED_TOLERANCE * abs(learner._speed0)):
@@ -557,12 +560,12 @@ class BeatupController:
             # schedule has not changed since and the stamps are one period apart.
             tracked = gen.tracked
             version = gen.version
-            t1, t2 = stamp + T, stamp + 2.0 * T
+            t1, t2 = stamp + T, stamp + self._T2
             c_version, c_t1, c_r1, c_t2, c_r2 = self._cache
-            tol = 1e-6 * T
+            tol = self._tol
             same = c_version == version
             r1 = c_r2 if same and abs(c_t2 - t1) < tol else tracked(t1)
-            tm = stamp + 1.5 * T
+            tm = stamp + self._T15
             # tracked(tm) and tracked(t2) by one dispatch: the segment (or the point) that
             # answers for both; within its Ruckig part, Segment.at inlined (at_time).
             src = gen.tracked_source(tm, t2)

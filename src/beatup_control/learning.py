@@ -158,8 +158,8 @@ class ModelLearner:
         th.append(theta)
         om.append(omega)
         self._theta_last, self._u_last = theta, applied
-        if len(area) == self._m:
-            self._rows.append((om[-1] - om[0], th[-1] - th[0], sum(area), sum(imp)))
+        if len(area) == self._m:  # (om[-1], th[-1]: omega, theta)
+            self._rows.append((omega - om[0], theta - th[0], sum(area), sum(imp)))
 
     def _normal_equations(self) -> list[float]:
         """Return the 6 entries of the symmetric 3x3 and the right-hand side, of the rows."""
