@@ -74,8 +74,8 @@ def main(argv: list[str] | None = None) -> int:
     out: dict = {'loadavg_start': os.getloadavg()}
 
     log('construction of the controller (design) ...')
-    _, build, _ = timed(lambda: BeatupController(beater, ProfileParams(), FeedbackParams(),
-                                                 shaft_speed=shaft.speed))
+    _, build, build_cpu = timed(lambda: BeatupController(
+        beater, ProfileParams(), FeedbackParams(), shaft_speed=shaft.speed))
     log(f'offline.run, {args.picks} picks at 300 ppm ...')
     r, wall, cpu = timed(lambda: run(beater, shaft, picks=args.picks))
     load_run = os.getloadavg()[0]
@@ -86,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     loop = wall - build
     out['one_loom'] = {
         'periods': periods, 'sim_s': sim, 'wall_s': wall, 'cpu_s': cpu, 'construct_s': build,
-        'rtf_call': sim / wall, 'rtf_loop': sim / loop, 'rtf_loop_cpu': sim / (cpu - build),
+        'rtf_call': sim / wall, 'rtf_loop': sim / loop,
+        'rtf_loop_cpu': sim / (cpu - build_cpu),  # (the construction's own CPU time)
         'us_per_period': 1e6 * loop / periods, 'model_us_per_period': 1e6 * m_wall / periods,
         'model_rtf': sim / m_wall, 'load1': load_run}
     o = out['one_loom']
