@@ -194,3 +194,27 @@ def test_live_change_takes_effect_at_next_pick_without_state_jump():
         model.step(0.0)
     assert model.shaft.params.picks_per_minute == 300.0
     assert model.beater.fell_position == 1.2
+
+
+@pytest.mark.parametrize('run_up', [0.0, 0.3])
+def test_steps_is_n_calls_of_step_bit_for_bit(run_up):
+    # LoomModel.steps(torque, n) (the offline loop's period) against n calls of step(): the
+    # same state, shaft, time and impact records, through impacts (the torque drives the
+    # beater into the fell), a run-up and a parameter change scheduled at a pick boundary.
+    shaft = ShaftParams(run_up_time=run_up)
+    one = LoomModel(BeaterParams(), shaft, 5e-4)
+    many = LoomModel(BeaterParams(), shaft, 5e-4)
+    new = dataclasses.replace(BeaterParams(), fell_position=BeaterParams().fell_position - 0.01)
+    got, want = [], []
+    for k in range(3000):
+        u = 6.0 * math.sin(k * 0.013) + (20.0 if k % 400 < 60 else 0.0)
+        if k == 1000:
+            one.schedule(beater=new)
+            many.schedule(beater=new)
+        for _ in range(2):
+            want += one.step(u)
+        got += many.steps(u, 2)
+        assert (many.theta, many.omega, many.time, many.shaft.angle, many.shaft.speed) == (
+            one.theta, one.omega, one.time, one.shaft.angle, one.shaft.speed), k
+    assert got == want and len(want) > 5  # impacts were taken, the same records
+    assert many.beater == one.beater == new

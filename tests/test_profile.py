@@ -269,3 +269,28 @@ def test_run_up_relocks_the_windows_to_the_shaft_phase():
     end = gen.nominal(contact_time)
     assert end.position == pytest.approx(BEATER.fell_position, abs=1e-9)
     assert end.velocity == pytest.approx(PROFILE.beat_up_velocity, abs=1e-9)
+
+
+def test_tracked_source_answers_as_tracked_over_its_interval():
+    # What tracked_source returns for [ta, tb] gives tracked(t) at both ends (a segment's
+    # at, or the point held), through rises, returns, re-plans and a stop; None only when
+    # the answer changes inside.
+    gen = DrrdGenerator(PROFILE, BEATER, PERIOD)
+    w = speed(300.0)
+    gen.start()
+    kinds = set()
+    for k in range(1500):
+        t = k * PERIOD
+        gen.advance(t, w * t, w)
+        if k in (300, 700):
+            gen.replan(t + PERIOD, BEATER.fell_position - 0.002, -1.5, 0.0, w)
+        if k == 1200:
+            gen.stop(t + PERIOD, *gen.tracked(t + PERIOD))
+        ta, tb = t + 1.5 * PERIOD, t + 2.0 * PERIOD
+        src = gen.tracked_source(ta, tb)
+        kinds.add(type(src).__name__)
+        if src is None:
+            continue
+        for x in (ta, tb):
+            assert (src.at(x) if hasattr(src, 'at') else src) == gen.tracked(x), (k, x)
+    assert {'Segment', 'RefPoint'} <= kinds
