@@ -22,6 +22,9 @@ API
 ``update(stamp, theta, omega, shaft_angle, shaft_speed) -> Command``
     Once per state message (state k, stamp in seconds); returns the command answering it, to
     be applied over the period starting at state k+1 (docs/CONTRACT.md).
+``update_values(stamp, theta, omega, shaft_angle, shaft_speed) -> tuple``
+    The same as plain values (torque, reference, nominal, flags, demand), without building
+    the ``Command``: what the offline loop calls.
 ``skip(periods)``
     States that never arrived (lost messages): the estimate is carried over the gap with the
     command the drive held through it, so the next update compares the measurement with a
