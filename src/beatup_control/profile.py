@@ -460,6 +460,29 @@ class DrrdGenerator:
             return rise.at(t)
         return self._ret.at(t)  # type: ignore[union-attr]
 
+    def tracked_source(self, ta: float, tb: float) -> Segment | RefPoint | None:
+        """Return what answers :meth:`tracked` at every ``t`` in ``[ta, tb]`` (``ta <= tb``).
+
+        A :class:`Segment` (``tracked(t)`` is its ``at(t)``), the rest point held, or None
+        when the answer changes between ``ta`` and ``tb`` (call :meth:`tracked`). The
+        controller evaluates the held period's reference through it: one dispatch for two
+        instants.
+        """
+        override = self._override
+        if override is not None:
+            if tb < override.t1 or self._stage == _STOP:
+                return override
+            if ta < override.t1:
+                return None
+        rise = self._rise
+        if rise is None:
+            return self._rest
+        if tb < rise.t1:
+            return rise
+        if ta >= rise.t1:
+            return self._ret
+        return None
+
     @property
     def stopped(self) -> bool:
         """True once a stop (:meth:`stop`) has reached rest."""
@@ -512,7 +535,9 @@ class DrrdGenerator:
             elif (shaft_speed >= self._profile.min_shaft_speed and t > rise.t0
                   and t < rise.t1 - rise.tail - 5.0 * self._period):
                 predicted = t + (self._angles[1] - shaft_angle) / shaft_speed
-                if self._drifted(predicted, rise.t1, t, rise.duration):
+                # (_drifted's first test inlined: most periods have not drifted)
+                if (not abs(predicted - rise.t1) <= self._profile.relock_tolerance
+                        and self._drifted(predicted, rise.t1, t, rise.duration)):
                     late = self._relock_rise(t, predicted, shaft_speed)
         if self._stage == _RETURN:
             ret = self._ret
@@ -522,7 +547,8 @@ class DrrdGenerator:
             elif (shaft_speed >= self._profile.min_shaft_speed and t < ret.t1
                   and t + self._period > ret.t0 + ret.head):
                 predicted = t + (self._angles[2] - shaft_angle) / shaft_speed
-                if self._drifted(predicted, ret.t1, t, ret.duration):
+                if (not abs(predicted - ret.t1) <= self._profile.relock_tolerance
+                        and self._drifted(predicted, ret.t1, t, ret.duration)):
                     late = self._relock_return(t, predicted)
         if late:
             self.late += 1
