@@ -241,18 +241,20 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
             stamp = k / rate
             theta, omega = model.theta, model.omega
             angle, speed = shaft_.angle, shaft_.speed
-            effort = model.applied_torque if report_effort else nan
+            # No command is lost here: the torque the loom applied over the period is the
+            # command the controller sent for it, bit for bit, so reporting it changes
+            # nothing (tests/test_learning.py, tests/test_law.py) and it is not passed.
             if pending:
                 if impacts_first:
                     for record in pending:
                         on_impact(record)
-                cmd = update(stamp, theta, omega, angle, speed, effort)
+                cmd = update(stamp, theta, omega, angle, speed)
                 if not impacts_first:
                     for record in pending:
                         on_impact(record)
                 pending = []
             else:
-                cmd = update(stamp, theta, omega, angle, speed, effort)
+                cmd = update(stamp, theta, omega, angle, speed)
             torque, rp, rv, _, _, np_, nv, _, flags, demand = cmd
             row_((stamp, theta, omega, rp, rv, np_, nv, held, torque, angle, speed, flags,
                   demand))

@@ -139,13 +139,25 @@ def _design_pool() -> Any:
         import multiprocessing
         if multiprocessing.current_process().daemon:
             return None
-        # forkserver: the worker never inherits the DDS threads of this process; nice 10:
-        # on a machine with few cores its work yields to the loop's processes.
+        # forkserver: the worker never inherits the DDS threads of this process; SCHED_IDLE:
+        # on a machine with few cores its work only takes what the loop's processes leave.
         _POOL = concurrent.futures.ProcessPoolExecutor(
             max_workers=1, mp_context=multiprocessing.get_context('forkserver'),
-            initializer=os.nice, initargs=(10,))
+            initializer=_idle_worker)
         atexit.register(_POOL.shutdown, wait=True, cancel_futures=True)
     return _POOL
+
+
+def _idle_worker() -> None:
+    """Run the worker process at SCHED_IDLE (any process may; else at nice 19).
+
+    SCHED_IDLE is below every nice level: the worker runs only on a core no other process
+    wants, so a live re-design never takes a core from the loom or the controller.
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        os.nice(19)
 
 
 def _design_in_worker(beater: BeaterParams, feedback: FeedbackParams) -> tuple[bool, Any]:

@@ -7,8 +7,10 @@ and writes everything under ``runs/<timestamp>/``: the two bags, ``report.md`` a
 (:func:`beatup_control.tools.report.write_report`, the code ``beatup_report`` runs).
 
 By default the loom runs in ``lockstep`` (reproducible numbers, as fast as the loop goes) with
-every node in one process and one executor; ``--realtime`` runs on the wall clock at 1 kHz,
-``--processes`` runs each node as its own process over DDS, as a deployment would.
+every node in one process and one executor; ``--processes`` runs each node as its own process
+over DDS, as a deployment would; ``--realtime`` runs on the wall clock at 1 kHz, always with
+the nodes as processes and the two runs one after the other (in one process the loom, the
+controller and the recorder would share one Python thread).
 
 The terminal shows the progress and the results only. What the nodes log goes to files in
 ``<output>/logs/`` (their paths are printed at the end), through ROS's own file logging:
@@ -314,9 +316,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('-o', '--output', type=Path, default=None,
                    help='output folder (default: runs/<timestamp>)')
     p.add_argument('--realtime', action='store_true',
-                   help='run on the wall clock at 1 kHz instead of in lockstep')
+                   help='run on the wall clock at 1 kHz instead of in lockstep (each node in '
+                   'its own process, the two runs one after the other)')
     p.add_argument('--processes', action='store_true',
-                   help='run loom_sim and beatup_controller as separate processes over DDS')
+                   help='run loom_sim and beatup_controller as separate processes over DDS '
+                   '(always in realtime)')
     add_plant_and_set(p)
     p.add_argument('--timeout', type=float, default=600.0,
                    help='give up a run after this many seconds (default: %(default)s)')
@@ -329,6 +333,10 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``beatup_demo``."""
     args = parser().parse_args(argv)
+    # In realtime one process would run the loom, the controller and the recorder on one
+    # Python thread (one executor, one interpreter lock): each node gets its own, as
+    # deployed.
+    args.processes = args.processes or args.realtime
     if args.picks < 1:
         parser().error('--picks must be at least 1')
     try:
