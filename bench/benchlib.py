@@ -244,7 +244,10 @@ def loop_stats(sim: dict[str, np.ndarray], responder: dict[str, np.ndarray] | No
     reached the loom before it sent state k+1 (so it is the command applied over the period
     from k+1); a period skipped by the loom's timer (no state sent) counts as not served.
     Round trip from the stamp: arrival minus the instant state k was due (the stamp on the
-    monotonic clock); from the send: arrival minus the call that published state k.
+    monotonic clock); from the send: arrival minus the call that published state k. Command
+    age: when state k is sent, the periods since the state the newest command that reached
+    the loom answers (1: served; ``max_command_age`` is what the watchdog compares with
+    ``command_horizon + 2``; ``late_answers`` counts the periods over 1).
     """
     states, commands = sim['state'], sim['command']
     if commands.size == 0 or states.size == 0:
@@ -269,6 +272,13 @@ def loop_stats(sim: dict[str, np.ndarray], responder: dict[str, np.ndarray] | No
     ok[:] = False
     ok[slot[served]] = True
     runs = _longest_false_run(ok)
+    # What the watchdog sees: when state k is sent, how old (in periods) the newest command
+    # the loom holds is. 1 = the answer to state k-1 (served); more = a late answer, covered
+    # by the previous command's forecast until the age passes command_horizon + 2.
+    order = np.argsort(commands[:, 1], kind='stable')
+    newest = np.maximum.accumulate(commands[order, 0])
+    held = np.searchsorted(commands[order, 1], st[:, 1]) - 1
+    age = np.where(held >= 0, (st[:, 0] - newest[np.maximum(held, 0)]) // PERIOD_NS, -1)
     due = base_wall + (st[:, 0] - base_stamp)
     rt_stamp = (arrival - due)[found] * 1e-3
     rt_send = (arrival - st[:, 1])[found] * 1e-3
@@ -281,6 +291,8 @@ def loop_stats(sim: dict[str, np.ndarray], responder: dict[str, np.ndarray] | No
         'served_rate': float(served.sum() / periods) if periods else 0.0,
         'longest_unserved_run': runs, 'skipped_by_timer': skipped,
         'answered': int(found.sum()),
+        'max_command_age': int(age.max()) if age.size else 0,
+        'late_answers': int((age > 1).sum()),
         'rt_stamp_us': rt_stamp, 'rt_send_us': rt_send, 'timer_late_us': timer_late,
     }
     if responder is not None and responder['state'].size:

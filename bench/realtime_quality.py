@@ -13,8 +13,10 @@ For each loom speed (``--ppm``, default 300 and 600) and each condition, ``loom_
 
 Reported per run: picks, picks whose impact velocity is off ``beat_up_velocity`` by more
 than 1 % and 0.2 %, the worst deviation, the loom's watchdog trips, overruns and skipped
-periods (``/diagnostics``), the longest gap between consecutive ``joint_states`` stamps and
-between their sends, periods served and commands lost (``BEATUP_TRACE`` of both nodes,
+periods (``/diagnostics``), the oldest command the loom held when it sent a state (in
+periods: 1 is the answer to the state before; the watchdog trips past ``command_horizon`` +
+2), the longest gap between consecutive ``joint_states`` stamps and between their sends,
+periods served and commands lost (``BEATUP_TRACE`` of both nodes,
 :func:`benchlib.loop_stats`), and, in the same condition and just before, the bare rclpy
 echo's periods served (``bench/loop_latency.py --echo`` as responder, ``--echo-seconds``).
 Impacts and diagnostics come from one listener node of this benchmark, on the domain
@@ -215,6 +217,7 @@ def run_one(kind: str, ppm: float, condition: str, seconds: float,
         'periods': stats['periods'], 'served_rate': stats['served_rate'],
         'commands_lost': stats['periods'] - stats['answered'],
         'longest_unserved_run': stats['longest_unserved_run'],
+        'max_command_age': stats['max_command_age'], 'late_answers': stats['late_answers'],
         'longest_stamp_gap_ms': float(np.diff(st[:, 0]).max() * 1e-6) if len(st) > 1 else 0.0,
         'longest_send_gap_ms': float(np.diff(st[:, 1]).max() * 1e-6) if len(st) > 1 else 0.0,
         'joins': joins[0], 'load1': load['load1'], 'others': load['others'],
@@ -261,9 +264,9 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     echo = {(r['ppm'], r['condition']): r for r in rows if r['kind'] == 'echo'}
     lines = [
         '| ppm | condition | picks | off > 1 % | off > 0.2 % | worst % | watchdog trips | '
-        'longest state gap ms | periods served % | commands lost | echo served % | '
-        'joins | load |',
-        '|---|---|---|---|---|---|---|---|---|---|---|---|---|']
+        'oldest command held [periods] | longest state gap ms | periods served % | '
+        'commands lost | echo served % | joins | load |',
+        '|---|---|---|---|---|---|---|---|---|---|---|---|---|---|']
     for r in rows:
         if r['kind'] != 'controller':
             continue
@@ -272,7 +275,8 @@ def markdown(rows: list[dict[str, Any]]) -> str:
         lines.append(
             f'| {r["ppm"]:g} | {r["condition"]} | {r["picks"]} | {r["off_1pct"]} | '
             f'{r["off_02pct"]} | {worst} | {r["watchdog_trips"]} | '
-            f'{r["longest_stamp_gap_ms"]:.1f} | {100 * r["served_rate"]:.3f} | '
+            f'{r.get("max_command_age", "—")} | {r["longest_stamp_gap_ms"]:.1f} | '
+            f'{100 * r["served_rate"]:.3f} | '
             f'{r["commands_lost"]} | '
             f'{"—" if e is None else format(100 * e["served_rate"], ".3f")} | {r["joins"]} | '
             f'{r["load1"]:.2f} |')

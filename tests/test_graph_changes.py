@@ -11,11 +11,8 @@ periods it skipped and its watchdog trips, the controller's log its new time lin
   more than 5 periods between consecutive ``joint_states`` stamps, no skipped period and no
   overrun at the loom (a stall of the loom's process), no new time line and no stale state
   at the controller (a stall of the controller's process: its states arrive in a burst, the
-  older ones lost). The loom's watchdog trips (3 periods without a command) are reported
-  but not asserted: on this shared 2-core machine they happen with no graph change at all
-  (``bench/graph_changes.py``'s control, whose joiners create no participant: 7 in 98 s),
-  and with UDP a join delays a command by a few milliseconds now and then (78 trips in
-  24 joins, none longer than 9 periods), where a stall of shared memory costs 333 periods.
+  older ones lost), and no watchdog trip: every command carries ``command_horizon`` (10)
+  periods of forecast, so the loom trips only when no command has come for 12 periods.
 - ``stock`` (``BEATUP_DDS_PROFILE=off``): the same checks, expected to fail. Fast DDS's
   shared-memory transport stalls a process for about 1/3 s when it first sends to a
   newcomer whose port fails the health check, which happens for some joins, not all (at
@@ -58,15 +55,15 @@ def problems(r: dict) -> list[str]:
     if r['max_stamp_gap'] > MAX_GAP:
         found.append(f'a gap of {r["max_stamp_gap"]:.0f} periods between joint_states stamps '
                      f'({r["stamp_gaps_over_5"]} gaps over {MAX_GAP})')
-    for key in ('loom_sim.skipped_periods', 'loom_sim.overruns', 'beatup_controller.resyncs',
-                'beatup_controller.stale_events'):
+    for key in ('loom_sim.skipped_periods', 'loom_sim.overruns', 'loom_sim.watchdog_trips',
+                'beatup_controller.resyncs', 'beatup_controller.stale_events'):
         if r['diagnostics'][key] != 0:
             found.append(f'{key} rose by {r["diagnostics"][key]}')
     if r['new_time_lines']:
         found.append(f'{r["new_time_lines"]} new time line(s) in the controller log')
     if found:  # context for the reader, not a criterion (see the module docstring)
-        found.append(f'(watchdog trips {r["diagnostics"]["loom_sim.watchdog_trips"]}, '
-                     f'longest run without a command in time {r["longest_unserved_run"]})')
+        found.append(f'(oldest command the loom held: {r["max_command_age"]} periods; '
+                     f'longest run of late answers {r["longest_unserved_run"]})')
     return found
 
 

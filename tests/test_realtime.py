@@ -11,6 +11,7 @@ thread that spins the node.
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 import threading
 import time
@@ -370,3 +371,22 @@ def test_design_in_the_worker_equals_the_design_in_process():
     ok, remote = node_module._design_pool().submit(node_module._design_in_worker, beater,
                                                    feedback).result()
     assert ok and remote == design(beater, feedback)
+
+
+def _policy(pid: int) -> int:
+    """Return the scheduling policy of process ``pid`` (field 41 of /proc/<pid>/stat)."""
+    with open(f'/proc/{pid}/stat') as f:
+        return int(f.read().rsplit(')', 1)[1].split()[38])
+
+
+@pytest.mark.skipif(not hasattr(os, 'SCHED_IDLE'), reason='Linux scheduling policies')
+def test_the_design_worker_is_born_at_sched_idle():
+    # The worker imports the node's main module before its initializer runs: the fork server
+    # it is forked from must already be at SCHED_IDLE, or that import takes a core at the
+    # default priority (and the worker's policy alone would not show it).
+    import multiprocessing.forkserver as forkserver
+    pool = node_module._design_pool()
+    pool.submit(os.getpid).result()
+    assert _policy(forkserver._forkserver._forkserver_pid) == os.SCHED_IDLE
+    assert all(_policy(pid) == os.SCHED_IDLE for pid in pool._processes)
+    assert _policy(os.getpid()) != os.SCHED_IDLE  # this process and its threads are not

@@ -141,11 +141,36 @@ def _design_pool() -> Any:
             return None
         # forkserver: the worker never inherits the DDS threads of this process; SCHED_IDLE:
         # on a machine with few cores its work only takes what the loop's processes leave.
+        _start_idle_forkserver()
         _POOL = concurrent.futures.ProcessPoolExecutor(
             max_workers=1, mp_context=multiprocessing.get_context('forkserver'),
             initializer=_idle_worker)
         atexit.register(_POOL.shutdown, wait=True, cancel_futures=True)
     return _POOL
+
+
+def _start_idle_forkserver() -> None:
+    """Start multiprocessing's fork server at SCHED_IDLE, so every worker is born there.
+
+    A worker first imports this process's main module (multiprocessing's "safe importing of
+    main": rclpy, numpy, python-control, about 1 s of a core) and only then runs its
+    initializer; started from the fork server at the default priority, that second took a
+    core from the loop at the first retune. The fork server inherits the policy of the
+    thread that starts it, and the workers inherit the fork server's.
+    """
+    import multiprocessing.forkserver
+    import threading
+
+    def start() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # this thread only
+        except (AttributeError, OSError):  # pragma: no cover - not Linux
+            pass
+        multiprocessing.forkserver.ensure_running()
+
+    thread = threading.Thread(target=start, name='forkserver-start')
+    thread.start()
+    thread.join()
 
 
 def _idle_worker() -> None:
@@ -253,7 +278,8 @@ class BeatupControllerNode(LifecycleNode):
         """Refuse a parameter set whose design or profile would be refused (no side effects).
 
         The feedback is designed only when the beater or feedback group differs from the one
-        in force (a design takes a noticeable fraction of a second).
+        in force (a design takes a noticeable fraction of a second), the profile checked only
+        when the beater, profile or shaft group does.
         """
         beater, profile, feedback = groups['beater'], groups['profile'], groups['feedback']
         safe = groups['node'].safe_torque
@@ -270,6 +296,9 @@ class BeatupControllerNode(LifecycleNode):
                 self._designed = (beater, feedback, self._design(beater, feedback))
         except DesignRefused as err:
             raise ParameterError('feedback', str(err)) from None
+        if current is not None and (beater, profile, groups['shaft']) == (
+                current['beater'], current['profile'], current['shaft']):
+            return  # the profile in force, checked when it was set (1 ms of Ruckig saved)
         try:
             nominal_drrd(profile, beater, self._check_speed(groups['shaft']))
         except InfeasibleProfile as err:
