@@ -20,6 +20,7 @@ loom_sim:
     seed: 0                         # -
     diagnostics_rate: 1.0           # Hz
     max_catch_up: 10                # periods
+    start_on_command: false         # - (realtime: stand still until the first command)
     lockstep_resend: 0.5            # s
     drop_states: 0.0                # - (live)
     drop_seed: 1                    # -

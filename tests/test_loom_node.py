@@ -320,6 +320,28 @@ def test_watchdog_trips_within_timeout_plus_one_period_and_recovers(ros):
     assert all(s.beater_effort == 1.0 for s in probe.states[-10:])
 
 
+def test_start_on_command_stands_still_until_the_first_command(ros):
+    # A drive enabled by its controller: time passes (stamps advance), nothing moves, and
+    # the run-up from rest starts with the first good command; no watchdog trip meanwhile.
+    sim = ros.sim(state_rate=200.0, sim_rate=1000.0, start_on_command=True, run_up_time=1.0)
+    answering = [False]
+    probe = ros.probe(lambda s: 0.0 if answering[0] else None)
+    assert ros.spin_until(lambda: len(probe.states) >= 20)
+    waiting = list(probe.states)
+    assert all(s.shaft_position == 0.0 and s.shaft_velocity == 0.0 for s in waiting)
+    assert all(s.beater_position == 0.0 and s.beater_velocity == 0.0 for s in waiting)
+    assert waiting[-1].stamp_ns - waiting[0].stamp_ns >= 19 * 5 * MS
+    assert sim.watchdog.trips == 0 and sim.model.shaft.speed == 0.0
+    answering[0] = True
+    first = len(probe.states)
+    assert ros.spin_until(lambda: len(probe.states) >= first + 40)
+    moving = probe.states[first:]
+    assert moving[-1].shaft_position > 0.0 and moving[-1].shaft_velocity > 0.0
+    # ... from rest: the 1 s run-up has only begun.
+    assert moving[-1].shaft_velocity < ShaftParams().speed
+    assert sim.watchdog.trips == 0
+
+
 # -- bad input --------------------------------------------------------------------------
 
 

@@ -151,8 +151,11 @@ def _overrides(args: argparse.Namespace, control_mode: str) -> tuple[dict, dict]
     """Return the (loom, controller) parameter overrides of one run."""
     physics = {'picks_per_minute': float(args.ppm), 'run_up_time': float(args.run_up_time)}
     plant, settings = plant_and_settings(args)
+    # Realtime: the loom waits for the controller's first command before it runs up (in
+    # lockstep it always does), so the run-up from rest is controlled and recorded.
     loom = {**physics, 'mode': 'realtime' if args.realtime else 'lockstep',
-            'seed': int(args.seed), **plant}
+            'seed': int(args.seed), **({'start_on_command': True} if args.realtime else {}),
+            **plant}
     controller = {**physics, **settings, 'mode': control_mode,
                   'use_sim_time': not args.realtime}
     return loom, controller

@@ -150,6 +150,7 @@ class LoomSimNode(Node):
         self.forecast_periods = 0
         self._max_command = p.max_command
         self._max_catch_up = p.max_catch_up
+        self._start_on_command = p.start_on_command
 
         # Control-period bookkeeping: k counts stepped periods; j indexes the stamp
         # timeline (j = k + periods skipped after overruns; always j = k in lockstep).
@@ -348,6 +349,13 @@ class LoomSimNode(Node):
             quiet = lag - 1
             self.skipped_periods += quiet
         watchdog = self.watchdog
+        if self._start_on_command and not watchdog.fed:
+            # Not yet enabled: the loom stands still; time passes, no step (nor watchdog).
+            self._j += lag
+            self._publish_state()
+            self._last_step_wall_ns = time.monotonic_ns()
+            self._period_done()
+            return
         for n in range(lag):
             start_ns = self._stamp_ns()
             now = self._stamp_base_ns + offset_ns(self._j + 1, self._period)

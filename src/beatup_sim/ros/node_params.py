@@ -96,6 +96,11 @@ class LoomNodeParams:
     drop_commands_every: int = param(
         211, 'periods', 'Period of the drop_commands runs (not a multiple of the pick, so that '
         'the runs try every phase)', low=2, high=10**9, live=True)
+    start_on_command: bool = param(
+        False, '', 'Realtime: the loom stands still (shaft and beater at rest, states '
+        'published) until the first good command arrives, then runs up from rest, as a drive '
+        'enabled by its controller; false: it runs up at once. Lockstep always waits for its '
+        'first command')
     lockstep_resend: float = param(
         0.5, 's', 'Lockstep: the awaited state and /clock are published again after waiting '
         'this long (for late subscribers)', low=0.01, high=60.0)
