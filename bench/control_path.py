@@ -104,7 +104,8 @@ def _client(domain: int, seconds: float, retune_every: float, ready: threading.E
 
 
 def measure(label: str, seconds: float, retune_every: float, params: dict[str, str],
-            pythonpath: str | None = None, skip: float = 3.0) -> dict[str, Any]:
+            pythonpath: str | None = None, skip: float = 3.0,
+            both: dict[str, str] | None = None) -> dict[str, Any]:
     domain = random_domain()
     out: dict[str, list] = {'diagnostics': [], 'retunes': []}
     with tempfile.TemporaryDirectory(prefix='beatup-cp-') as tmp:
@@ -114,10 +115,11 @@ def measure(label: str, seconds: float, retune_every: float, params: dict[str, s
             extra['PYTHONPATH'] = pythonpath
         env = ros_env(domain, **extra)
         with Processes() as procs:
-            procs.start(node_command(SIM_MODULE, {'mode': 'realtime'}), env)
+            procs.start(node_command(SIM_MODULE, {'mode': 'realtime', **(both or {})}), env)
             errlog = Path(tmp) / 'controller.log'
             with open(errlog, 'w') as err:
-                ctl = subprocess.Popen(node_command(CONTROLLER_MODULE, params), env=env,
+                ctl = subprocess.Popen(node_command(CONTROLLER_MODULE,
+                                                    {**params, **(both or {})}), env=env,
                                        stdout=subprocess.DEVNULL, stderr=err)
             procs.procs.append(ctl)
             deadline = time.monotonic() + 60
@@ -199,20 +201,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--baseline', type=Path, default=None,
                         help='also run the nodes of this source tree (PYTHONPATH)')
     parser.add_argument('--variants', nargs='+', default=['process', 'thread'])
+    parser.add_argument('--set', action='append', default=[], metavar='NAME=VALUE',
+                        help='a parameter of both nodes in every run (repeatable), e.g. '
+                        'scheduler_slice=100')
     parser.add_argument('--out', type=Path, default=REPO / 'bench' / 'results' /
                         'control_path')
     args = parser.parse_args(argv)
+    both = dict(item.split('=', 1) for item in args.set)
+    tag = ''.join(f' {k}={v}' for k, v in both.items())
     info = machine()
     log(f'{info["nproc"]} cores, load {info["loadavg"]}')
     rows = []
     if args.baseline is not None:
         log('baseline ...')
         rows.append(measure('baseline', args.seconds, args.retune_every, {},
-                            pythonpath=str(args.baseline)))
+                            pythonpath=str(args.baseline)))  # its own parameters only
     for worker in args.variants:
         log(f'design_worker {worker} ...')
-        rows.append(measure(f'design_worker {worker}', args.seconds, args.retune_every,
-                            {'design_worker': worker}))
+        rows.append(measure(f'design_worker {worker}{tag}', args.seconds, args.retune_every,
+                            {'design_worker': worker}, both=both))
     for r in rows:
         log(f"{r['label']}: retunes {len(r['retunes'])} (ms: "
             f"{', '.join(f'{x:.0f}' for x in r['retune_ms'][:8])} ...), ticks "
@@ -221,7 +228,8 @@ def main(argv: list[str] | None = None) -> int:
     head = (f'Realtime loom + controller, {args.seconds:g} s each, a retune every '
             f'{args.retune_every:g} s; load1 {info["loadavg"][0]:.2f} at start.\n'
             f'Command: `.venv/bin/python bench/control_path.py --seconds {args.seconds:g}'
-            f'{" --baseline <previous src>" if args.baseline else ""}`.\n\n')
+            f'{" --baseline <previous src>" if args.baseline else ""}'
+            f'{"".join(" --set " + x for x in args.set)}`.\n\n')
     print(head + table)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix('.md').write_text(head + table)

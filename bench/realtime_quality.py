@@ -160,7 +160,8 @@ def run_one(kind: str, ppm: float, condition: str, seconds: float,
         try:
             with Processes() as procs:
                 speed = {'picks_per_minute': ppm}  # (the controller's own `mode` differs)
-                sim = procs.start(node_command(SIM_MODULE, {'mode': 'realtime', **speed}), env)
+                sim = procs.start(node_command(SIM_MODULE, {'mode': 'realtime', **speed,
+                                                            **dict(args.loom_set)}), env)
                 errlog = Path(tmp) / 'responder.log'
                 cmd = ([sys.executable, str(REPO / 'bench' / 'loop_latency.py'), '--echo']
                        if kind == 'echo' else node_command(
@@ -299,6 +300,9 @@ def main(argv: list[str] | None = None) -> int:
                         'realtime_quality')
     parser.add_argument('--set', action='append', default=[], type=lambda s: s.split('=', 1),
                         metavar='NAME=VALUE', help="a controller parameter (as the node's -p)")
+    parser.add_argument('--loom-set', action='append', default=[],
+                        type=lambda s: s.split('=', 1), metavar='NAME=VALUE',
+                        help='a loom_sim parameter (as the node\'s -p)')
     parser.add_argument('--keep', type=Path, default=None, metavar='DIR',
                         help='keep each run\'s traces and impacts under DIR (for analysis)')
     args = parser.parse_args(argv)

@@ -117,6 +117,28 @@ def test_late_start_gap_and_early_end_of_the_per_state_topics():
     assert check_bag(data, picks_of(data), tolerance=0.5).incomplete_picks == ()
 
 
+def test_a_loom_standing_still_until_the_first_command_is_not_a_late_start():
+    # loom_sim start_on_command: 3000 states at rest (shaft at 0, speed 0) before the
+    # controller's first command, then the run; commands and references from the first
+    # command on. A loom at rest that has moved before is not waiting: that stays a gap.
+    wait, n = 3000, 1400
+    t = EPOCH + np.arange(wait + n) * T
+    angle = np.r_[np.zeros(wait), OMEGA * T * np.arange(n)]
+    speed = np.r_[np.zeros(wait), np.full(n, OMEGA)]
+    zeros = np.zeros(t.size)
+    js = JointStates(t, zeros, zeros, zeros, angle, speed)
+    answered = t[wait - 1:]  # the first command answers the last state at rest
+    data = BagData(Path('bag'), '', {}, js, Commands(answered, np.zeros(answered.size)),
+                   Reference(answered, *(np.zeros(answered.size),) * 8), [], [])
+    c = check_bag(data, picks_of(data))
+    assert not c.partial, c.lines()
+    late = t[wait + 20:]  # ... but a controller 20 states late once the loom moves is late
+    data = BagData(Path('bag'), '', {}, js, Commands(late, np.zeros(late.size)),
+                   Reference(answered, *(np.zeros(answered.size),) * 8), [], [])
+    (f,) = check_bag(data, picks_of(data)).findings
+    assert (f.topic, f.kind, f.missing) == ('/joint_commands', 'late start', wait + 20)
+
+
 def test_a_missing_reference_is_nan_not_the_next_one_at_epoch_stamps():
     refs = np.ones(1400, dtype=bool)
     refs[700:740] = False

@@ -12,7 +12,9 @@ bag tells, from itself alone:
   control period between two states (``Ω T``, T the median stamp step; a realtime loom that
   skips periods after an overrun moves its stamps, not its shaft, and is not a gap);
 - **a topic that starts late, has gaps or ends early** (``joint_commands``,
-  ``beater/reference``): states with no message of their stamp;
+  ``beater/reference``): states with no message of their stamp (not the states of a loom
+  that stands still, shaft at angle 0 and at rest, until the controller's first command:
+  ``loom_sim``'s ``start_on_command``);
 - **several runs**: ``joint_states`` stamps that go back in the order of arrival (a bag
   holding two runs, or two looms publishing on one topic): no pick is taken as complete;
 - **impacts missing** (``beater/impact``): fewer records up to a pick than the loom's
@@ -245,7 +247,11 @@ def check_bag(data: BagData, picks: Sequence[int] | np.ndarray,
                 f'{ns}/{contract.JOINT_STATES}', 'gap', float(t[i]), float(t[i + 1]),
                 int(pick_of[i]), int(lost[i]), float(lost[i] * period), span(i, i + 1)))
 
-    # (b, c) per-state topics: one message stamped with each state's stamp
+    # (b, c) per-state topics: one message stamped with each state's stamp. The states before
+    # the shaft first moves are a loom standing still until the controller's first command
+    # (``start_on_command``): nothing to answer yet, so no late start.
+    moving = np.flatnonzero((angle != 0.0) | (speed != 0.0))
+    waiting = int(moving[0]) if moving.size else t.size
     for key, stamps in ((contract.JOINT_COMMANDS, data.commands.t),
                         (contract.REFERENCE, data.reference.t)):
         if len(stamps) == 0:
@@ -254,7 +260,7 @@ def check_bag(data: BagData, picks: Sequence[int] | np.ndarray,
         for a, b in _stretches(~hit):
             count = b - a + 1
             seconds = count * period if math.isfinite(period) else 0.0
-            if count <= allowed:
+            if count <= allowed or (a == 0 and b < waiting):
                 continue
             kind = 'late start' if a == 0 else 'early end' if b == t.size - 1 else 'gap'
             findings.append(Finding(f'{ns}/{key}', kind, float(t[a]), float(t[b]),
