@@ -33,7 +33,7 @@ from beatup_control.ros.node_params import ControllerNodeParams
 from beatup_sim.ros.node_params import LoomNodeParams
 
 ROOT = Path(__file__).resolve().parents[1]
-NAMES = ('thread_priority', 'cpu_affinity', 'lock_memory', 'scheduler_slice')
+NAMES = ('thread_priority', 'cpu_affinity', 'lock_memory')
 
 
 class FakeCalls:
@@ -49,15 +49,10 @@ class FakeCalls:
         if err is not None:
             raise OSError(err, os.strerror(err))
 
-    def syscalls(self, kernel_slice: int | None = None) -> Syscalls:
-        """The fakes; ``set_slice`` answers ``kernel_slice`` (default: what was asked)."""
-        def set_slice(tid: int, us: int) -> int:
-            self._call('slice', tid, us)
-            return us if kernel_slice is None else kernel_slice
-
+    def syscalls(self) -> Syscalls:
         return Syscalls(lambda tid, prio: self._call('fifo', tid, prio),
                         lambda tid, cpus: self._call('affinity', tid, cpus),
-                        lambda flags: self._call('mlockall', flags), set_slice)
+                        lambda flags: self._call('mlockall', flags))
 
 
 # -- the parameters ------------------------------------------------------------------------
@@ -66,7 +61,7 @@ class FakeCalls:
 @pytest.mark.parametrize('cls', [LoomNodeParams, ControllerNodeParams])
 def test_both_nodes_declare_the_settings_off_by_default(cls):
     by_name = {s.name: s for s in specs(cls)}
-    assert [by_name[n].default for n in NAMES] == [0, -1, False, 0]
+    assert [by_name[n].default for n in NAMES] == [0, -1, False]
     assert not any(by_name[n].live for n in NAMES)  # read-only: applied once, at start
     assert RealtimeRequest.of(cls()).empty
     assert RealtimeRequest.of(replace(cls(), thread_priority=50, cpu_affinity=1,
@@ -75,8 +70,7 @@ def test_both_nodes_declare_the_settings_off_by_default(cls):
 
 @pytest.mark.parametrize('cls', [LoomNodeParams, ControllerNodeParams])
 @pytest.mark.parametrize('name, value', [('thread_priority', 100), ('thread_priority', -1),
-                                         ('cpu_affinity', -2), ('cpu_affinity', 1024),
-                                         ('scheduler_slice', -1), ('scheduler_slice', 100001)])
+                                         ('cpu_affinity', -2), ('cpu_affinity', 1024)])
 def test_out_of_range_settings_are_refused(cls, name, value):
     with pytest.raises(ParameterError, match=name):
         replace(cls(), **{name: value})
@@ -114,26 +108,6 @@ def test_a_refusal_is_reported_with_its_errno_and_the_rest_still_applied():
     assert 'ENOMEM' in by['lock_memory'].message and 'memlock' in by['lock_memory'].message
     # The first refused thread ends the attempt: the others are not tried.
     assert [c for c in fake.calls if c[0] == 'fifo'] == [('fifo', 5, 50)]
-
-
-def test_the_slice_is_asked_for_every_thread_and_checked_against_what_the_kernel_keeps():
-    fake = FakeCalls()
-    out = apply(RealtimeRequest(scheduler_slice=200), tids=[4, 5], calls=fake.syscalls())
-    assert fake.calls == [('slice', 4, 200), ('slice', 5, 200)]
-    assert out == [Outcome('scheduler_slice', True,
-                           'scheduler_slice: 200 us slice on 2 thread(s)')]
-    # A kernel before 6.12 takes the call and keeps its own slice: reported, not applied.
-    out = apply(RealtimeRequest(scheduler_slice=200), tids=[4], calls=FakeCalls().syscalls(
-        kernel_slice=2800))
-    assert not out[0].applied and 'the kernel keeps 2800 us' in out[0].message
-    assert '6.12' in out[0].message
-    # Under SCHED_FIFO a slice means nothing: not asked for, and said so.
-    fake = FakeCalls()
-    out = apply(RealtimeRequest(thread_priority=50, scheduler_slice=200), tids=[4],
-                calls=fake.syscalls())
-    assert [c[0] for c in fake.calls] == ['fifo']
-    assert out[-1] == Outcome('scheduler_slice', False, 'scheduler_slice: not applied, '
-                              'thread_priority puts every thread under SCHED_FIFO')
 
 
 def test_a_thread_that_ended_meanwhile_is_skipped():
@@ -207,18 +181,6 @@ def test_fifo_priority_is_set_on_every_thread_where_permitted():
     assert got['outcomes'][0][:2] == ['thread_priority', True]
     assert [(t['policy'], t['priority']) for t in got['threads']] == [('SCHED_FIFO', 50)] * 2
     assert current()['policy'] == 'SCHED_OTHER'  # this process is untouched
-
-
-def test_the_slice_is_set_on_every_thread_where_the_kernel_has_custom_slices():
-    got = _child([0, -1, False, 300])
-    setting, applied, message = got['outcomes'][0]
-    assert setting == 'scheduler_slice'
-    if not applied:
-        assert '6.12' in message
-        pytest.skip(f'this kernel keeps its own slice: {message}')
-    assert [t['slice_us'] for t in got['threads']] == [300] * 2
-    assert [t['policy'] for t in got['threads']] == ['SCHED_OTHER'] * 2
-    assert current()['slice_us'] != 300  # this process is untouched
 
 
 def test_memory_locking_locks_the_resident_pages_or_says_why_not():

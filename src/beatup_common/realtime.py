@@ -28,7 +28,7 @@ from beatup_common.schema import param
 __all__ = ['MCL_CURRENT', 'MCL_FUTURE', 'MAX_PRIORITY', 'MAX_CPU', 'RealtimeRequest', 'Outcome',
            'Syscalls', 'thread_priority_param', 'cpu_affinity_param', 'lock_memory_param',
            'threads', 'apply', 'fifo_permitted', 'current', 'TOOL_NICE', 'add_nice_argument',
-           'yield_cpu', 'scheduler_slice_param', 'set_slice', 'get_slice', 'MAX_SLICE_US']
+           'yield_cpu']
 
 MCL_CURRENT, MCL_FUTURE = 1, 2  # <sys/mman.h> on Linux
 
@@ -39,8 +39,6 @@ MAX_CPU = 1023
 
 _PRIORITY_HINT = ('needs root, CAP_SYS_NICE (setcap cap_sys_nice+ep on the interpreter) or '
                   'an rtprio limit (limits.conf: @realtime - rtprio 99)')
-_SLICE_HINT = ('needs Linux 6.12 or later (EEVDF custom slices) and a value in 100..100000 '
-               'us')
 _LOCK_HINT = ('needs root, CAP_IPC_LOCK or a memlock limit large enough for the process '
               '(limits.conf: @realtime - memlock unlimited)')
 
@@ -68,20 +66,6 @@ def lock_memory_param() -> Any:
         'limit; refused: logged, the node runs on')
 
 
-#: Longest slice the kernel takes (``sched_setattr``: 0.1 ms to 100 ms) [µs].
-MAX_SLICE_US = 100_000
-
-
-def scheduler_slice_param() -> Any:
-    """Return the dataclass field ``scheduler_slice`` (declare it in a node's parameters)."""
-    return param(
-        0, 'us', 'Time slice asked of the kernel for every thread of the process under the '
-        'default scheduler (sched_setattr sched_runtime; Linux 6.12 and later, no privileges '
-        'needed): a thread with a shorter slice than the one running may preempt it when it '
-        'wakes; the kernel takes 100..100000 us. 0 keeps the kernel default; ignored with '
-        'thread_priority', low=0, high=MAX_SLICE_US)
-
-
 @dataclasses.dataclass(frozen=True)
 class RealtimeRequest:
     """What a node asks of its process; the defaults change nothing."""
@@ -89,14 +73,11 @@ class RealtimeRequest:
     thread_priority: int = 0
     cpu_affinity: int = -1
     lock_memory: bool = False
-    scheduler_slice: int = 0
-    """µs; 0: the kernel's default."""
 
     @classmethod
     def of(cls, params: Any) -> RealtimeRequest:
-        """Return the request held by an object with the fields (a parameter set)."""
-        return cls(params.thread_priority, params.cpu_affinity, params.lock_memory,
-                   getattr(params, 'scheduler_slice', 0))
+        """Return the request held by an object with the three fields (a parameter set)."""
+        return cls(params.thread_priority, params.cpu_affinity, params.lock_memory)
 
     @property
     def empty(self) -> bool:
@@ -120,12 +101,10 @@ class Syscalls:
     set_fifo: Callable[[int, int], None]
     set_affinity: Callable[[int, tuple[int, ...]], None]
     mlockall: Callable[[int], None]
-    set_slice: Callable[[int, int], int] | None = None
-    """``(tid, µs) -> µs`` the thread has afterwards (0: the kernel ignored the request)."""
 
     @classmethod
     def linux(cls) -> Syscalls:
-        """Return the real calls: sched_setscheduler, -setaffinity, -setattr and mlockall."""
+        """Return the real calls: os.sched_setscheduler, os.sched_setaffinity, mlockall."""
         def set_fifo(tid: int, priority: int) -> None:
             os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
 
@@ -138,60 +117,7 @@ class Syscalls:
                 err = ctypes.get_errno()
                 raise OSError(err, os.strerror(err))
 
-        return cls(set_fifo, set_affinity, mlockall, set_slice)
-
-
-class _SchedAttr(ctypes.Structure):
-    """``struct sched_attr`` of <linux/sched/types.h> (version 1, 56 bytes)."""
-
-    _fields_ = [('size', ctypes.c_uint32), ('sched_policy', ctypes.c_uint32),
-                ('sched_flags', ctypes.c_uint64), ('sched_nice', ctypes.c_int32),
-                ('sched_priority', ctypes.c_uint32), ('sched_runtime', ctypes.c_uint64),
-                ('sched_deadline', ctypes.c_uint64), ('sched_period', ctypes.c_uint64),
-                ('sched_util_min', ctypes.c_uint32), ('sched_util_max', ctypes.c_uint32)]
-
-
-#: sched_setattr / sched_getattr system call numbers (no glibc wrapper).
-_SCHED_ATTR_CALLS = {'x86_64': (314, 315), 'aarch64': (274, 275)}
-
-
-def set_slice(tid: int, us: int) -> int:
-    """Ask for a SCHED_OTHER slice of ``us`` µs for thread ``tid``; return the slice it has.
-
-    The thread's policy and nice value are kept (read with sched_getattr first). A kernel
-    before 6.12 accepts the call and keeps its own slice; the return value then differs.
-    """
-    calls = _SCHED_ATTR_CALLS.get(os.uname().machine)
-    if calls is None:
-        raise OSError(errno.ENOSYS, f'sched_setattr: not known on {os.uname().machine}')
-    libc = ctypes.CDLL(None, use_errno=True)
-    attr = _SchedAttr()
-
-    def call(number: int, *args: Any) -> None:
-        if libc.syscall(number, *args) != 0:
-            err = ctypes.get_errno()
-            raise OSError(err, os.strerror(err))
-
-    call(calls[1], tid, ctypes.byref(attr), ctypes.sizeof(attr), 0)
-    if attr.sched_policy != os.SCHED_OTHER:
-        raise OSError(errno.EINVAL, 'the thread is not under the default scheduler')
-    attr.size, attr.sched_flags = ctypes.sizeof(attr), 0
-    attr.sched_runtime = us * 1000
-    call(calls[0], tid, ctypes.byref(attr), 0)
-    return get_slice(tid)
-
-
-def get_slice(tid: int = 0) -> int:
-    """Return the time slice of thread ``tid`` [µs] (sched_getattr ``sched_runtime``)."""
-    calls = _SCHED_ATTR_CALLS.get(os.uname().machine)
-    if calls is None:
-        raise OSError(errno.ENOSYS, f'sched_getattr: not known on {os.uname().machine}')
-    libc = ctypes.CDLL(None, use_errno=True)
-    attr = _SchedAttr()
-    if libc.syscall(calls[1], tid, ctypes.byref(attr), ctypes.sizeof(attr), 0) != 0:
-        err = ctypes.get_errno()
-        raise OSError(err, os.strerror(err))
-    return attr.sched_runtime // 1000
+        return cls(set_fifo, set_affinity, mlockall)
 
 
 def threads(pid: int | str = 'self') -> list[int]:
@@ -241,22 +167,6 @@ def apply(request: RealtimeRequest, tids: list[int] | None = None,
         prio = request.thread_priority
         each_thread('thread_priority', lambda tid: calls.set_fifo(tid, prio),
                     f'SCHED_FIFO priority {prio}', _PRIORITY_HINT)
-    if request.scheduler_slice and request.thread_priority:
-        outcomes.append(Outcome('scheduler_slice', False, 'scheduler_slice: not applied, '
-                                'thread_priority puts every thread under SCHED_FIFO'))
-    elif request.scheduler_slice:
-        want = request.scheduler_slice
-        got: list[int] = []
-
-        def slice_of(tid: int) -> None:
-            if calls.set_slice is None:
-                raise OSError(errno.ENOSYS, 'no sched_setattr')
-            got.append(calls.set_slice(tid, want))
-
-        each_thread('scheduler_slice', slice_of, f'{want} us slice', _SLICE_HINT)
-        if got and outcomes[-1].applied and got[0] != want:
-            outcomes[-1] = Outcome('scheduler_slice', False, f'scheduler_slice: asked {want} '
-                                   f'us, the kernel keeps {got[0]} us; {_SLICE_HINT}')
     if request.lock_memory:
         try:
             calls.mlockall(MCL_CURRENT | MCL_FUTURE)
@@ -320,7 +230,7 @@ def fifo_permitted(priority: int = 1) -> bool:
 
 
 def current(tid: int = 0) -> dict[str, Any]:
-    """Return the scheduler, priority, CPUs and slice [µs] of thread ``tid``, locked memory [kB].
+    """Return the scheduler, priority and CPUs of thread ``tid`` and the locked memory [kB].
 
     ``locked_kb`` is the process's ``VmLck`` (/proc/self/status).
     """
@@ -332,11 +242,6 @@ def current(tid: int = 0) -> dict[str, Any]:
         for line in status:
             if line.startswith('VmLck:'):
                 locked = int(line.split()[1])
-    try:
-        slice_us: int | None = get_slice(tid)
-    except OSError:
-        slice_us = None
     return {'policy': names.get(policy, str(policy)),
             'priority': os.sched_getparam(tid).sched_priority,
-            'cpus': _cpus_text(os.sched_getaffinity(tid)), 'locked_kb': locked,
-            'slice_us': slice_us}
+            'cpus': _cpus_text(os.sched_getaffinity(tid)), 'locked_kb': locked}

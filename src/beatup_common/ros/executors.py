@@ -88,10 +88,8 @@ def apply_realtime(node: Node) -> list[realtime.Outcome]:
     if not all(node.has_parameter(n) for n in names):
         return []
     values = {n: node.get_parameter(n).value for n in names}
-    slice_us = (node.get_parameter('scheduler_slice').value
-                if node.has_parameter('scheduler_slice') else 0)
     request = realtime.RealtimeRequest(values['thread_priority'], values['cpu_affinity'],
-                                       values['lock_memory'], slice_us)
+                                       values['lock_memory'])
     outcomes = realtime.apply(request)
     logger = node.get_logger()
     for outcome in outcomes:

@@ -18,7 +18,6 @@ from typing import Any
 from beatup_common.realtime import (
     cpu_affinity_param,
     lock_memory_param,
-    scheduler_slice_param,
     thread_priority_param,
 )
 from beatup_common.schema import ParameterError, markdown_table, param, validate
@@ -108,7 +107,6 @@ class LoomNodeParams:
     thread_priority: int = thread_priority_param()
     cpu_affinity: int = cpu_affinity_param()
     lock_memory: bool = lock_memory_param()
-    scheduler_slice: int = scheduler_slice_param()
 
     def __post_init__(self) -> None:  # noqa: D105
         validate(self)
