@@ -148,3 +148,19 @@ def test_plant_and_set_reach_one_node_each():
                 ['--plant', 'beater_inertia=-1']):
         with pytest.raises(ValueError):
             _overrides(parser().parse_args(bad), 'closed_loop')
+
+
+def test_the_count_line_warns_of_missed_messages_but_not_of_a_loom_waiting_to_start():
+    from beatup_control.tools.demo import format_counts_line
+
+    def run(states, commands, refs):
+        return {'impacts': None, 'counts': {'/joint_states': states, '/joint_commands': commands,
+                                            '/beater/reference': refs}}
+
+    # 3400 states of a loom standing still before the controller's first command
+    waited = run(23901, 20512, 20511)
+    assert 'WARNING' in format_counts_line('closed_loop', waited)
+    assert 'WARNING' not in format_counts_line('closed_loop', waited, waits=True)
+    # commands and references apart: missed messages, waiting or not
+    assert 'WARNING' in format_counts_line('closed_loop', run(23901, 20512, 19000), waits=True)
+    assert 'WARNING' not in format_counts_line('closed_loop', run(20514, 20512, 20511))

@@ -362,7 +362,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     bags = [out / mode for mode in MODES]
     for mode, run in zip(MODES, run_all(args, bags)):
-        print(format_counts_line(mode, run))
+        print(format_counts_line(mode, run, waits=args.realtime))
     result = write_report(bags, out, labels=list(MODES),
                           title=f'beatup demo: {args.picks} picks at {args.ppm:g} ppm '
                           f'({clock})')
@@ -446,11 +446,14 @@ def run_all(args: argparse.Namespace, bags: list[Path]) -> list[dict[str, Any]]:
     return [got[mode] for mode in MODES]
 
 
-def format_counts_line(mode: str, run: dict[str, Any]) -> str:
+def format_counts_line(mode: str, run: dict[str, Any], waits: bool = False) -> str:
     """One line per run: the loom's impact count and the bag's message count per topic.
 
     A bag holding clearly fewer states, commands or references than the others (each period
-    has one of each) gets a warning line: the recorder missed messages.
+    has one of each) gets a warning line: the recorder missed messages. ``waits``: the loom
+    stood still until the controller's first command (``start_on_command``), publishing
+    states no command answers, so only commands against references are compared (the
+    report's bag check finds any command missing after the start).
     """
     impacts = '' if run['impacts'] is None else f'loom counted {run["impacts"]} impacts; '
     counts = run['counts']
@@ -462,7 +465,8 @@ def format_counts_line(mode: str, run: dict[str, Any]) -> str:
     # so a few states more than commands are normal.
     states, commands, refs = count('/joint_states'), count('/joint_commands'), count(
         '/beater/reference')
-    if states < commands - 2 or abs(commands - refs) > 2 or commands < 0.98 * states:
+    if (states < commands - 2 or abs(commands - refs) > 2
+            or (not waits and commands < 0.98 * states)):
         line += (f'\n  WARNING: {mode}: the bag holds {states} states, {commands} commands and '
                  f'{refs} references: the recorder missed messages (--processes, see '
                  'docs/recording.md); '
