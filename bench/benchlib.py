@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 import dataclasses
+import json
 import os
 from pathlib import Path
 import random
@@ -338,3 +339,11 @@ def machine() -> dict[str, Any]:
 def log(msg: str) -> None:
     """Progress on stderr."""
     print(msg, file=sys.stderr, flush=True)
+
+
+def write_results(out: Path, text: str, data: Any) -> None:
+    """Print ``text`` and write it to ``<out>.md``, ``data`` to ``<out>.json``."""
+    print(text)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix('.md').write_text(text)
+    out.with_suffix('.json').write_text(json.dumps(data, indent=1, default=float))

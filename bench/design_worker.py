@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
-import json
 import multiprocessing
 import os
 from pathlib import Path
@@ -33,9 +32,8 @@ import sys
 import threading
 import time
 
+from benchlib import REPO, write_results
 import numpy as np
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _work(n: int = 300) -> float:
@@ -128,11 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(f"| {cond} | {r['designs']} | {r['p50']:.0f} / {r['p99']:.0f} / "
                      f"{r['p99.9']:.0f} / {r['max']:.0f} | {r['p99.9'] / base:.1f} | "
                      f"{r['over_1ms']} | {r['over_3ms']} |")
-    table = '\n'.join(lines) + '\n'
-    print(table)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.with_suffix('.md').write_text(table)
-    args.out.with_suffix('.json').write_text(json.dumps(rows, indent=1))
+    write_results(args.out, '\n'.join(lines) + '\n', rows)
     return 0
 
 

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import ctypes
-import json
 import os
 from pathlib import Path
 import subprocess
@@ -38,7 +37,7 @@ import threading
 import time
 from typing import Any
 
-from benchlib import REPO, log, machine, random_domain, ros_env
+from benchlib import REPO, log, machine, random_domain, ros_env, write_results
 import numpy as np
 
 CONDITIONS = ('idle', 'nice19', 'busy', 'joiner')
@@ -203,14 +202,9 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(f"| {r['condition']} | {name} | {r['n']} | {r['p50_us']:.0f} / "
                      f"{r['p99_us']:.0f} / {r['p999_us']:.0f} / {r['max_us']:.0f} | "
                      f"{r['over_1ms_pct']:.2f} | {r['over_4ms_pct']:.3f} |")
-    text = '\n'.join(lines) + '\n'
-    print(text)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.with_suffix('.md').write_text(text)
-    args.out.with_suffix('.json').write_text(json.dumps(
-        {'argv': sys.argv[1:] if argv is None else argv, 'machine': machine(),
-         'kernel': kernel(), 'rows': rows},
-        indent=1))
+    write_results(args.out, '\n'.join(lines) + '\n', {
+        'argv': sys.argv[1:] if argv is None else argv, 'machine': machine(), 'kernel': kernel(),
+        'rows': rows})
     return 0
 
 
