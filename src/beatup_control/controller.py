@@ -242,6 +242,12 @@ class BeatupController:
         self._learner = (ModelLearner(b.inertia, b.damping, b.shaft_stiffness, self._period,
                                       self._learning) if self._learning.learning else None)
         self._fell_guard = self._fell - self._learning.learning_fell_margin
+        self._law.process_noise = None
+
+    @property
+    def process_noise(self) -> float:
+        """The unmodelled torque the Kalman filter assumes now [N·m] (estimated or given)."""
+        return self._law.process_noise
 
     def _use_estimate(self) -> None:
         """Feedforward, observer and predictions from the learned (J, c, K) from now on."""
@@ -351,8 +357,8 @@ class BeatupController:
         self._angle_offset = feedback.position_offset
         self._law.swap(new)
         self._law.integral_limit = feedback.integral_limit
-        if self._state == 'running':
-            self._law.mode = feedback.mode
+        if not feedback.process_noise_estimate:
+            self._law.process_noise = None
         self._redesigned = True
 
     def set_profile(self, profile: ProfileParams, shaft_speed: float | None) -> None:
@@ -513,7 +519,7 @@ class BeatupController:
                 learner._frozen = True
         if effort == effort:  # reported (not NaN): the prior under the torque really applied
             law.take_applied(effort)
-        if law._started and law._pending is None and not law._half:
+        if law._started and law._pending is None and not law._half and not law._tv:
             # ControlLaw.observe, inlined (no swap pending, no quantised angle).
             pt, pw = law.prior_theta, law.prior_omega
             rt, rw = theta - pt, omega - pw
@@ -624,6 +630,13 @@ class BeatupController:
             # away from the fell. law.applied is the torque held over the next period.
             learner.sample(theta, omega, law.applied, state == 'running' and not (
                 flags & _IMPACT) and theta < self._fell_guard, effort)
+        if law._tv and learner is not None and self._feedback.process_noise_estimate:
+            # The unmodelled torque over the period to the next state: what the learned
+            # model's uncertainty leaves of the reference's motion, over the floor.
+            fb = self._feedback
+            q2 = learner.torque_variance(ra, rv, rp) + fb.process_noise_min**2
+            high = fb.process_noise**2
+            law._q2 = q2 if q2 < high else high
         torque = law.command(rp, rv, ff)
         if law.saturated:
             flags |= _SATURATED
@@ -674,7 +687,7 @@ class BeatupController:
             # This state is after the impact: restart the estimate from it (the velocity has
             # jumped; the filter's prediction has not). The same as when the impact is
             # inferred below, so either message order gives the same command.
-            self._law.set_estimate(theta, omega)
+            self._law.restart_estimate(theta, omega)
             self._last_replan = stamp
             return _IMPACT
         law = self._law
@@ -682,7 +695,7 @@ class BeatupController:
             near = self._fell - (abs(om) + abs(law.innovation)) * self._period - 2e-3
             stage = self._generator.stage
             if th > near and stage in ('rise', 'return'):
-                law.set_estimate(theta, omega)  # the measured post-impact state
+                law.restart_estimate(theta, omega)  # the measured post-impact state
                 self._last_replan = stamp
                 self.counters['detected'] += 1
                 return _IMPACT | _DETECTED

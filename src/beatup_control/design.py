@@ -349,6 +349,15 @@ def design(beater: BeaterParams, feedback: FeedbackParams) -> Design:
     if not np.isfinite(pm) or pm < feedback.min_phase_margin:
         reasons.append(f'phase margin {pm:.3g} deg < min_phase_margin '
                        f'{feedback.min_phase_margin:.3g} deg')
+    if feedback.process_noise_estimate and feedback.observer == 'kalman':
+        # The estimated process noise may go down to process_noise_min: the steady-state
+        # gain there must keep the margins too (the time-varying gain tends to it).
+        low = dataclasses.replace(feedback, process_noise=feedback.process_noise_min,
+                                  process_noise_estimate=False)
+        try:
+            design(beater, low)
+        except DesignRefused as exc:
+            reasons.append(f'at process_noise_min: {exc.report.reason}')
     report = DesignReport(
         accepted=not reasons, reason='; '.join(reasons), period=T,
         gain=provisional.gain, observer_gain=provisional.observer_gain,

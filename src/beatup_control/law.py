@@ -82,7 +82,8 @@ class ControlLaw:
         '_half',
         'theta_hat', 'omega_hat', 'prior_theta', 'prior_omega', 'integral', 'feedback_prev',
         'applied', 'saturated', 'clamped', 'innovation', '_old', '_started', 'demand', '_model',
-        'prior_torque', 'substituted', '_kq_step')
+        'prior_torque', 'substituted', '_kq_step', '_tv', '_r1', '_r2', '_q2', '_q2_given', '_q2_est',
+        'covariance', 'prior_covariance')
 
     def __init__(self, design: Design, torque_limit: float, integral_limit: float,
                  mode: str = 'closed_loop') -> None:
@@ -92,6 +93,11 @@ class ControlLaw:
         self._model: tuple[float, float, float, float, float, float] | None = None
         self._old: tuple[float, float, float, float, float, float] | None = None
         self.mode = mode
+        self._q2_est: float | None = None
+        self.covariance = (0.0, 0.0, 0.0)
+        """A-posteriori covariance ``(P_θθ, P_θω, P_ωω)`` of the estimate (time-varying gain)."""
+        self.prior_covariance = (0.0, 0.0, 0.0)
+        """A-priori covariance of the next state's prediction (time-varying gain)."""
         self._load(design)
         self.theta_hat = 0.0
         """Estimated angle x̂[k|k] [rad] after the last :meth:`observe`."""
@@ -130,8 +136,15 @@ class ControlLaw:
         self._kq_step = -self._kq * self._period  # the integral's step is this times e_θ
         self._m11, self._m12, self._m21, self._m22 = design.observer_gain
         fb = design.feedback
-        self._half = (0.5 * fb.position_resolution if fb is not None and fb.observer == 'kalman'
-                      else 0.0)
+        kalman = fb is not None and fb.observer == 'kalman'
+        self._half = 0.5 * fb.position_resolution if kalman else 0.0
+        self._tv = kalman and fb.kalman_gain == 'time_varying'
+        if kalman:
+            self._r1, self._r2 = fb.position_variance, fb.velocity_noise**2
+            self._q2_given = fb.process_noise**2
+        else:
+            self._r1 = self._r2 = self._q2_given = 0.0
+        self._q2 = self._q2_given if self._q2_est is None else self._q2_est
 
     def set_model(self, model: tuple[float, float, float, float, float, float] | None
                   ) -> None:
@@ -147,6 +160,22 @@ class ControlLaw:
             self._g1, self._g2 = self._design.gamma
         else:
             self._p11, self._p12, self._p21, self._p22, self._g1, self._g2 = model
+
+    @property
+    def time_varying(self) -> bool:
+        """True when the Kalman gain is formed each period from the propagated covariance."""
+        return self._tv
+
+    @property
+    def process_noise(self) -> float:
+        """Unmodelled torque the time-varying filter assumes per period [N·m] (std)."""
+        return self._q2 ** 0.5
+
+    @process_noise.setter
+    def process_noise(self, value: float | None) -> None:
+        # None: the design's process_noise again.
+        self._q2_est = None if value is None else float(value) ** 2
+        self._q2 = self._q2_given if self._q2_est is None else self._q2_est
 
     @property
     def design(self) -> Design:
@@ -186,6 +215,9 @@ class ControlLaw:
         self.saturated = self.clamped = False
         self.innovation = 0.0
         self._started = True
+        # The estimate is the measurement: its covariance is the measurement's.
+        self.covariance = (self._r1, 0.0, self._r2)
+        self._propagate_covariance()
 
     def swap(self, design: Design) -> None:
         """Install ``design`` bumplessly at the next period (see the module docstring)."""
@@ -195,6 +227,60 @@ class ControlLaw:
         """Overwrite the current estimate (after an impact the velocity has jumped)."""
         self.theta_hat = theta
         self.omega_hat = omega
+
+    def restart_estimate(self, theta: float, omega: float) -> None:
+        """Restart the estimate from the measured state (after an impact).
+
+        The velocity jumped by an amount the model does not know, and within the period the
+        angle followed it: the prediction says nothing the measurement does not, and the
+        estimate is the measurement. With the time-varying gain its covariance is then the
+        measurement's, ``diag(position_variance, velocity_noise²)``, from which the filter
+        forgets the raw measurement at the rate the covariance sets (not at the steady-state
+        gain's).
+        """
+        self.theta_hat = theta
+        self.omega_hat = omega
+        if self._tv:
+            self.covariance = (self._r1, 0.0, self._r2)
+
+    def _propagate_covariance(self) -> None:
+        """A-priori covariance of the next state: ``Φ P Φᵀ + Γ Γᵀ σ²`` (model in use)."""
+        a, b, d = self.covariance
+        p11, p12, p21, p22 = self._p11, self._p12, self._p21, self._p22
+        g1, g2, q2 = self._g1, self._g2, self._q2
+        t11 = p11 * a + p12 * b
+        t12 = p11 * b + p12 * d
+        t21 = p21 * a + p22 * b
+        t22 = p21 * b + p22 * d
+        self.prior_covariance = (t11 * p11 + t12 * p12 + g1 * g1 * q2,
+                                 t11 * p21 + t12 * p22 + g1 * g2 * q2,
+                                 t21 * p21 + t22 * p22 + g2 * g2 * q2)
+
+    def _steady_prior(self) -> tuple[float, float, float]:
+        """The a-priori covariance the design's gain M stands for: ``(I - M)⁻¹ M R``."""
+        m11, m12, m21, m22 = self._m11, self._m12, self._m21, self._m22
+        i11, i12, i21, i22 = 1.0 - m11, -m12, -m21, 1.0 - m22
+        det = i11 * i22 - i12 * i21
+        # (I - M)⁻¹ = [[i22, -i12], [-i21, i11]] / det; times M R (R diagonal)
+        a11, a12, a21, a22 = m11 * self._r1, m12 * self._r2, m21 * self._r1, m22 * self._r2
+        pa = (i22 * a11 - i12 * a21) / det
+        pb = (i22 * a12 - i12 * a22) / det
+        pd = (-i21 * a12 + i11 * a22) / det
+        return pa, pb, pd
+
+    def _gain(self) -> None:
+        """Kalman gain from the a-priori covariance, ``M = P⁻ (P⁻ + R)⁻¹``; P = (I - M) P⁻."""
+        pa, pb, pd = self.prior_covariance
+        r1, r2 = self._r1, self._r2
+        sa, sd = pa + r1, pd + r2
+        det = sa * sd - pb * pb
+        m11 = (pa * sd - pb * pb) / det
+        m12 = pb * r1 / det
+        m21 = pb * r2 / det
+        m22 = (pd * sa - pb * pb) / det
+        self._m11, self._m12, self._m21, self._m22 = m11, m12, m21, m22
+        self.covariance = (pa - (m11 * pa + m12 * pb), pb - (m11 * pb + m12 * pd),
+                           pd - (m21 * pb + m22 * pd))
 
     def rebase(self) -> None:
         """Count the torque applied during this period as feedforward (after a re-plan).
@@ -223,6 +309,9 @@ class ControlLaw:
             used = a
             if last >= 0:
                 a = forecast[p if p < last else last]
+            if self._tv:  # no measurement fused: the prior's covariance grows on
+                self.covariance = self.prior_covariance
+                self._propagate_covariance()
         self.prior_theta, self.prior_omega = th, om
         self.prior_torque = used
         self.applied = a
@@ -265,14 +354,24 @@ class ControlLaw:
             # outside is corrected by its distance to the count's edge.
             rt = rt - half if rt > half else rt + half if rt < -half else 0.0
         self.innovation = rw
+        tv = self._tv
+        if tv:
+            self._gain()
         pending = self._pending
         if pending is not None:
             # Keep what the old law would have estimated and commanded (bumpless swap).
             old_t = pt + self._m11 * rt + self._m12 * rw
             old_w = pw + self._m21 * rt + self._m22 * rw
             self._old = (old_t, old_w, self._kt, self._kw, self._ku, self.integral)
+            covariance = self.covariance
             self._load(pending)
             self._pending = None
+            if self._tv:
+                if tv:
+                    self.covariance = covariance
+                else:  # switched on: from the steady-state gain's covariance (same gain)
+                    self.prior_covariance = self._steady_prior()
+                    self._gain()
         self.theta_hat = pt + self._m11 * rt + self._m12 * rw
         self.omega_hat = pw + self._m21 * rt + self._m22 * rw
         return self.theta_hat, self.omega_hat
@@ -381,4 +480,6 @@ class ControlLaw:
         self.prior_omega = self._p21 * th + self._p22 * om + self._g2 * a
         self.prior_torque = a
         self.applied = u
+        if self._tv:
+            self._propagate_covariance()
         return u

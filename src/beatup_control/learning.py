@@ -104,6 +104,8 @@ class ModelLearner:
         """Periods left out because the loom applied something other than the command."""
         self.last_fit: tuple[float, float, float] = (math.nan, math.nan, math.nan)
         """The last pick's least-squares fit (J, c, K)."""
+        self.last_fit_variance: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+        """Variances of the last pick's fit (J, c, K), ``s² (XᵀX)⁻¹`` of its regression."""
         self.reset()
 
     @property
@@ -121,6 +123,8 @@ class ModelLearner:
         """Forget everything learned: the estimate is the given values again."""
         self.estimate = self.given
         """(J, c, K) in use."""
+        self.variance = self._prior_variance()
+        """Variances of the estimate's error (J, c, K): what is known of the model in use."""
         self._clear_pick()
         self._pick = None
         self._speed0 = math.nan
@@ -258,11 +262,48 @@ class ModelLearner:
         K = x2 / d2
         fit = (x0 / d0 + K * self._T * self._T / 12.0, x1 / d1, K)
         self.last_fit = fit
+        # The fit's covariance s² (XᵀX)⁻¹: s² the residual variance of the rows, the inverse
+        # of the correlation matrix (its diagonal) over the scales.
+        yy = 0.0
+        for row in self._rows:
+            yy += row[3] * row[3]
+        n = len(self._rows)
+        s2 = max(yy - (x0 * y0 + x1 * y1 + x2 * y2), 0.0) / (n - 3)
+        var = (s2 * (1.0 - c * c) / det / s[0], s2 * (1.0 - b * b) / det / s[3],
+               s2 * (1.0 - a * a) / det / s[5])
+        self.last_fit_variance = var
         lam = self._params.learning_gain
-        est = [e + lam * (f - e) for e, f in zip(self.estimate, self.last_fit)]
+        drift = self._params.learning_drift
+        est, new_var = [], []
+        for e, f, p, v, g in zip(self.estimate, fit, self.variance, var, self.given):
+            # The Kalman gain of a parameter that drifts slowly (random walk), measured by the
+            # fit; at most learning_gain (exact data: learning_gain, bit for bit).
+            gain = p / (p + v) if p + v > 0.0 else 1.0
+            k = lam if gain > lam else gain
+            est.append(e + k * (f - e))
+            new_var.append((1.0 - k) ** 2 * p + k * k * v + (drift * g) ** 2)
         self.estimate = self.clamp(*est)
+        self.variance = tuple(new_var)  # type: ignore[assignment]
         self.picks_learned += 1
         return True
+
+    def _prior_variance(self) -> tuple[float, float, float]:
+        """Variances of the given values' error: uniform over the bounds."""
+        r = self._params.learning_range
+        j0, c0, k0 = self.given
+        c_max = max(2.0 * self._params.learning_max_damping_ratio * math.sqrt(k0 * j0), c0)
+        return ((r * j0) ** 2 / 3.0, c_max**2 / 12.0, (r * k0) ** 2 / 3.0)
+
+    def torque_variance(self, acceleration: float, velocity: float, position: float
+                        ) -> float:
+        """Return the variance [(N·m)²] of the torque the model in use gets wrong in a motion.
+
+        ``δJ θ'' + δc θ' + δK θ`` with the estimate's errors independent, of the variances
+        :attr:`variance`: what the model in use cannot explain, given what was learned.
+        """
+        vj, vc, vk = self.variance
+        return (vj * acceleration * acceleration + vc * velocity * velocity
+                + vk * position * position)
 
     def clamp(self, inertia: float, damping: float, stiffness: float
               ) -> tuple[float, float, float]:

@@ -23,12 +23,15 @@ import math
 
 from beatup_common.schema import ParameterError, param, validate
 
-__all__ = ['ProfileParams', 'FeedbackParams', 'LearningParams', 'MODES', 'OBSERVERS']
+__all__ = ['ProfileParams', 'FeedbackParams', 'LearningParams', 'MODES', 'OBSERVERS',
+           'KALMAN_GAINS']
 
 #: Control modes: full control, the open-loop baseline, zero torque.
 MODES = ('closed_loop', 'feedforward_only', 'off')
 #: State sources for the feedback: the steady-state Kalman filter, or the raw measurement.
 OBSERVERS = ('kalman', 'none')
+#: The Kalman filter's gain: the steady-state one of the design, or propagated each period.
+KALMAN_GAINS = ('steady', 'time_varying')
 
 
 @dataclasses.dataclass(frozen=True)
@@ -170,6 +173,22 @@ class FeedbackParams:
     process_noise: float = param(
         1.0, 'N*m', 'Standard deviation of the unmodelled torque per period assumed by the '
         'Kalman filter (larger: faster, noisier estimate)', low=1e-9, high=1e4, live=True)
+    kalman_gain: str = param(
+        'steady', '', 'Gain of the Kalman filter: steady (the steady-state gain of the design, '
+        'control.dlqe) or time_varying (the covariance propagated every period and the gain '
+        'formed from it; after an impact the filter restarts from the measurement with the '
+        'measurement\'s covariance; it converges to the steady-state gain)',
+        choices=KALMAN_GAINS, live=True)
+    process_noise_estimate: bool = param(
+        False, '', 'Take the unmodelled torque of each period from what is known of the learned '
+        'model: delta_J theta\'\' + delta_c theta\' + delta_K theta of the reference, with the '
+        'variances of the learned estimates, plus process_noise_min, at most process_noise; '
+        'needs kalman_gain time_varying, and learning on (otherwise process_noise is used)',
+        live=True)
+    process_noise_min: float = param(
+        0.01, 'N*m', 'Unmodelled torque left when the model is known exactly (drive ripple, '
+        'what J, c and K do not describe); the design\'s margins are checked at it too',
+        low=1e-9, high=1e4, live=True)
     integral_limit: float = param(
         10.0, 'N*m', 'Anti-windup: the integral term is clamped to this torque, and stops '
         'integrating while the command saturates in its direction', low=0.0, high=1e4,
@@ -187,6 +206,16 @@ class FeedbackParams:
 
     def __post_init__(self) -> None:  # noqa: D105
         validate(self)
+
+    def _check(self) -> None:
+        if self.process_noise_estimate and self.kalman_gain != 'time_varying':
+            raise ParameterError(
+                'process_noise_estimate', 'true needs kalman_gain time_varying (a steady gain '
+                'is designed for one process_noise)')
+        if self.process_noise_estimate and self.process_noise_min > self.process_noise:
+            raise ParameterError(
+                'process_noise_min', f'{self.process_noise_min!r} N*m exceeds process_noise '
+                f'{self.process_noise!r} N*m; allowed (0, process_noise]')
 
     @property
     def period(self) -> float:
@@ -246,6 +275,12 @@ class LearningParams:
     learning_max_damping_ratio: float = param(
         0.5, '', 'The damping estimate stays within [0, 2 zeta sqrt(K J)] for this zeta',
         low=0.0, high=5.0, live=True)
+    learning_drift: float = param(
+        1e-4, '1/pick', 'How much J, c and K may change from one pick to the next (standard '
+        'deviation, a fraction of the given values): with it and the variance of each '
+        'pick\'s fit the learner takes the Kalman gain of a slowly drifting parameter, at most '
+        'learning_gain (noisy data are averaged over more picks; exact data take learning_gain)',
+        low=0.0, high=1.0, live=True)
     learning_fell_margin: float = param(
         0.01, 'rad', 'Samples closer than this to the fell are left out of the regression '
         '(an impact may be in them)', low=0.0, high=0.5, live=True)
