@@ -7,7 +7,9 @@ defaults (``BeaterParams()``, the paper's impact law) while the loom is:
 J ±30 %, K ±30 %, c ×10, the fell ±5 mrad, a restitution impact (``newton``, e = 0.3 and 0.7),
 a real sensor (encoder 2^17 counts with 0.05 rad/s velocity noise, and 2^12 counts with the
 same noise: the controller not told, told the datasheet values ``encoder_counts`` and
-``velocity_noise``, and told them with a smaller ``process_noise``; the sensor cases also over
+``velocity_noise``, told them with a smaller ``process_noise``, and told them with the
+time-varying Kalman gain (``kalman_gain: time_varying``), alone and with the process noise
+taken from the learned model (``process_noise_estimate``); the sensor cases also over
 ``--seeds`` noise seeds, a second table), and the nominal loom for reference.
 
 The scenario of every run:
@@ -24,7 +26,8 @@ Goals (``beatup_control.metrics.goals``) are checked on windows: "learned" = pic
 against the set velocity, the issue's bound 1 %), "speed" = from 20 picks after the speed
 change to the end. The starting-mark goal counts in the windows that start from rest only.
 
-Usage: ``python bench/learning.py [--picks 1000] [--seeds 10] [--out bench/results/learning.md]``
+Usage: ``python bench/learning.py [--picks 1000] [--seeds 10] [--jobs 2] [--cases ...]
+[--out bench/results/learning.md]``
 (writes the markdown table and a JSON with every number).
 """
 
@@ -53,13 +56,21 @@ J0 = NOMINAL.inertia
 R = dataclasses.replace
 
 
-def _datasheet(counts: int, process_noise: float | None = None) -> FeedbackParams:
+def _datasheet(counts: int, process_noise: float | None = None, **extra: Any
+               ) -> FeedbackParams:
     """Return the feedback told the sensor's datasheet values (counts, 0.05 rad/s) only.
 
-    ``process_noise`` None: the default (1 N*m); a value: the model trusted more.
+    ``process_noise`` None: the default (1 N*m); a value: the model trusted more. ``extra``:
+    the estimator's settings (``kalman_gain``, ``process_noise_estimate``).
     """
-    extra = {} if process_noise is None else {'process_noise': process_noise}
+    if process_noise is not None:
+        extra['process_noise'] = process_noise
     return FeedbackParams(encoder_counts=counts, velocity_noise=0.05, **extra)
+
+
+#: The time-varying Kalman gain with the process noise taken from the learned model.
+_TV = {'kalman_gain': 'time_varying'}
+_EST = {'kalman_gain': 'time_varying', 'process_noise_estimate': True}
 
 
 #: name -> (the loom's truth, sensor settings or None[, the controller's feedback])
@@ -90,6 +101,18 @@ CASES: dict[str, tuple[Any, ...]] = {
     'J -30 %, encoder 2^12; datasheet, process_noise 0.1': (
         R(NOMINAL, beater_inertia=NOMINAL.beater_inertia - 0.3 * J0), (2**12, 0.05),
         _datasheet(2**12, 0.1)),
+    'encoder 2^12, 0.05 rad/s; datasheet, time_varying': (
+        NOMINAL, (2**12, 0.05), _datasheet(2**12, **_TV)),
+    'encoder 2^17, 0.05 rad/s; datasheet, time_varying, process_noise_estimate': (
+        NOMINAL, (2**17, 0.05), _datasheet(2**17, **_EST)),
+    'encoder 2^12, 0.05 rad/s; datasheet, time_varying, process_noise_estimate': (
+        NOMINAL, (2**12, 0.05), _datasheet(2**12, **_EST)),
+    'J +30 %, encoder 2^12; datasheet, time_varying, process_noise_estimate': (
+        R(NOMINAL, beater_inertia=NOMINAL.beater_inertia + 0.3 * J0), (2**12, 0.05),
+        _datasheet(2**12, **_EST)),
+    'J -30 %, encoder 2^12; datasheet, time_varying, process_noise_estimate': (
+        R(NOMINAL, beater_inertia=NOMINAL.beater_inertia - 0.3 * J0), (2**12, 0.05),
+        _datasheet(2**12, **_EST)),
 }
 STOP_PICK, SPEED_PICK, LEARNED_FROM, SPEED_GRACE, RESTART_WINDOW = 400, 700, 50, 20, 100
 RUN_UP = 1.0
@@ -173,6 +196,19 @@ def _one(task: tuple[str, float, bool, int, int]) -> dict[str, Any]:
     return one(*task)
 
 
+class _Serial:
+    """A stand-in for the pool with ``--jobs 1``: the runs in this process, in turn."""
+
+    def __enter__(self) -> '_Serial':
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+    def imap(self, fn: Any, tasks: list[Any]) -> Any:  # noqa: D102
+        return map(fn, tasks)
+
+
 def table(results: list[dict[str, Any]]) -> str:
     """Return the markdown table: one row per case, speed and learning setting."""
     head = ('| loom (controller at the nominal defaults) | ppm | learning | picks 50-399: '
@@ -241,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--seeds', type=int, default=10,
                    help='noise seeds for the sensor cases the controller is told of, learning '
                    'on, to the end of the restart window (seed 0 is the first table)')
-    p.add_argument('--jobs', type=int, default=2, help='runs in parallel (processes)')
+    p.add_argument('--jobs', type=int, default=2, help='runs in parallel (processes; 1: none)')
     p.add_argument('--merge', action='store_true',
                    help='keep the other runs of the existing JSON next to --out')
     args = p.parse_args(argv)
@@ -258,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
              for seed in range(args.seeds if len(CASES[case]) > 2 and learning else 1)]
     t0 = time.perf_counter()
     done: dict[tuple[str, float, bool], dict[str, Any]] = {}
-    with multiprocessing.Pool(args.jobs) as pool:
+    with multiprocessing.Pool(args.jobs) if args.jobs > 1 else _Serial() as pool:
         for i, r in enumerate(pool.imap(_one, tasks)):
             key = (r['case'], r['ppm'], r['learning'])
             if r['seed'] == 0:

@@ -82,7 +82,8 @@ class ControlLaw:
         '_half',
         'theta_hat', 'omega_hat', 'prior_theta', 'prior_omega', 'integral', 'feedback_prev',
         'applied', 'saturated', 'clamped', 'innovation', '_old', '_started', 'demand', '_model',
-        'prior_torque', 'substituted', '_kq_step', '_tv', '_r1', '_r2', '_q2', '_q2_given', '_q2_est',
+        'prior_torque', 'substituted', '_kq_step', '_tv', '_r1', '_r2', '_q2', '_q2_given',
+        '_q2_est',
         'covariance', 'prior_covariance')
 
     def __init__(self, design: Design, torque_limit: float, integral_limit: float,
@@ -257,7 +258,7 @@ class ControlLaw:
                                  t21 * p21 + t22 * p22 + g2 * g2 * q2)
 
     def _steady_prior(self) -> tuple[float, float, float]:
-        """The a-priori covariance the design's gain M stands for: ``(I - M)⁻¹ M R``."""
+        """Return the a-priori covariance the design's gain M stands for: ``(I - M)⁻¹ M R``."""
         m11, m12, m21, m22 = self._m11, self._m12, self._m21, self._m22
         i11, i12, i21, i22 = 1.0 - m11, -m12, -m21, 1.0 - m22
         det = i11 * i22 - i12 * i21

@@ -331,4 +331,5 @@ class ModelLearner:
             'learning picks learned': str(self.picks_learned),
             'learning picks frozen': str(self.picks_frozen),
             'learning periods substituted': str(self.periods_substituted),
+            'learning sd (J c K)': ' '.join(f'{math.sqrt(v):.3g}' for v in self.variance),
         }

@@ -661,6 +661,7 @@ class BeatupControllerNode(LifecycleNode):
                            'model stiffness [N*m/rad]': K})
             if ctl.learner is not None:
                 values.update(ctl.learner.summary())
+            values['process noise [N*m]'] = ctl.process_noise
             values.update(ctl.report.summary())
             values.update({f'count_{k}': v for k, v in ctl.counters.items()})
         m = self._log.completed()
