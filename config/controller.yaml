@@ -34,6 +34,9 @@ beatup_controller:
     position_noise: 0.0001          # rad (live)
     velocity_noise: 0.05            # rad/s (live)
     process_noise: 1.0              # N*m (live)
+    kalman_gain: steady             # steady | time_varying (live)
+    process_noise_estimate: false   # - (live)
+    process_noise_min: 0.01         # N*m (live)
     integral_limit: 10.0            # N*m (live)
     min_gain_margin: 6.0            # dB (live)
     min_phase_margin: 35.0          # deg (live)
@@ -44,6 +47,7 @@ beatup_controller:
     learning_window: 10             # periods (live)
     learning_range: 0.5             # - (live)
     learning_max_damping_ratio: 0.5 # - (live)
+    learning_drift: 0.0001          # 1/pick (live)
     learning_fell_margin: 0.01      # rad (live)
     # node (beatup_control.ros.node_params.ControllerNodeParams)
     autostart: true                 # -

@@ -693,6 +693,115 @@ def test_parameters_refused_kept_retuned_live_and_mode_switched(closed_loop):
     assert {r.pick for r in loop.impacts if r.time > k1 / 1000.0} >= {5, 6}
 
 
+#: A loom whose beater is 30 % heavier than the controller is told (its own block only).
+HEAVY = BeaterParams().beater_inertia + 0.3 * BeaterParams().inertia
+PICK = 200  # periods of a pick at 300 ppm; the dwell is its first 30
+
+
+@dataclasses.dataclass
+class Switched:
+    """A lockstep run with learning switched off in one dwell and on again in a later one."""
+
+    loop: Loop
+    k_off: int
+    k_on: int
+    on: dict
+    """What the controller held just before the switch off: model, learner counts."""
+    off: dict
+    again: dict
+    diagnostics: list
+
+
+@pytest.fixture(scope='module')
+def learning_switched() -> Switched:
+    given = BeaterParams()
+    with session() as ros:
+        rec, ctl, sim = start_loop(ros, sim_params={'beater_inertia': HEAVY},
+                                   diagnostics_rate=50.0)
+        c = ctl.controller
+
+        def held() -> dict:
+            learner = c.learner
+            return {'model': c.model, 'learned': c.counters['learned'],
+                    'picks learned': None if learner is None else learner.picks_learned,
+                    'diagnostics': values_of(ctl.diagnostics())}
+        spin_to_step(ros, sim, 12 * PICK + 10)  # the dwell of pick 12
+        on = held()
+        assert set_one(ctl, 'learning', False).successful
+        k_off = c.counters['updates']  # the first command with learning off
+        off = held()
+        spin_to_step(ros, sim, 16 * PICK + 10)
+        assert set_one(ctl, 'learning', True).successful
+        k_on = c.counters['updates']
+        assert ros.spin_until(lambda: rec.picks_recorded() >= 24, 120.0)
+        drain(ros, rec, sim, ctl)
+        again = held()
+        assert given.inertia != HEAVY + given.shaft_inertia
+        return Switched(loop_of(rec), k_off, k_on, on, off, again, list(rec.diagnostics))
+
+
+def _deviation(loop: Loop, picks: range) -> float:
+    m = loop.metrics()
+    v = ProfileParams().beat_up_velocity
+    return float(np.max(np.abs(m.impact_velocity[picks.start:picks.stop] / v - 1.0)))
+
+
+def test_learning_switched_live_is_bumpless_and_takes_effect(learning_switched):
+    run, given = learning_switched, BeaterParams()
+    truth = HEAVY + given.shaft_inertia
+    J_on, _, _ = run.on['model']
+    assert J_on == pytest.approx(truth, rel=1e-3)  # learned in 12 picks
+    # Off: the given model at once, no learner; on again: a fresh learner from the given
+    # model, which learns the heavy beater again within the 8 picks to the end.
+    assert run.off['model'] == (given.inertia, given.damping, given.shaft_stiffness)
+    assert run.off['picks learned'] is None
+    assert run.again['picks learned'] >= 5
+    assert run.again['model'][0] == pytest.approx(truth, rel=1e-2)
+    # Bumpless: in the dwell the beater is at rest and the feedforward K theta_back is the
+    # same for either model; the command steps at the switches are those of the dwell.
+    du = np.abs(np.diff(run.loop.command))
+    for k in (run.k_off, run.k_on):
+        at = du[k - 1:k + 2]
+        around = np.concatenate([du[k - 11:k - 1], du[k + 2:k + 12]])
+        print(f'\nlearning switched at {k}: |du| {at.max():.3g}, around {around.max():.3g} N*m')
+        assert at.max() <= 1.5 * around.max() + 1e-9
+    # It takes effect: with the given (wrong) model the picks miss the beat-up velocity by
+    # percent (3.9 % at 300 ppm, bench/results/learning.md); learned, by hundredths of it.
+    learned, wrong = _deviation(run.loop, range(8, 12)), _deviation(run.loop, range(14, 17))
+    print(f'impact velocity off by {100 * learned:.3f} % learned, {100 * wrong:.3f} % not')
+    assert wrong > 0.01 and learned < 0.002
+
+
+def test_diagnostics_carry_the_learning_and_its_values_move(learning_switched):
+    run = learning_switched
+    names = ('learning', 'model inertia [kg*m^2]', 'model damping [N*m*s/rad]',
+             'model stiffness [N*m/rad]', 'learning last fit (J c K)',
+             'learning picks learned', 'learning picks frozen', 'learning periods substituted',
+             'learning sd (J c K)', 'process noise [N*m]', 'count_learned')
+    on, off, again = (x['diagnostics'] for x in (run.on, run.off, run.again))
+    for key in names:
+        assert key in on and key in again, key
+    assert on['learning'] == again['learning'] == 'True' and off['learning'] == 'False'
+    assert 'learning picks learned' not in off  # no learner with learning off
+    given = BeaterParams()
+    assert float(off['model inertia [kg*m^2]']) == pytest.approx(given.inertia, rel=1e-6)
+    assert float(on['model inertia [kg*m^2]']) == pytest.approx(
+        HEAVY + given.shaft_inertia, rel=1e-3)
+    fit = [float(v) for v in on['learning last fit (J c K)'].split()]
+    assert fit[0] == pytest.approx(HEAVY + given.shaft_inertia, rel=1e-3)
+    sd = [float(v) for v in on['learning sd (J c K)'].split()]
+    assert sd[0] < 0.05 * given.inertia  # from the bounds' 29 % to what the fits told
+    # On the topic: the count of picks learned grows while learning runs, and the model moves
+    # from the given J to the loom's.
+    topic = [v for _, _, v in run.diagnostics if v.get('learning') == 'True'
+             and 'learning picks learned' in v]
+    learned = [int(v['learning picks learned']) for v in topic]
+    inertia = [float(v['model inertia [kg*m^2]']) for v in topic]
+    assert max(learned) >= 5 and learned != sorted(set(learned))[:1] * len(learned)
+    assert min(inertia) == pytest.approx(given.inertia, rel=1e-6)
+    assert max(inertia) == pytest.approx(HEAVY + given.shaft_inertia, rel=1e-2)
+
+
 # -- 7. the ros2_control mirror ---------------------------------------------------------
 
 

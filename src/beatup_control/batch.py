@@ -336,6 +336,8 @@ def _check(shafts: Sequence[ShaftParams], feedbacks: Sequence[FeedbackParams], n
         raise ValueError(f'the looms must share one control rate, not {sorted(rates)}')
     if any(f.encoder_counts for f in feedbacks):
         raise ValueError('run_batch has no sensor model: encoder_counts must be 0')
+    if any(f.kalman_gain != 'steady' for f in feedbacks):
+        raise ValueError('run_batch runs the steady-state Kalman gain only (kalman_gain steady)')
     if any(f.mode != 'closed_loop' for f in feedbacks):
         raise ValueError('run_batch runs the closed loop only')
     if any(s.run_up_time != 0.0 for s in shafts):
