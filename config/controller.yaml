@@ -47,7 +47,7 @@ beatup_controller:
     learning_window: 10             # periods (live)
     learning_range: 0.5             # - (live)
     learning_max_damping_ratio: 0.5 # - (live)
-    learning_drift: 0.0001          # 1/pick (live)
+    learning_drift: 1.0e-05         # 1/pick (live)
     learning_fell_margin: 0.01      # rad (live)
     # node (beatup_control.ros.node_params.ControllerNodeParams)
     autostart: true                 # -

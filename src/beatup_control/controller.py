@@ -92,7 +92,7 @@ from typing import NamedTuple, Protocol
 
 from beatup_common.schema import ParameterError
 from beatup_control.design import Design, DesignReport, design
-from beatup_control.law import ControlLaw, held_feedforward
+from beatup_control.law import NIS_LIMIT, ControlLaw, held_feedforward
 from beatup_control.learning import SPEED_TOLERANCE, ModelLearner
 from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_control.profile import DrrdGenerator, NominalDrrd, RefPoint, Segment, nominal_drrd
@@ -633,9 +633,14 @@ class BeatupController:
         if law._tv and learner is not None and self._feedback.process_noise_estimate:
             # The unmodelled torque over the period to the next state: what the learned
             # model's uncertainty leaves of the reference's motion, over the floor.
+            # The innovations far above their predicted variance say the model is wrong now
+            # (the loom changed): process_noise until they are not.
             fb = self._feedback
             q2 = learner.torque_variance(ra, rv, rp) + fb.process_noise_min**2
             high = fb.process_noise**2
+            if law.nis > NIS_LIMIT:
+                law.alarms += 1
+                q2 = high
             law._q2 = q2 if q2 < high else high
         torque = law.command(rp, rv, ff)
         if law.saturated:

@@ -39,7 +39,14 @@ from beatup_control.design import Design
 from beatup_control.learning import EFFORT_TOLERANCE
 from beatup_control.params import MODES
 
-__all__ = ['ControlLaw', 'held_feedforward', 'zoh_predict']
+__all__ = ['ControlLaw', 'held_feedforward', 'zoh_predict', 'NIS_LIMIT', 'NIS_PERIODS']
+
+#: Periods the running mean :attr:`ControlLaw.nis` averages over (an exponential mean).
+NIS_PERIODS = 10
+#: Above this running mean of the normalised squared innovation the model is taken for wrong
+#: (the mean of 10 chi-square(1) values is 1 with a standard deviation of about 0.45; 4 is
+#: some 7 of them above it).
+NIS_LIMIT = 4.0
 
 
 def held_feedforward(J, c, K, T, p1, v1, pm, p2, v2):  # noqa: ANN001, ANN201
@@ -83,7 +90,7 @@ class ControlLaw:
         'theta_hat', 'omega_hat', 'prior_theta', 'prior_omega', 'integral', 'feedback_prev',
         'applied', 'saturated', 'clamped', 'innovation', '_old', '_started', 'demand', '_model',
         'prior_torque', 'substituted', '_kq_step', '_tv', '_r1', '_r2', '_q2', '_q2_given',
-        '_q2_est',
+        '_q2_est', 'nis', 'alarms',
         'covariance', 'prior_covariance')
 
     def __init__(self, design: Design, torque_limit: float, integral_limit: float,
@@ -99,6 +106,13 @@ class ControlLaw:
         """A-posteriori covariance ``(P_θθ, P_θω, P_ωω)`` of the estimate (time-varying gain)."""
         self.prior_covariance = (0.0, 0.0, 0.0)
         """A-priori covariance of the next state's prediction (time-varying gain)."""
+        self.nis = 1.0
+        """Running mean (over some :data:`NIS_PERIODS`) of the squared velocity innovation
+        over its predicted variance, ``ν² / (P⁻_ωω + R_ωω)`` (time-varying gain): 1 while the
+        filter's covariance is right, far above when the model is wrong."""
+        self.alarms = 0
+        """Periods whose process noise was raised because :attr:`nis` was above
+        :data:`NIS_LIMIT` (counted by the controller, which raises it)."""
         self._load(design)
         self.theta_hat = 0.0
         """Estimated angle x̂[k|k] [rad] after the last :meth:`observe`."""
@@ -218,6 +232,7 @@ class ControlLaw:
         self._started = True
         # The estimate is the measurement: its covariance is the measurement's.
         self.covariance = (self._r1, 0.0, self._r2)
+        self.nis = 1.0
         self._propagate_covariance()
 
     def swap(self, design: Design) -> None:
@@ -243,6 +258,7 @@ class ControlLaw:
         self.omega_hat = omega
         if self._tv:
             self.covariance = (self._r1, 0.0, self._r2)
+            self.nis = 1.0  # the jump was the impact's, not the model's
 
     def _propagate_covariance(self) -> None:
         """A-priori covariance of the next state: ``Φ P Φᵀ + Γ Γᵀ σ²`` (model in use)."""
@@ -357,6 +373,8 @@ class ControlLaw:
         self.innovation = rw
         tv = self._tv
         if tv:
+            z2 = rw * rw / (self.prior_covariance[2] + self._r2)
+            self.nis += (z2 - self.nis) / NIS_PERIODS
             self._gain()
         pending = self._pending
         if pending is not None:

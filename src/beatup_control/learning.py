@@ -70,6 +70,9 @@ SPEED_TOLERANCE = 1e-3
 #: difference that small left in every period biases a window's torque impulse by 1e-5 of a
 #: 10 N·m torque. A forecast entry or a brake differs by far more (docs/control.md).
 EFFORT_TOLERANCE = 1e-4
+#: A pick's fit this many standard deviations from the estimate (of their difference, from
+#: the estimate's variance and the fit's) is taken for a change of the loom.
+CHANGE = 4.0
 #: Fewest regression windows for a pick's fit.
 MIN_ROWS = 20
 #: Smallest determinant of the normal equations scaled to a unit diagonal that is accepted
@@ -100,6 +103,8 @@ class ModelLearner:
         """Picks whose fit moved the estimate."""
         self.picks_frozen = 0
         """Picks left out (speed change, lost states, too few windows, ill-conditioned)."""
+        self.changes = 0
+        """Parameter updates whose fit was so far from the estimate that the loom changed."""
         self.periods_substituted = 0
         """Periods left out because the loom applied something other than the command."""
         self.last_fit: tuple[float, float, float] = (math.nan, math.nan, math.nan)
@@ -277,7 +282,13 @@ class ModelLearner:
         est, new_var = [], []
         for e, f, p, v, g in zip(self.estimate, fit, self.variance, var, self.given):
             # The Kalman gain of a parameter that drifts slowly (random walk), measured by the
-            # fit; at most learning_gain (exact data: learning_gain, bit for bit).
+            # fit; at most learning_gain (exact data: learning_gain, bit for bit). A fit
+            # farther from the estimate than CHANGE standard deviations of their difference
+            # says the loom changed: the estimate's variance is reset to that distance.
+            d2 = (f - e) * (f - e)
+            if d2 > CHANGE * CHANGE * (p + v):
+                p = d2
+                self.changes += 1
             gain = p / (p + v) if p + v > 0.0 else 1.0
             k = lam if gain > lam else gain
             est.append(e + k * (f - e))

@@ -276,7 +276,7 @@ class LearningParams:
         0.5, '', 'The damping estimate stays within [0, 2 zeta sqrt(K J)] for this zeta',
         low=0.0, high=5.0, live=True)
     learning_drift: float = param(
-        1e-4, '1/pick', 'How much J, c and K may change from one pick to the next (standard '
+        1e-5, '1/pick', 'How much J, c and K may change from one pick to the next (standard '
         'deviation, a fraction of the given values): with it and the variance of each '
         'pick\'s fit the learner takes the Kalman gain of a slowly drifting parameter, at most '
         'learning_gain (noisy data are averaged over more picks; exact data take learning_gain)',
