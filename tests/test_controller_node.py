@@ -777,7 +777,8 @@ def test_diagnostics_carry_the_learning_and_its_values_move(learning_switched):
     names = ('learning', 'model inertia [kg*m^2]', 'model damping [N*m*s/rad]',
              'model stiffness [N*m/rad]', 'learning last fit (J c K)',
              'learning picks learned', 'learning picks frozen', 'learning periods substituted',
-             'learning sd (J c K)', 'process noise [N*m]', 'count_learned')
+             'learning changes', 'learning sd (J c K)', 'process noise [N*m]',
+             'count_learned')
     on, off, again = (x['diagnostics'] for x in (run.on, run.off, run.again))
     for key in names:
         assert key in on and key in again, key

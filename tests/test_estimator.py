@@ -183,3 +183,41 @@ def test_noisy_fits_are_averaged_over_more_picks():
     assert sd_new < sd_old / 2.0
     assert abs(np.mean([m[0] for m in new[50:]]) / BEATER.inertia - 1.0) < 1e-3
     assert math.isfinite(sd_new)
+
+
+def test_a_loom_that_changes_is_caught():
+    # The beater's inertia steps by 5 % (4 % of J) at pick 100: the next pick's fit is many
+    # standard deviations from the estimate, the learner resets its variance and learns at
+    # learning_gain again; meanwhile the innovations, far above their predicted variance,
+    # make the filter fall back to process_noise. Measured (seed 0): the pick of the change
+    # 2.6 % off, J within 0.1 % 8 picks later (regression guards).
+    dev, log = _changed(_feedback(COARSE, kalman_gain='time_varying',
+                                  process_noise_estimate=True))
+    truth = log['truth']
+    assert log[99][1:] == (0, 0)  # no change taken, no alarm, before it
+    assert log[99][0] == pytest.approx(BEATER.inertia, rel=1e-3)
+    assert log[102][1] == 1 and log[102][2] > 0
+    assert log[110][0] == pytest.approx(truth, rel=2e-3)
+    assert dev[100] < 0.05
+    assert dev[90:100].max() < 0.01 and dev[103:111].max() < 0.015
+    # The default filter (steady gain, process_noise 1) follows the measurement: 0.8 %.
+    default, _ = _changed(_feedback(COARSE))
+    assert default[100] < 0.015
+
+
+def _changed(fb: FeedbackParams) -> tuple[np.ndarray, dict]:
+    """Run 112 picks at 600 ppm, the beater 5 % heavier from pick 100; |deviation|, log."""
+    log = {}
+
+    def hook(k, ctrl, model):  # noqa: ANN001, ANN202
+        pick = model.shaft.pick
+        if pick == 100 and 'truth' not in log:
+            b = model.beater
+            model._set_beater(dataclasses.replace(b, beater_inertia=1.05 * b.beater_inertia))
+            log['truth'] = model.beater.inertia
+        if pick not in log:
+            log[pick] = (ctrl.learner.estimate[0], ctrl.learner.changes, ctrl._law.alarms)
+    r = run(BEATER, ShaftParams(picks_per_minute=600.0, run_up_time=0.0), picks=112,
+            sensor=Sensor(COARSE, 0.05, 0), feedback=fb, hook=hook)
+    m = r.metrics()
+    return np.abs(m.impact_velocity / r.profile.beat_up_velocity - 1.0), log

@@ -39,6 +39,9 @@ the model, against an unmodelled torque ``process_noise`` per period entering li
 command. It is used in *current-estimator* form, ``x̂[k|k] = x̂[k|k-1] + M (y[k] - x̂[k|k-1])``
 with ``M = P (P + R)⁻¹`` from the a-priori covariance P, so the command uses the measurement
 of the same period. With ``observer = 'none'`` the measurements are used directly (M = I).
+With ``kalman_gain = 'time_varying'`` the law (:mod:`beatup_control.law`) forms M every period
+from the covariance it propagates, which converges to this steady-state gain; with
+``process_noise_estimate`` the design is checked at ``process_noise_min`` as well.
 
 Margins
 -------

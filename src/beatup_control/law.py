@@ -24,6 +24,14 @@ period the command is computed with the old gains, and the integral term is set 
 new gains give exactly the same command (``I_new = u_old - u_ff - v_new``); from then on the
 new gains act and the integrator bleeds the difference off. The estimate carries over.
 
+**Time-varying gain** (``FeedbackParams.kalman_gain = 'time_varying'``): the law propagates
+the filter's covariance every period (``P⁻ = Φ P Φᵀ + Γ Γᵀ σ²``, σ the unmodelled torque of
+the period, :attr:`ControlLaw.process_noise` or what the controller sets from the learned
+model) and forms the gain ``M = P⁻ (P⁻ + R)⁻¹`` from it; an impact restarts the estimate from
+the measurement with ``P = R`` (:meth:`ControlLaw.restart_estimate`). With σ fixed the gain
+converges to the design's steady-state one. :attr:`ControlLaw.nis` follows the normalised
+squared velocity innovation, for the controller to see a model gone wrong.
+
 Modes: ``closed_loop`` (all of the above), ``feedforward_only`` (``u = sat(u_ff)``, the
 integral held at zero), ``off`` (``u = 0``). The observer runs in every mode on the torque
 actually applied, so a switch to ``closed_loop`` starts from a valid estimate.

@@ -342,5 +342,6 @@ class ModelLearner:
             'learning picks learned': str(self.picks_learned),
             'learning picks frozen': str(self.picks_frozen),
             'learning periods substituted': str(self.periods_substituted),
+            'learning changes': str(self.changes),
             'learning sd (J c K)': ' '.join(f'{math.sqrt(v):.3g}' for v in self.variance),
         }
