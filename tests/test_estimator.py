@@ -162,8 +162,8 @@ def _cv(feedback: FeedbackParams, learning: LearningParams | None = None,
 
 def test_a_2_12_encoder_meets_a_third_of_a_percent_with_the_learned_process_noise():
     # Regression guard (bounds set from this measurement): the steady gain at the default
-    # process_noise gives CV 0.92 %; the time-varying gain with the process noise of the
-    # learned model 0.25 % (seed 1, picks 40-119).
+    # process_noise gives CV 1.11 %; the time-varying gain with the process noise of the
+    # learned model 0.23 % (seed 1, picks 40-119).
     steady, _ = _cv(_feedback(COARSE))
     learned, _ = _cv(_feedback(COARSE, kalman_gain='time_varying', process_noise_estimate=True))
     assert steady > 0.007
@@ -174,13 +174,14 @@ def test_a_2_12_encoder_meets_a_third_of_a_percent_with_the_learned_process_nois
 def test_noisy_fits_are_averaged_over_more_picks():
     # learning_drift 1 (the old learner: every pick's fit weighed by learning_gain) against
     # the default 1e-4: the learned J scatters over the picks by the fits' noise times
-    # sqrt(lambda / (2 - lambda)) in the first, several times less in the second.
+    # sqrt(lambda / (2 - lambda)) in the first, several times less in the second (measured:
+    # 0.065 % and 0.009 % of J over picks 50-149).
     fb = _feedback(COARSE, process_noise=0.1)
     _, old = _cv(fb, LearningParams(learning_drift=1.0), picks=150)
     _, new = _cv(fb, picks=150)
     sd_old = np.std([m[0] for m in old[50:]])
     sd_new = np.std([m[0] for m in new[50:]])
-    assert sd_new < sd_old / 2.0
+    assert sd_new < sd_old / 3.0
     assert abs(np.mean([m[0] for m in new[50:]]) / BEATER.inertia - 1.0) < 1e-3
     assert math.isfinite(sd_new)
 
@@ -190,7 +191,7 @@ def test_a_loom_that_changes_is_caught():
     # standard deviations from the estimate, the learner resets its variance and learns at
     # learning_gain again; meanwhile the innovations, far above their predicted variance,
     # make the filter fall back to process_noise. Measured (seed 0): the pick of the change
-    # 2.6 % off, J within 0.1 % 8 picks later (regression guards).
+    # 1.65 % off, J within 0.07 % 10 picks later (regression guards).
     dev, log = _changed(_feedback(COARSE, kalman_gain='time_varying',
                                   process_noise_estimate=True))
     truth = log['truth']
@@ -198,9 +199,9 @@ def test_a_loom_that_changes_is_caught():
     assert log[99][0] == pytest.approx(BEATER.inertia, rel=1e-3)
     assert log[102][1] == 1 and log[102][2] > 0
     assert log[110][0] == pytest.approx(truth, rel=2e-3)
-    assert dev[100] < 0.05
+    assert dev[100] < 0.03
     assert dev[90:100].max() < 0.01 and dev[103:111].max() < 0.015
-    # The default filter (steady gain, process_noise 1) follows the measurement: 0.8 %.
+    # The default filter (steady gain, process_noise 1) follows the measurement: 0.42 %.
     default, _ = _changed(_feedback(COARSE))
     assert default[100] < 0.015
 

@@ -359,6 +359,8 @@ class BeatupController:
         self._law.integral_limit = feedback.integral_limit
         if not feedback.process_noise_estimate:
             self._law.process_noise = None
+        if self._state == 'running':
+            self._law.mode = feedback.mode
         self._redesigned = True
 
     def set_profile(self, profile: ProfileParams, shaft_speed: float | None) -> None:
