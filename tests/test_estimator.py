@@ -222,3 +222,10 @@ def _changed(fb: FeedbackParams) -> tuple[np.ndarray, dict]:
             sensor=Sensor(COARSE, 0.05, 0), feedback=fb, hook=hook)
     m = r.metrics()
     return np.abs(m.impact_velocity / r.profile.beat_up_velocity - 1.0), log
+
+
+def test_the_batch_loop_refuses_the_time_varying_gain():
+    from beatup_control.batch import run_batch
+    with pytest.raises(ValueError, match='kalman_gain'):
+        run_batch([BEATER], [ShaftParams()],
+                  feedbacks=[FeedbackParams(kalman_gain='time_varying')])
