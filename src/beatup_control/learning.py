@@ -49,13 +49,16 @@ shaft speed changes by more than 0.1 % (run-up, speed change), in a pick with lo
 (:meth:`ModelLearner.lost`) and in a pick whose fit is ill-conditioned. **Reset** to the given
 values by :meth:`ModelLearner.reset` (a controller restart).
 
-This module imports nothing from ROS. Hot path: plain floats.
+This module imports nothing from ROS. Hot path: each period appends its sample to the window
+in progress; the window's rows are made at its end and the normal equations at the pick's end,
+by whole numpy columns, with the arithmetic of a row at a time (the same bits).
 """
 
 from __future__ import annotations
 
-from collections import deque
 import math
+
+import numpy as np
 
 from beatup_control.params import LearningParams
 
@@ -95,6 +98,8 @@ class ModelLearner:
                  params: LearningParams) -> None:
         self.given = (float(inertia), float(damping), float(stiffness))
         self._T = float(period)
+        self._window: list[tuple[float, float, float, float]] = []
+        """The samples of the window in progress: (θ, θ', applied, effort)."""
         self.params = params
         self.picks_learned = 0
         """Picks whose fit moved the estimate."""
@@ -113,9 +118,10 @@ class ModelLearner:
 
     @params.setter
     def params(self, params: LearningParams) -> None:
+        if self._window:
+            self._end_window()  # its rows so far, at the window length they were taken with
         self._params = params
         self._m = int(params.learning_window)
-        self._clear_window()
 
     def reset(self) -> None:
         """Forget everything learned: the estimate is the given values again."""
@@ -126,39 +132,52 @@ class ModelLearner:
         self._speed0 = math.nan
         self._frozen = True
 
-    def _clear_window(self) -> None:
-        m = self._m
-        self._th: deque[float] = deque(maxlen=m + 1)
-        self._om: deque[float] = deque(maxlen=m + 1)
-        self._area: deque[float] = deque(maxlen=m)  # trapezoid ∫θ dt of each period
-        self._imp: deque[float] = deque(maxlen=m)   # T u of each period
-        self._u_last = math.nan
-        self._theta_last = math.nan
+    def _end_window(self) -> None:
+        """Turn the window's samples into regression rows; the next sample starts a new one.
 
-    def _restart_window(self) -> None:
-        # _clear_window() without new deques (the hot path: every period outside the window)
-        if self._th:
-            self._th.clear()
-            self._om.clear()
-            self._area.clear()
-            self._imp.clear()
-            self._u_last = math.nan
-            self._theta_last = math.nan
+        The window holds ``(θ, θ', applied, effort)`` of each sample since it started; a
+        row ends at every sample ``j >= m``: ``(θ'[j] - θ'[j-m], θ[j] - θ[j-m], Σ area,
+        Σ T u)`` over the ``m`` periods before it, with ``area = T/2 (θ[i-1] + θ[i])`` and
+        ``u`` the torque of the period (the effort reported, else the command sent for it).
+        Each sum adds its ``m`` terms one by one from the oldest (``0.0 + a + b + ...``,
+        as the built-in ``sum`` of floats does before Python 3.12), by whole columns: the
+        rows of a window cost a few numpy operations at its end instead of a few µs each
+        period.
+        """
+        window = self._window
+        m = self._m
+        n = len(window)
+        if n > m:
+            th, om, applied, effort = np.array(window).T
+            T = self._T
+            area = 0.5 * T * (th[:-1] + th[1:])
+            reported = effort[1:]
+            imp = T * np.where(reported == reported, reported, applied[:-1])
+            rows = n - m
+            c = 0.0 + area[:rows]
+            y = 0.0 + imp[:rows]
+            for i in range(1, m):
+                c += area[i:i + rows]
+                y += imp[i:i + rows]
+            self._blocks.append((om[m:] - om[:-m], th[m:] - th[:-m], c, y))
+            self._row_count += rows
+        window.clear()
 
     def _clear_pick(self) -> None:
-        # The pick's regression rows (a, b, c, y): the normal equations are formed from them
-        # at the pick's end (:meth:`_normal_equations`).
-        self._rows: list[tuple[float, float, float, float]] = []
-        self._clear_window()
+        # The pick's regression rows, as column blocks (a, b, c, y), one block a window: the
+        # normal equations are formed from them at the pick's end (:meth:`_normal_equations`).
+        self._blocks: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        self._row_count = 0
+        self._window.clear()
 
     def lost(self) -> None:
         """States were lost: the window restarts and the pick's data is discarded."""
         self._frozen = True
-        self._clear_window()
+        self._end_window()
 
     def interrupt(self) -> None:
         """Start a new window: the free motion was interrupted (an impact, a state not taken)."""
-        self._clear_window()
+        self._end_window()
 
     def sample(self, theta: float, omega: float, applied: float, valid: bool,
                effort: float = math.nan) -> None:
@@ -168,52 +187,34 @@ class ModelLearner:
         that ended at this state was free motion (no impact in it, not near the fell, the
         controller running). ``effort``: the torque the loom reports it applied over the
         period that ended at this state [N·m], NaN when it reports none (the controller's
-        own command is then taken as applied).
+        own command is then taken as applied). The sample joins the window in progress (a
+        clean state starts one); its rows are made when the window ends
+        (:meth:`_end_window`).
         """
-        th = self._th
+        window = self._window
         if not valid:
-            if th:  # _restart_window(), inlined (every period outside the window)
-                self._restart_window()
+            if window:
+                self._end_window()
             return
-        om = self._om
-        if th:
-            u = self._u_last
-            if effort == effort:  # reported (not NaN)
-                if abs(effort - u) > EFFORT_TOLERANCE:
-                    # Not the controller's command: no row holds this period.
-                    self.periods_substituted += 1
-                    self._restart_window()
-                else:
-                    u = effort
-        if not th:  # a clean state: a window starts here
-            self._theta_last, self._u_last = theta, applied
-            th.append(theta)
-            om.append(omega)
-            return
-        T = self._T
-        area, imp = self._area, self._imp
-        area.append(0.5 * T * (self._theta_last + theta))
-        imp.append(T * u)
-        th.append(theta)
-        om.append(omega)
-        self._theta_last, self._u_last = theta, applied
-        if len(area) == self._m:  # (om[-1], th[-1]: omega, theta)
-            self._rows.append((omega - om[0], theta - th[0], sum(area), sum(imp)))
+        if effort == effort and window and abs(effort - window[-1][2]) > EFFORT_TOLERANCE:
+            # Not the controller's command: no row holds this period.
+            self.periods_substituted += 1
+            self._end_window()
+        window.append((theta, omega, applied, effort))
 
     def _normal_equations(self) -> list[float]:
-        """Return the 6 entries of the symmetric 3x3 and the right-hand side, of the rows."""
-        s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = 0.0
-        for a, b, c, y in self._rows:
-            s0 += a * a
-            s1 += a * b
-            s2 += a * c
-            s3 += b * b
-            s4 += b * c
-            s5 += c * c
-            s6 += a * y
-            s7 += b * y
-            s8 += c * y
-        return [s0, s1, s2, s3, s4, s5, s6, s7, s8]
+        """Return the 6 entries of the symmetric 3x3 and the right-hand side, of the rows.
+
+        Each entry is the sum over the pick's rows, in their order, added one by one from
+        0.0 (``np.add.accumulate`` is sequential).
+        """
+        a, b, c, y = (np.concatenate(col) for col in zip(*self._blocks))
+        products = np.empty((9, a.size + 1))
+        products[:, 0] = 0.0
+        for i, (u, v) in enumerate(((a, a), (a, b), (a, c), (b, b), (b, c), (c, c), (a, y),
+                                    (b, y), (c, y))):
+            np.multiply(u, v, out=products[i, 1:])
+        return np.add.accumulate(products, axis=1)[:, -1].tolist()
 
     def pick(self, pick: int, shaft_speed: float, running: bool) -> bool:
         """Follow the shaft; at a new pick, learn from the one that ended; True if moved."""
@@ -234,7 +235,8 @@ class ModelLearner:
         return False
 
     def _learn(self) -> bool:
-        if len(self._rows) < MIN_ROWS:
+        self._end_window()  # the window in progress holds rows of the pick too
+        if self._row_count < MIN_ROWS:
             self.picks_frozen += 1
             return False
         s = self._normal_equations()
