@@ -56,6 +56,7 @@ by whole numpy columns, with the arithmetic of a row at a time (the same bits).
 
 from __future__ import annotations
 
+from array import array
 import math
 
 import numpy as np
@@ -98,8 +99,8 @@ class ModelLearner:
                  params: LearningParams) -> None:
         self.given = (float(inertia), float(damping), float(stiffness))
         self._T = float(period)
-        self._window: list[tuple[float, float, float, float]] = []
-        """The samples of the window in progress: (θ, θ', applied, effort)."""
+        self._window = array('d')
+        """The samples of the window in progress, (θ, θ', applied, effort) each."""
         self.params = params
         self.picks_learned = 0
         """Picks whose fit moved the estimate."""
@@ -146,29 +147,29 @@ class ModelLearner:
         """
         window = self._window
         m = self._m
-        n = len(window)
-        if n > m:
-            th, om, applied, effort = np.array(window).T
+        n = len(window) // 4
+        if n > m and not self._frozen:  # (a frozen pick's rows are never used)
+            th, om, applied, effort = np.array(window).reshape(n, 4).T
             T = self._T
-            area = 0.5 * T * (th[:-1] + th[1:])
-            reported = effort[1:]
-            imp = T * np.where(reported == reported, reported, applied[:-1])
             rows = n - m
-            c = 0.0 + area[:rows]
-            y = 0.0 + imp[:rows]
+            terms = np.empty((n - 1, 2))  # each period's ∫θ dt and T u, side by side
+            np.multiply(0.5 * T, th[:-1] + th[1:], out=terms[:, 0])
+            reported = effort[1:]
+            np.multiply(T, np.where(reported == reported, reported, applied[:-1]),
+                        out=terms[:, 1])
+            sums = 0.0 + terms[:rows]
             for i in range(1, m):
-                c += area[i:i + rows]
-                y += imp[i:i + rows]
-            self._blocks.append((om[m:] - om[:-m], th[m:] - th[:-m], c, y))
+                sums += terms[i:i + rows]
+            self._blocks.append((om[m:] - om[:-m], th[m:] - th[:-m], sums[:, 0], sums[:, 1]))
             self._row_count += rows
-        window.clear()
+        del window[:]
 
     def _clear_pick(self) -> None:
         # The pick's regression rows, as column blocks (a, b, c, y), one block a window: the
         # normal equations are formed from them at the pick's end (:meth:`_normal_equations`).
         self._blocks: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         self._row_count = 0
-        self._window.clear()
+        del self._window[:]
 
     def lost(self) -> None:
         """States were lost: the window restarts and the pick's data is discarded."""
@@ -196,11 +197,11 @@ class ModelLearner:
             if window:
                 self._end_window()
             return
-        if effort == effort and window and abs(effort - window[-1][2]) > EFFORT_TOLERANCE:
-            # Not the controller's command: no row holds this period.
+        if effort == effort and window and abs(effort - window[-2]) > EFFORT_TOLERANCE:
+            # Not the controller's command (window[-2]: the last sample's): no row holds it.
             self.periods_substituted += 1
             self._end_window()
-        window.append((theta, omega, applied, effort))
+        window.extend((theta, omega, applied, effort))
 
     def _normal_equations(self) -> list[float]:
         """Return the 6 entries of the symmetric 3x3 and the right-hand side, of the rows.
