@@ -93,7 +93,7 @@ from typing import NamedTuple, Protocol
 from beatup_common.schema import ParameterError
 from beatup_control.design import Design, DesignReport, design
 from beatup_control.law import ControlLaw, held_feedforward
-from beatup_control.learning import SPEED_TOLERANCE, ModelLearner
+from beatup_control.learning import ModelLearner
 from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_control.profile import DrrdGenerator, NominalDrrd, RefPoint, Segment, nominal_drrd
 from beatup_sim.model import TWO_PI, BeaterParams, transition
@@ -196,6 +196,9 @@ class BeatupController:
         self._learning = learning if learning is not None else LearningParams()
         self._feedback = feedback
         self._angle_offset = feedback.position_offset
+        # (read every update: the mode's test and the impact detection's threshold)
+        self._closed_loop = feedback.mode == 'closed_loop'
+        self._detect = -feedback.impact_detection
         self._design: Design = design(beater, feedback)
         if shaft_speed is not None:
             nominal_drrd(profile, beater, shaft_speed)
@@ -349,6 +352,9 @@ class BeatupController:
         self._design = new
         self._feedback = feedback
         self._angle_offset = feedback.position_offset
+        # (read every update: the mode's test and the impact detection's threshold)
+        self._closed_loop = feedback.mode == 'closed_loop'
+        self._detect = -feedback.impact_detection
         self._law.swap(new)
         self._law.integral_limit = feedback.integral_limit
         if self._state == 'running':
@@ -509,7 +515,7 @@ class BeatupController:
                 if learner.pick(int(pick), shaft_speed, self._state == 'running'):
                     self._use_estimate()
             elif not learner._frozen and (self._state != 'running' or abs(
-                    shaft_speed - learner._speed0) > SPEED_TOLERANCE * abs(learner._speed0)):
+                    shaft_speed - learner._speed0) > learner._speed_band):
                 learner._frozen = True
         if effort == effort:  # reported (not NaN): the prior under the torque really applied
             law.take_applied(effort)
@@ -550,8 +556,7 @@ class BeatupController:
                 self._begin_stop(stamp, law)
                 replanned = True
                 flags |= _REPLANNED
-            elif self._feedback.mode == 'closed_loop' and (
-                    recorded or law.innovation < -self._feedback.impact_detection):
+            elif self._closed_loop and (recorded or law.innovation < self._detect):
                 # (the test _take_impact starts with, done here: most periods have no impact)
                 impact = self._take_impact(recorded, stamp, th, om, theta, omega)
                 if impact:
@@ -622,8 +627,13 @@ class BeatupController:
         if learner is not None:
             # The period that ended at this state was free motion: running, no impact taken,
             # away from the fell. law.applied is the torque held over the next period.
-            learner.sample(theta, omega, law.applied, state == 'running' and not (
-                flags & _IMPACT) and theta < self._fell_guard, effort)
+            if state == 'running' and not flags & _IMPACT and theta < self._fell_guard:
+                if effort != effort:  # ModelLearner.sample's common case, inlined: no effort
+                    learner._window.extend((theta, omega, law.applied, effort))
+                else:
+                    learner.sample(theta, omega, law.applied, True, effort)
+            elif learner._window:  # (an empty window stays empty)
+                learner.sample(theta, omega, law.applied, False, effort)
         torque = law.command(rp, rv, ff)
         if law.saturated:
             flags |= _SATURATED

@@ -131,6 +131,7 @@ class ModelLearner:
         self._clear_pick()
         self._pick = None
         self._speed0 = math.nan
+        self._speed_band = math.nan
         self._frozen = True
 
     def _end_window(self) -> None:
@@ -227,11 +228,12 @@ class ModelLearner:
                 self.picks_frozen += 1
             self._pick = pick
             self._speed0 = shaft_speed
+            self._speed_band = SPEED_TOLERANCE * abs(shaft_speed)  # (read every period)
             self._frozen = not running or shaft_speed <= 0.0
             self._clear_pick()
             return moved
         if not self._frozen and (not running or abs(shaft_speed - self._speed0)
-                                 > SPEED_TOLERANCE * abs(self._speed0)):
+                                 > self._speed_band):
             self._frozen = True
         return False
 
