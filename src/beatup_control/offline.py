@@ -20,9 +20,9 @@ This module imports nothing from ROS.
 
 from __future__ import annotations
 
+from array import array
 from collections.abc import Callable, Sequence
 import dataclasses
-from itertools import chain
 import math
 import time
 from typing import Any, Protocol
@@ -38,6 +38,10 @@ from beatup_sim.model import TWO_PI, BeaterParams, ImpactRecord, LoomModel, Shaf
 
 __all__ = ['Run', 'run', 'model_substeps', 'compare', 'markdown_table', 'SensorLike',
            'ROWS', 'format_value', 'assignments', 'run_record', 'SENSOR_NAMES']
+
+
+#: Values in a row of the loop (:class:`Run`'s arrays but the impacts and update times).
+_COLUMNS = 13
 
 
 class SensorLike(Protocol):
@@ -208,9 +212,11 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
                             shaft_speed=shaft.speed, learning=learning)
     ctrl.start()
     # One row a period (t, θ, θ', reference p/v, nominal p/v, torque, command, shaft angle
-    # and speed, flags): one append instead of one per column; columns split at the end.
-    rows: list[tuple[float, ...]] = []
-    row_ = rows.append
+    # and speed, flags, demand): one extend instead of one append per column, into a flat
+    # array of doubles (no object kept a period: no garbage collection over the rows, and a
+    # quarter of the memory); columns split at the end.
+    rows = array('d')
+    row_ = rows.extend
     ut: list[float] = []
     ut_ = ut.append
     impacts: list[ImpactRecord] = []
@@ -344,9 +350,7 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
                 if pick != shown:
                     shown = pick
                     progress(shown, picks)
-    # (np.fromiter over the flattened rows: a quarter of the time of np.array(rows))
-    a = np.fromiter(chain.from_iterable(rows), dtype=float,
-                    count=len(rows) * len(rows[0])).reshape(len(rows), -1).T.copy()
+    a = np.frombuffer(rows).reshape(-1, _COLUMNS).T.copy()
     return Run(a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10],
                a[11].astype(np.int64), a[12], impacts,
                np.asarray(ut) if time_updates else None, beater, shaft, profile, feedback,
