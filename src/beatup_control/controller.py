@@ -583,25 +583,24 @@ class BeatupController:
         else:
             # The last update evaluated t + T and t + 2T of its own stamp: reuse them when the
             # schedule has not changed since and the stamps are one period apart.
-            tracked = gen.tracked
             version = gen.version
             t1, t2 = stamp + T, stamp + self._T2
             c_version, c_t1, c_r1, c_t2, c_r2 = self._cache
             tol = self._tol
             same = c_version == version
-            r1 = c_r2 if same and abs(c_t2 - t1) < tol else tracked(t1)
+            r1 = c_r2 if same and abs(c_t2 - t1) < tol else gen.tracked(t1)
             tm = stamp + self._T15
             # tracked(tm) and tracked(t2) by one dispatch: the segment (or the point) that
             # answers for both; within its Ruckig part, Segment.at inlined (at_time).
             src = gen.tracked_source(tm, t2)
             if src is None:
-                pm = tracked(tm)[0]
-                r2 = tracked(t2)
+                pm = gen.tracked(tm)[0]
+                r2 = gen.tracked(t2)
             elif isinstance(src, Segment):
                 rk0 = src._rk_t0
                 dtm = tm - rk0
                 if dtm >= 0.0 and t2 < src._rk_t1:
-                    at_time = src.trajectory.at_time
+                    at_time = src.at_time
                     pm = at_time(dtm)[0][0]
                     p, v, a = at_time(t2 - rk0)
                     r2 = (p[0], v[0], a[0])
@@ -622,7 +621,7 @@ class BeatupController:
                 np_, nv, na = gen.nominal(stamp)
             else:
                 rp, rv, ra = ref = (c_r1 if same and abs(c_t1 - stamp) < tol
-                                    else tracked(stamp))
+                                    else gen.tracked(stamp))
                 np_, nv, na = ref if gen._override is None else gen.nominal(stamp)
         if learner is not None:
             # The period that ended at this state was free motion: running, no impact taken,

@@ -111,11 +111,13 @@ class Segment:
     """
 
     __slots__ = ('trajectory', 't0', 'duration', 't1', 'start', 'end', 'head', 'tail',
-                 '_rk_t0', '_rk_t1', '_tail_p0', 'before')
+                 '_rk_t0', '_rk_t1', '_tail_p0', 'before', 'at_time')
 
     def __init__(self, trajectory: Trajectory, t0: float, start: RefPoint, end: RefPoint,
                  head: float = 0.0, tail: float = 0.0) -> None:
         self.trajectory = trajectory
+        self.at_time = trajectory.at_time
+        """``trajectory.at_time``, bound once (the controller calls it twice a period)."""
         self.t0 = t0
         self.head = head
         self.tail = tail
@@ -152,7 +154,7 @@ class Segment:
                 return _tuple_new(RefPoint, (start.position + v * (t - self.t0), v, 0.0))
             before = self.before
             return start if before is None or t == self.t0 else before.at(t)
-        p, v, a = self.trajectory.at_time(dt)
+        p, v, a = self.at_time(dt)
         return _tuple_new(RefPoint, (p[0], v[0], a[0]))  # RefPoint(...) without its __new__
 
 
@@ -338,10 +340,10 @@ class DrrdGenerator:
     """
 
     def __init__(self, profile: ProfileParams, beater: BeaterParams, period: float) -> None:
-        self._profile = profile
+        self._period = period
+        self._take_limits(profile)
         self._next_profile: ProfileParams | None = None
         self._beater = beater
-        self._period = period
         self._planner = _Planner(profile)
         self._stage = _IDLE
         self._pick = 0
@@ -430,9 +432,16 @@ class DrrdGenerator:
         self.version += 1
         self._stage = _IDLE
 
+    def _take_limits(self, profile: ProfileParams) -> None:
+        self._profile = profile
+        # (read every period by advance(), formed once)
+        self._min_speed = profile.min_shaft_speed
+        self._relock = profile.relock_tolerance
+        self._guard = 5.0 * self._period  # no re-lock this close to a window's end
+
     def _apply_profile(self) -> None:
         if self._next_profile is not None:
-            self._profile = self._next_profile
+            self._take_limits(self._next_profile)
             self._planner.set_limits(self._profile)
             self._next_profile = None
             self._join_hint = (0.0, 0.0)
@@ -519,7 +528,7 @@ class DrrdGenerator:
                 # (after a settling segment: the shaft angle at its end, at this speed)
                 ahead = max(0.0, self._settle_until - t) * max(shaft_speed, 0.0)
                 self._choose_pick(shaft_angle + ahead)
-            if shaft_speed < self._profile.min_shaft_speed:
+            if shaft_speed < self._min_speed:
                 return False
             a_r0, a_r1, a_ret = self._angles
             t_r0 = t + (a_r0 - shaft_angle) / shaft_speed
@@ -532,11 +541,11 @@ class DrrdGenerator:
             assert rise is not None
             if t >= rise.t1:
                 self._stage = _RETURN
-            elif (shaft_speed >= self._profile.min_shaft_speed and t > rise.t0
-                  and t < rise.t1 - rise.tail - 5.0 * self._period):
+            elif (shaft_speed >= self._min_speed and t > rise.t0
+                  and t < rise.t1 - rise.tail - self._guard):
                 predicted = t + (self._angles[1] - shaft_angle) / shaft_speed
                 # (_drifted's first test inlined: most periods have not drifted)
-                if (not abs(predicted - rise.t1) <= self._profile.relock_tolerance
+                if (not abs(predicted - rise.t1) <= self._relock
                         and self._drifted(predicted, rise.t1, t, rise.duration)):
                     late = self._relock_rise(t, predicted, shaft_speed)
         if self._stage == _RETURN:
@@ -544,10 +553,10 @@ class DrrdGenerator:
             assert ret is not None
             if t >= ret.t1 and self._override is None:
                 self._next_pick(ret.end)
-            elif (shaft_speed >= self._profile.min_shaft_speed and t < ret.t1
-                  and t + self._period > ret.t0 + ret.head):
+            elif (shaft_speed >= self._min_speed and t < ret.t1
+                  and t + self._period > ret._rk_t0):  # (_rk_t0: t0 + head)
                 predicted = t + (self._angles[2] - shaft_angle) / shaft_speed
-                if (not abs(predicted - ret.t1) <= self._profile.relock_tolerance
+                if (not abs(predicted - ret.t1) <= self._relock
                         and self._drifted(predicted, ret.t1, t, ret.duration)):
                     late = self._relock_return(t, predicted)
         if late:

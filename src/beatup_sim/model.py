@@ -357,12 +357,14 @@ class LoomModel:
         shaft = self.shaft
         target = shaft._target
         steady = shaft.speed == target  # the shaft at its set speed stays there
+        turn = target * dt  # (the products with the held torque and the set speed, formed once)
         p11, p12, p21, p22, g1, g2 = self._step
+        gu1, gu2 = g1 * u, g2 * u
         fell, fell_limit = self._fell, self._fell_limit
         theta, omega = self.theta, self.omega
         angle, time = shaft.angle, self.time
         for i in range(n):
-            th1 = p11 * theta + p12 * omega + g1 * u
+            th1 = p11 * theta + p12 * omega + gu1
             if th1 > fell_limit:
                 # This step crosses the fell: the rest one by one, as step() makes them.
                 self.theta, self.omega, self.time = theta, omega, time
@@ -377,12 +379,12 @@ class LoomModel:
                 for _ in range(n - i - 1):
                     impacts += self.step(torque)
                 return impacts
-            om1 = p21 * theta + p22 * omega + g2 * u
+            om1 = p21 * theta + p22 * omega + gu2
             if th1 > fell:  # within tolerance: rest on the fell
                 th1, om1 = fell, min(om1, 0.0)
             theta, omega = th1, om1
             if steady:
-                angle += target * dt
+                angle += turn
             else:
                 shaft.advance(dt)
             time += dt
