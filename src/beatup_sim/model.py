@@ -17,6 +17,7 @@ Nothing here imports ROS; time and step length are arguments, never read from a 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 import dataclasses
 import math
 from typing import NamedTuple
@@ -160,6 +161,45 @@ def transition(inertia: float, damping: float, stiffness: float, h: float) -> Tr
     g1 = (a22 * p12 - (p22 - 1.0)) * b / det
     g2 = (-a21 * p12) * b / det
     return Transition(p11, p12, p21, p22, g1, g2)
+
+
+def _free_angle(inertia: float, damping: float, stiffness: float
+                ) -> Callable[[float, float, float, float], float]:
+    """Return ``angle(h, theta, omega, u)``: θ after ``h`` seconds, ``Φ11 θ + Φ12 θ' + Γ1 u``.
+
+    The first row of :func:`transition` by the same operations (the same bits), with what does
+    not depend on ``h`` formed once: the fell-crossing bisection evaluates it ~50 times an
+    impact.
+    """
+    a21 = -stiffness / inertia
+    a22 = -damping / inertia
+    s = 0.5 * a22
+    q2 = s * s + a21
+    m22 = a22 - s
+    det = -a21
+    b = 1.0 / inertia
+    exp = math.exp
+    if q2 < 0.0:
+        w = math.sqrt(-q2)
+        cos, sin = math.cos, math.sin
+    elif q2 > 0.0:
+        w = math.sqrt(q2)
+        cos, sin = math.cosh, math.sinh
+    else:
+        w = 0.0
+
+    def angle(h: float, theta: float, omega: float, u: float) -> float:
+        if w:
+            c_ = cos(w * h)
+            s_ = sin(w * h) / w
+        else:
+            c_, s_ = 1.0, h
+        e = exp(s * h)
+        p12 = e * s_
+        g1 = (a22 * p12 - (e * (c_ + m22 * s_) - 1.0)) * b / det
+        return e * (c_ - s * s_) * theta + p12 * omega + g1 * u
+
+    return angle
 
 
 def paper_velocity_jump(params: BeaterParams, tau: float, shaft_speed: float) -> float:
@@ -450,13 +490,13 @@ class LoomModel:
         fell = p.fell_position
         if theta >= fell:
             return 0.0
+        angle = _free_angle(p.inertia, p.damping, p.shaft_stiffness)
         lo, hi = 0.0, h
         for _ in range(200):
             mid = 0.5 * (lo + hi)
-            if mid in (lo, hi):
+            if mid == lo or mid == hi:
                 break
-            tr = transition(p.inertia, p.damping, p.shaft_stiffness, mid)
-            if tr.p11 * theta + tr.p12 * omega + tr.g1 * u >= fell:
+            if angle(mid, theta, omega, u) >= fell:
                 hi = mid
             else:
                 lo = mid
