@@ -514,8 +514,9 @@ class BeatupController:
             if pick != learner._pick:
                 if learner.pick(int(pick), shaft_speed, self._state == 'running'):
                     self._use_estimate()
-            elif not learner._frozen and (self._state != 'running' or abs(
-                    shaft_speed - learner._speed0) > learner._speed_band):
+            elif not learner._frozen and (self._state != 'running' or (
+                    shaft_speed != learner._speed0  # (steady: the common case, no abs)
+                    and abs(shaft_speed - learner._speed0) > learner._speed_band)):
                 learner._frozen = True
         if effort == effort:  # reported (not NaN): the prior under the torque really applied
             law.take_applied(effort)
