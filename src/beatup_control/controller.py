@@ -629,7 +629,7 @@ class BeatupController:
             # away from the fell. law.applied is the torque held over the next period.
             if state == 'running' and not flags & _IMPACT and theta < self._fell_guard:
                 if effort != effort:  # ModelLearner.sample's common case, inlined: no effort
-                    learner._window.extend((theta, omega, law.applied, effort))
+                    learner._window.fromlist([theta, omega, law.applied, effort])
                 else:
                     learner.sample(theta, omega, law.applied, True, effort)
             elif learner._window:  # (an empty window stays empty)

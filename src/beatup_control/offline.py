@@ -212,11 +212,11 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
                             shaft_speed=shaft.speed, learning=learning)
     ctrl.start()
     # One row a period (t, θ, θ', reference p/v, nominal p/v, torque, command, shaft angle
-    # and speed, flags, demand): one extend instead of one append per column, into a flat
-    # array of doubles (no object kept a period: no garbage collection over the rows, and a
-    # quarter of the memory); columns split at the end.
+    # and speed, flags, demand) into one flat array of doubles: no object kept a period (no
+    # garbage collection over the rows, a quarter of the memory of a list of tuples), and
+    # fromlist takes a list in half the time extend takes a tuple. Columns split at the end.
     rows = array('d')
-    row_ = rows.extend
+    row_ = rows.fromlist
     ut: list[float] = []
     ut_ = ut.append
     impacts: list[ImpactRecord] = []
@@ -262,8 +262,8 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
             else:
                 cmd = update(stamp, theta, omega, angle, speed)
             torque, rp, rv, _, _, np_, nv, _, flags, demand = cmd
-            row_((stamp, theta, omega, rp, rv, np_, nv, held, torque, angle, speed, flags,
-                  demand))
+            row_([stamp, theta, omega, rp, rv, np_, nv, held, torque, angle, speed, flags,
+                  demand])
             if angle // TWO_PI >= picks:  # shaft_.pick, inlined
                 break  # this first sample of pick `picks` completes the last pick
             records = steps_held(held, substeps)
@@ -319,8 +319,8 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
                 applied = brake_torque(model.omega, safe_torque, safe_damping, limit)
             else:
                 applied = held
-            row_((stamp, true_theta, true_omega, rp, rv, np_, nv, applied, torque, angle, speed,
-                  flags, demand))
+            row_([stamp, true_theta, true_omega, rp, rv, np_, nv, applied, torque, angle, speed,
+                  flags, demand])
             if shaft_.angle // TWO_PI >= picks:  # shaft_.pick, inlined
                 break  # this first sample of pick `picks` completes the last pick
             if held is None:
