@@ -330,3 +330,56 @@ def test_switching_learning_off_is_bumpless():
     assert step == pytest.approx(abs(on.command[k] - on.command[k - 1]), abs=1e-9)
     # (not a run that never differs: the rise after the switch is driven on the given J)
     assert np.abs(off.command[k:] - on.command[k:]).max() > 0.1
+
+
+def test_the_rows_made_by_columns_are_the_row_by_row_sums_bit_for_bit():
+    """The window's rows, made at its end by numpy columns, equal a row a sample by deques.
+
+    The reference is the definition in the module docstring taken one sample at a time (the
+    learner before its rows were made by columns): ``m`` periods a row, each sum added from
+    its oldest term, the windows broken by invalid samples and by a reported torque that is
+    not the command; the normal equations summed row by row in their order. Exact equality.
+    """
+    from collections import deque
+
+    from beatup_control.learning import EFFORT_TOLERANCE
+
+    m = 10
+    learner = ModelLearner(J0, NOMINAL.damping, NOMINAL.shaft_stiffness, T,
+                           LearningParams(learning_window=m))
+    learner.pick(0, 31.4, True)
+    rows, th, om = [], deque(maxlen=m + 1), deque(maxlen=m + 1)
+    area, imp = deque(maxlen=m), deque(maxlen=m)
+    u_last = theta_last = math.nan
+    for k, (theta, omega, applied) in enumerate(free_motion(NOMINAL, picks=2)):
+        valid = k % 97 not in (40, 41)  # two windows broken twice
+        effort = math.nan
+        if k % 5 == 0:
+            effort = u_last + (0.5 if k % 145 == 0 else 1e-6)  # reported: as sent, or not
+        learner.sample(theta, omega, applied, valid, effort)
+        if not valid:
+            th.clear(), om.clear(), area.clear(), imp.clear()
+            continue
+        u = u_last
+        if th and effort == effort:
+            if abs(effort - u) > EFFORT_TOLERANCE:
+                th.clear(), om.clear(), area.clear(), imp.clear()
+            else:
+                u = effort
+        if th:
+            area.append(0.5 * T * (theta_last + theta))
+            imp.append(T * u)
+        th.append(theta)
+        om.append(omega)
+        theta_last, u_last = theta, applied
+        if len(area) == m:
+            rows.append((omega - om[0], theta - th[0], sum(area), sum(imp)))
+    learner._end_window()
+    assert learner._row_count == len(rows) > 300
+    assert learner.periods_substituted > 0
+    s = [0.0] * 9
+    for a, b, c, y in rows:
+        for i, (p, q) in enumerate(((a, a), (a, b), (a, c), (b, b), (b, c), (c, c), (a, y),
+                                    (b, y), (c, y))):
+            s[i] += p * q
+    assert learner._normal_equations() == s
