@@ -93,7 +93,7 @@ from typing import NamedTuple, Protocol
 from beatup_common.schema import ParameterError
 from beatup_control.design import Design, DesignReport, design
 from beatup_control.law import NIS_LIMIT, ControlLaw, held_feedforward
-from beatup_control.learning import SPEED_TOLERANCE, ModelLearner
+from beatup_control.learning import ModelLearner
 from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_control.profile import DrrdGenerator, NominalDrrd, RefPoint, Segment, nominal_drrd
 from beatup_sim.model import TWO_PI, BeaterParams, transition
@@ -196,6 +196,9 @@ class BeatupController:
         self._learning = learning if learning is not None else LearningParams()
         self._feedback = feedback
         self._angle_offset = feedback.position_offset
+        # (read every update: the mode's test and the impact detection's threshold)
+        self._closed_loop = feedback.mode == 'closed_loop'
+        self._detect = -feedback.impact_detection
         self._design: Design = design(beater, feedback)
         if shaft_speed is not None:
             nominal_drrd(profile, beater, shaft_speed)
@@ -355,6 +358,9 @@ class BeatupController:
         self._design = new
         self._feedback = feedback
         self._angle_offset = feedback.position_offset
+        # (read every update: the mode's test and the impact detection's threshold)
+        self._closed_loop = feedback.mode == 'closed_loop'
+        self._detect = -feedback.impact_detection
         self._law.swap(new)
         self._law.integral_limit = feedback.integral_limit
         if not feedback.process_noise_estimate:
@@ -516,8 +522,9 @@ class BeatupController:
             if pick != learner._pick:
                 if learner.pick(int(pick), shaft_speed, self._state == 'running'):
                     self._use_estimate()
-            elif not learner._frozen and (self._state != 'running' or abs(
-                    shaft_speed - learner._speed0) > SPEED_TOLERANCE * abs(learner._speed0)):
+            elif not learner._frozen and (self._state != 'running' or (
+                    shaft_speed != learner._speed0  # (steady: the common case, no abs)
+                    and abs(shaft_speed - learner._speed0) > learner._speed_band)):
                 learner._frozen = True
         if effort == effort:  # reported (not NaN): the prior under the torque really applied
             law.take_applied(effort)
@@ -558,8 +565,7 @@ class BeatupController:
                 self._begin_stop(stamp, law)
                 replanned = True
                 flags |= _REPLANNED
-            elif self._feedback.mode == 'closed_loop' and (
-                    recorded or law.innovation < -self._feedback.impact_detection):
+            elif self._closed_loop and (recorded or law.innovation < self._detect):
                 # (the test _take_impact starts with, done here: most periods have no impact)
                 impact = self._take_impact(recorded, stamp, th, om, theta, omega)
                 if impact:
@@ -586,25 +592,24 @@ class BeatupController:
         else:
             # The last update evaluated t + T and t + 2T of its own stamp: reuse them when the
             # schedule has not changed since and the stamps are one period apart.
-            tracked = gen.tracked
             version = gen.version
             t1, t2 = stamp + T, stamp + self._T2
             c_version, c_t1, c_r1, c_t2, c_r2 = self._cache
             tol = self._tol
             same = c_version == version
-            r1 = c_r2 if same and abs(c_t2 - t1) < tol else tracked(t1)
+            r1 = c_r2 if same and abs(c_t2 - t1) < tol else gen.tracked(t1)
             tm = stamp + self._T15
             # tracked(tm) and tracked(t2) by one dispatch: the segment (or the point) that
             # answers for both; within its Ruckig part, Segment.at inlined (at_time).
             src = gen.tracked_source(tm, t2)
             if src is None:
-                pm = tracked(tm)[0]
-                r2 = tracked(t2)
+                pm = gen.tracked(tm)[0]
+                r2 = gen.tracked(t2)
             elif isinstance(src, Segment):
                 rk0 = src._rk_t0
                 dtm = tm - rk0
                 if dtm >= 0.0 and t2 < src._rk_t1:
-                    at_time = src.trajectory.at_time
+                    at_time = src.at_time
                     pm = at_time(dtm)[0][0]
                     p, v, a = at_time(t2 - rk0)
                     r2 = (p[0], v[0], a[0])
@@ -625,13 +630,18 @@ class BeatupController:
                 np_, nv, na = gen.nominal(stamp)
             else:
                 rp, rv, ra = ref = (c_r1 if same and abs(c_t1 - stamp) < tol
-                                    else tracked(stamp))
+                                    else gen.tracked(stamp))
                 np_, nv, na = ref if gen._override is None else gen.nominal(stamp)
         if learner is not None:
             # The period that ended at this state was free motion: running, no impact taken,
             # away from the fell. law.applied is the torque held over the next period.
-            learner.sample(theta, omega, law.applied, state == 'running' and not (
-                flags & _IMPACT) and theta < self._fell_guard, effort)
+            if state == 'running' and not flags & _IMPACT and theta < self._fell_guard:
+                if effort != effort:  # ModelLearner.sample's common case, inlined: no effort
+                    learner._window.fromlist([theta, omega, law.applied, effort])
+                else:
+                    learner.sample(theta, omega, law.applied, True, effort)
+            elif learner._window:  # (an empty window stays empty)
+                learner.sample(theta, omega, law.applied, False, effort)
         if law._tv and learner is not None and self._feedback.process_noise_estimate:
             # The unmodelled torque over the period to the next state: what the learned
             # model's uncertainty leaves of the reference's motion, over the floor.
