@@ -87,6 +87,22 @@ def test_runs_are_deterministic():
     assert a.impacts == b.impacts
 
 
+@pytest.mark.parametrize('ppm, run_up', [(300.0, 0.0), (600.0, 1.0)])
+def test_the_plain_loop_is_the_general_loop_without_its_branches(ppm, run_up):
+    # run() takes a copy of its loop without hook, sensor, losses, forecast and timing (the
+    # speed of the common case); a hook that does nothing sends the same run down the
+    # general loop, which must give the same run bit for bit.
+    shaft = ShaftParams(picks_per_minute=ppm, run_up_time=run_up)
+    plain = run(shaft=shaft, picks=8)
+    general = run(shaft=shaft, picks=8, hook=lambda k, ctrl, model: None)
+    for field in ('t', 'theta', 'omega', 'reference_position', 'reference_velocity',
+                  'nominal_position', 'nominal_velocity', 'torque', 'command', 'shaft_angle',
+                  'shaft_speed', 'flags', 'demand'):
+        np.testing.assert_array_equal(getattr(plain, field), getattr(general, field), field)
+    assert plain.impacts == general.impacts and plain.counters == general.counters
+    assert plain.learning == general.learning
+
+
 def test_table_and_cli(capsys):
     shaft = ShaftParams(picks_per_minute=600.0)
     runs = {'600 ppm': {'closed_loop': run(BEATER, shaft, picks=12)}}

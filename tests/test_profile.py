@@ -293,4 +293,7 @@ def test_tracked_source_answers_as_tracked_over_its_interval():
             continue
         for x in (ta, tb):
             assert (src.at(x) if hasattr(src, 'at') else src) == gen.tracked(x), (k, x)
+        if hasattr(src, 'at_two'):  # both instants in one call: the same numbers
+            pa, rb = src.at_two(ta, tb)
+            assert (pa, tuple(rb)) == (src.at(ta)[0], tuple(src.at(tb))), k
     assert {'Segment', 'RefPoint'} <= kinds

@@ -28,7 +28,7 @@ from beatup_common.schema import param
 __all__ = ['MCL_CURRENT', 'MCL_FUTURE', 'MAX_PRIORITY', 'MAX_CPU', 'RealtimeRequest', 'Outcome',
            'Syscalls', 'thread_priority_param', 'cpu_affinity_param', 'lock_memory_param',
            'threads', 'apply', 'fifo_permitted', 'current', 'TOOL_NICE', 'add_nice_argument',
-           'yield_cpu']
+           'yield_cpu', 'idle_thread']
 
 MCL_CURRENT, MCL_FUTURE = 1, 2  # <sys/mman.h> on Linux
 
@@ -210,6 +210,18 @@ def yield_cpu(increment: int) -> str | None:
         except OSError as err:  # pragma: no cover - not seen on Linux for an increase
             return f'niceness not raised: {err.strerror}'
     return None
+
+
+def idle_thread() -> None:
+    """Put the calling thread at SCHED_IDLE (else at nice 19); what it starts inherits it.
+
+    SCHED_IDLE is below every nice level: such a thread runs only on a core no other thread
+    wants. Any process may lower itself so; nothing needs privileges here.
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # this thread only
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        os.nice(19)
 
 
 def fifo_permitted(priority: int = 1) -> bool:

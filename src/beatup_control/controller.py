@@ -194,11 +194,7 @@ class BeatupController:
                  ) -> None:
         self._beater = beater
         self._learning = learning if learning is not None else LearningParams()
-        self._feedback = feedback
-        self._angle_offset = feedback.position_offset
-        # (read every update: the mode's test and the impact detection's threshold)
-        self._closed_loop = feedback.mode == 'closed_loop'
-        self._detect = -feedback.impact_detection
+        self._take_feedback(feedback)
         self._design: Design = design(beater, feedback)
         if shaft_speed is not None:
             nominal_drrd(profile, beater, shaft_speed)
@@ -245,7 +241,7 @@ class BeatupController:
         self._learner = (ModelLearner(b.inertia, b.damping, b.shaft_stiffness, self._period,
                                       self._learning) if self._learning.learning else None)
         self._fell_guard = self._fell - self._learning.learning_fell_margin
-        self._law.process_noise = None
+        self._law.assume_process_noise(None)
 
     @property
     def process_noise(self) -> float:
@@ -354,17 +350,21 @@ class BeatupController:
         self._install(new, feedback)
         return new.report
 
-    def _install(self, new: Design, feedback: FeedbackParams) -> None:
-        self._design = new
+    def _take_feedback(self, feedback: FeedbackParams) -> None:
         self._feedback = feedback
+        # Read every update: the sensor's half count, the mode's test and the impact
+        # detection's threshold.
         self._angle_offset = feedback.position_offset
-        # (read every update: the mode's test and the impact detection's threshold)
         self._closed_loop = feedback.mode == 'closed_loop'
         self._detect = -feedback.impact_detection
+
+    def _install(self, new: Design, feedback: FeedbackParams) -> None:
+        self._design = new
+        self._take_feedback(feedback)
         self._law.swap(new)
         self._law.integral_limit = feedback.integral_limit
         if not feedback.process_noise_estimate:
-            self._law.process_noise = None
+            self._law.assume_process_noise(None)
         if self._state == 'running':
             self._law.mode = feedback.mode
         self._redesigned = True
@@ -600,22 +600,13 @@ class BeatupController:
             r1 = c_r2 if same and abs(c_t2 - t1) < tol else gen.tracked(t1)
             tm = stamp + self._T15
             # tracked(tm) and tracked(t2) by one dispatch: the segment (or the point) that
-            # answers for both; within its Ruckig part, Segment.at inlined (at_time).
+            # answers for both.
             src = gen.tracked_source(tm, t2)
             if src is None:
                 pm = gen.tracked(tm)[0]
                 r2 = gen.tracked(t2)
             elif isinstance(src, Segment):
-                rk0 = src._rk_t0
-                dtm = tm - rk0
-                if dtm >= 0.0 and t2 < src._rk_t1:
-                    at_time = src.at_time
-                    pm = at_time(dtm)[0][0]
-                    p, v, a = at_time(t2 - rk0)
-                    r2 = (p[0], v[0], a[0])
-                else:
-                    pm = src.at(tm)[0]
-                    r2 = src.at(t2)
+                pm, r2 = src.at_two(tm, t2)
             else:
                 pm = src[0]
                 r2 = src
@@ -653,7 +644,7 @@ class BeatupController:
             if law.nis > NIS_LIMIT:
                 law.alarms += 1
                 q2 = high
-            law._q2 = q2 if q2 < high else high
+            law.assume_process_noise(q2 if q2 < high else high)
         torque = law.command(rp, rv, ff)
         if law.saturated:
             flags |= _SATURATED

@@ -98,7 +98,7 @@ class ControlLaw:
         'theta_hat', 'omega_hat', 'prior_theta', 'prior_omega', 'integral', 'feedback_prev',
         'applied', 'saturated', 'clamped', 'innovation', '_old', '_started', 'demand', '_model',
         'prior_torque', 'substituted', '_kq_step', '_tv', '_r1', '_r2', '_q2', '_q2_given',
-        '_q2_est', 'nis', 'alarms',
+        'nis', 'alarms',
         'covariance', 'prior_covariance')
 
     def __init__(self, design: Design, torque_limit: float, integral_limit: float,
@@ -109,7 +109,6 @@ class ControlLaw:
         self._model: tuple[float, float, float, float, float, float] | None = None
         self._old: tuple[float, float, float, float, float, float] | None = None
         self.mode = mode
-        self._q2_est: float | None = None
         self.covariance = (0.0, 0.0, 0.0)
         """A-posteriori covariance ``(P_θθ, P_θω, P_ωω)`` of the estimate (time-varying gain)."""
         self.prior_covariance = (0.0, 0.0, 0.0)
@@ -167,7 +166,7 @@ class ControlLaw:
             self._q2_given = fb.process_noise**2
         else:
             self._r1 = self._r2 = self._q2_given = 0.0
-        self._q2 = self._q2_given if self._q2_est is None else self._q2_est
+        self._q2 = self._q2_given
 
     def set_model(self, model: tuple[float, float, float, float, float, float] | None
                   ) -> None:
@@ -194,11 +193,12 @@ class ControlLaw:
         """Unmodelled torque the time-varying filter assumes per period [N·m] (std)."""
         return self._q2 ** 0.5
 
-    @process_noise.setter
-    def process_noise(self, value: float | None) -> None:
-        # None: the design's process_noise again.
-        self._q2_est = None if value is None else float(value) ** 2
-        self._q2 = self._q2_given if self._q2_est is None else self._q2_est
+    def assume_process_noise(self, variance: float | None) -> None:
+        """Take the unmodelled torque's variance [N²·m²] for the next periods.
+
+        None: the design's ``process_noise`` again (also what a swap of the design sets).
+        """
+        self._q2 = self._q2_given if variance is None else variance
 
     @property
     def design(self) -> Design:
@@ -246,11 +246,6 @@ class ControlLaw:
     def swap(self, design: Design) -> None:
         """Install ``design`` bumplessly at the next period (see the module docstring)."""
         self._pending = design
-
-    def set_estimate(self, theta: float, omega: float) -> None:
-        """Overwrite the current estimate (after an impact the velocity has jumped)."""
-        self.theta_hat = theta
-        self.omega_hat = omega
 
     def restart_estimate(self, theta: float, omega: float) -> None:
         """Restart the estimate from the measured state (after an impact).

@@ -157,6 +157,22 @@ class Segment:
         p, v, a = self.at_time(dt)
         return _tuple_new(RefPoint, (p[0], v[0], a[0]))  # RefPoint(...) without its __new__
 
+    def at_two(self, ta: float, tb: float) -> tuple[float, RefPoint | tuple[float, float, float]]:
+        """Return the position at ``ta`` and the point at ``tb`` (``ta <= tb``) in one call.
+
+        ``(at(ta).position, at(tb))``, the same numbers; both inside the Ruckig part (the
+        common case: the controller's mid-period and end-of-period reference) without the
+        dispatch of :meth:`at`.
+        """
+        rk0 = self._rk_t0
+        dta = ta - rk0
+        if dta >= 0.0 and tb < self._rk_t1:
+            at_time = self.at_time
+            pa = at_time(dta)[0][0]
+            p, v, a = at_time(tb - rk0)
+            return pa, (p[0], v[0], a[0])
+        return self.at(ta)[0], self.at(tb)
+
 
 class _Planner:
     """One-DoF offline Ruckig with a reused input parameter (no per-call allocation)."""

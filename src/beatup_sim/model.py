@@ -334,7 +334,7 @@ class LoomModel:
         """Return ``torque`` clipped to ``±torque_limit``; NaN or inf raise ValueError."""
         if not math.isfinite(torque):
             raise ValueError(f'torque {torque!r} N*m is not finite; it never enters the state')
-        limit = self._beater.torque_limit
+        limit = self._limit
         return limit if torque > limit else -limit if torque < -limit else torque
 
     def step(self, torque: float) -> list[ImpactRecord]:
@@ -387,12 +387,7 @@ class LoomModel:
             for _ in range(n):
                 out += self.step(torque)
             return out
-        torque = float(torque)
-        if not math.isfinite(torque):
-            raise ValueError(f'torque {torque!r} N*m is not finite; it never enters the state')
-        limit = self._limit
-        u = limit if torque > limit else -limit if torque < -limit else torque
-        self.applied_torque = u
+        u = self.applied_torque = self.saturate(float(torque))  # (once for the n steps)
         dt = self.dt
         shaft = self.shaft
         target = shaft._target

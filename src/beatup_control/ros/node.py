@@ -66,7 +66,6 @@ from __future__ import annotations
 import atexit
 from collections import deque
 import math
-import os
 import sys
 import time
 from typing import Any
@@ -89,6 +88,7 @@ from beatup_common.interfaces import (
     REFERENCE,
     decode_impact,
 )
+from beatup_common.realtime import idle_thread
 from beatup_common.ros.executors import run_node
 from beatup_common.ros.messages import (
     STALE,
@@ -144,7 +144,7 @@ def _design_pool() -> Any:
         _start_idle_forkserver()
         _POOL = concurrent.futures.ProcessPoolExecutor(
             max_workers=1, mp_context=multiprocessing.get_context('forkserver'),
-            initializer=_idle_worker)
+            initializer=idle_thread)  # (a fork server started elsewhere: idle all the same)
         atexit.register(_POOL.shutdown, wait=True, cancel_futures=True)
     return _POOL
 
@@ -162,27 +162,12 @@ def _start_idle_forkserver() -> None:
     import threading
 
     def start() -> None:
-        try:
-            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # this thread only
-        except (AttributeError, OSError):  # pragma: no cover - not Linux
-            pass
+        idle_thread()
         multiprocessing.forkserver.ensure_running()
 
     thread = threading.Thread(target=start, name='forkserver-start')
     thread.start()
     thread.join()
-
-
-def _idle_worker() -> None:
-    """Run the worker process at SCHED_IDLE (any process may; else at nice 19).
-
-    SCHED_IDLE is below every nice level: the worker runs only on a core no other process
-    wants, so a live re-design never takes a core from the loom or the controller.
-    """
-    try:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    except (AttributeError, OSError):  # pragma: no cover - not Linux
-        os.nice(19)
 
 
 def _design_in_worker(beater: BeaterParams, feedback: FeedbackParams) -> tuple[bool, Any]:

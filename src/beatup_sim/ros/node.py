@@ -337,6 +337,13 @@ class LoomSimNode(Node):
         lag = due - self._j
         if lag <= 0:
             return
+        if self._start_on_command and not self.watchdog.fed:
+            # Not yet enabled: the loom stands still; time passes, no step (nor watchdog).
+            self._j += lag
+            self._publish_state()
+            self._last_step_wall_ns = time.monotonic_ns()
+            self._period_done()
+            return
         if self._k == 0 and lag > 1:
             # First tick: the executor started spinning after construction. Start the
             # timeline now instead of catching up on periods no one was spinning for.
@@ -349,13 +356,6 @@ class LoomSimNode(Node):
             quiet = lag - 1
             self.skipped_periods += quiet
         watchdog = self.watchdog
-        if self._start_on_command and not watchdog.fed:
-            # Not yet enabled: the loom stands still; time passes, no step (nor watchdog).
-            self._j += lag
-            self._publish_state()
-            self._last_step_wall_ns = time.monotonic_ns()
-            self._period_done()
-            return
         for n in range(lag):
             start_ns = self._stamp_ns()
             now = self._stamp_base_ns + offset_ns(self._j + 1, self._period)
