@@ -84,7 +84,7 @@ def _client(domain: int, seconds: float, retune_every: float, ready: threading.E
         next_call = time.monotonic() + retune_every
         value = 4e6
         while time.monotonic() < end:
-            ex.spin_once(timeout_sec=0.01)
+            ex.spin_once(timeout_sec=max(0.0, min(next_call, end) - time.monotonic()))
             if time.monotonic() >= next_call:
                 next_call += retune_every
                 req = SetParameters.Request(parameters=[ParameterMsg(
@@ -93,8 +93,9 @@ def _client(domain: int, seconds: float, retune_every: float, ready: threading.E
                 value = 2e6 if value == 4e6 else 4e6
                 t0 = time.monotonic_ns()
                 future = client.call_async(req)
-                while not future.done() and time.monotonic() < end + 5:
-                    ex.spin_once(timeout_sec=0.001)
+                # Waits on the wait set, as `ros2 param set` does (a 1 ms polling loop here
+                # would load the machine during exactly the periods being classed).
+                ex.spin_until_future_complete(future, timeout_sec=end + 5 - time.monotonic())
                 t1 = time.monotonic_ns()
                 ok = bool(future.done() and future.result().results[0].successful)
                 out['retunes'].append((t0, t1, ok))
@@ -156,13 +157,21 @@ def measure(label: str, seconds: float, retune_every: float, params: dict[str, s
     for t0, t1, _ in out['retunes']:
         retune |= (sent >= t0) & (sent <= t1 + 5_000_000)
     other = ~diag & ~retune
+    # Where in a retune the periods suffer: each retune period's send time from the request
+    # and from the response [ms], its round trip [µs] and whether it was served.
+    profile = []
+    for t0, t1, _ in out['retunes']:
+        for i in np.nonzero((sent >= t0 - 3_000_000) & (sent <= t1 + 5_000_000))[0]:
+            profile.append(((sent[i] - t0) * 1e-6, (sent[i] - t1) * 1e-6,
+                            float(rt[i]) if np.isfinite(rt[i]) else None, bool(served[i])))
     rs = resp['state']
     cpos, cfound = match(st[:, 0], rs[:, 0])
     cb = np.where(cfound, (rs[cpos, 2] - rs[cpos, 1]) * 1e-3, np.nan)
     result: dict[str, Any] = {'label': label, 'params': params, 'periods': int(sent.size),
                               'retunes': out['retunes'],
                               'retune_ms': [(b - a) * 1e-6 for a, b, _ in out['retunes']],
-                              'diagnostics_ticks': len(out['diagnostics'])}
+                              'diagnostics_ticks': len(out['diagnostics']),
+                              'retune_profile': profile}
     for name, mask in (('other', other), ('diagnostics', diag), ('retune', retune)):
         r = rt[mask]
         finite = r[np.isfinite(r)]

@@ -3,10 +3,19 @@
 import dataclasses
 import math
 
+import control
 import numpy as np
 import pytest
 
-from beatup_control.design import DesignRefused, design, frequency_grid, loop_transfer, plant
+from beatup_control.design import (
+    DesignRefused,
+    design,
+    frequency_grid,
+    frequency_response,
+    loop_transfer,
+    plant,
+    stability_margins,
+)
 from beatup_control.law import ControlLaw
 from beatup_control.params import FeedbackParams
 from beatup_sim.model import BeaterParams, transition
@@ -118,6 +127,28 @@ def test_margins_agree_with_a_direct_frequency_response(observer):
     lt = loop_transfer(BEATER, d)
     check = np.asarray(lt.frequency_response(omega[::500]).complex).ravel()
     np.testing.assert_allclose(check, loop[::500], rtol=1e-7, atol=1e-9)
+
+
+@pytest.mark.parametrize(('inertia_scale', 'weight_position', 'observer'), [
+    (1.0, None, 'kalman'), (1.0, None, 'none'), (0.7, 1e5, 'kalman'), (1.3, 2e6, 'kalman'),
+    (1.0, 3e5, 'none')])
+def test_margins_are_python_controls_on_the_exact_loop(inertia_scale, weight_position,
+                                                       observer):
+    # The refinement evaluates the loop itself where python-control's frd method
+    # evaluates a spline through the grid: the same crossings, found on the same grid.
+    beater = dataclasses.replace(BEATER, shaft_inertia=BEATER.shaft_inertia * inertia_scale,
+                                 beater_inertia=BEATER.beater_inertia * inertia_scale)
+    fb = dataclasses.replace(FEEDBACK, observer=observer, **(
+        {} if weight_position is None else {'weight_position': weight_position}))
+    d = design(beater, fb)
+    loop = loop_transfer(beater, d)
+    omega = frequency_grid(d.period)
+    response = frequency_response(loop, omega)
+    ours = stability_margins(loop, omega, response)
+    gm, pm, sm, wpc, wgc, _ = control.stability_margins(control.frd(response, omega))
+    np.testing.assert_allclose(ours, (gm, pm, sm, wpc, wgc), rtol=1e-5)
+    r = d.report
+    assert (r.gain_margin, r.phase_margin) == (20 * math.log10(ours[0]), ours[1])
 
 
 def test_default_design_report(default_design):

@@ -365,6 +365,32 @@ def test_parameter_services_run_off_the_path_and_swap_in_at_a_period_boundary(mo
         assert ctl.get_parameter('min_gain_margin').value == 6.0
 
 
+def test_the_design_worker_starts_when_the_node_configures(monkeypatch):
+    # Started at the first retune, the worker's start (a second of a core) ran beside the
+    # running loop; the node pays it while it configures, before the loop runs.
+    monkeypatch.setattr(node_module, '_POOL', None)  # as in a fresh process
+    with session() as ros:
+        ros.add(BeatupControllerNode(context=ros.context, parameter_overrides=[
+            Parameter('use_sim_time', value=False), Parameter('design_worker',
+                                                              value='process')]))
+        pool = node_module._POOL
+        try:
+            assert pool is not None and len(pool._processes) == 1
+            assert all(p.is_alive() for p in pool._processes.values())
+        finally:
+            if pool is not None:
+                pool.shutdown(wait=True)
+
+
+def test_a_thread_design_worker_starts_no_process(monkeypatch):
+    monkeypatch.setattr(node_module, '_POOL', None)
+    with session() as ros:
+        ros.add(BeatupControllerNode(context=ros.context, parameter_overrides=[
+            Parameter('use_sim_time', value=False), Parameter('design_worker',
+                                                              value='thread')]))
+        assert node_module._POOL is None
+
+
 def test_design_in_the_worker_equals_the_design_in_process():
     from beatup_control.design import design
     beater, feedback = BeaterParams(), FeedbackParams(weight_position=4e6)
@@ -380,13 +406,10 @@ def _policy(pid: int) -> int:
 
 
 @pytest.mark.skipif(not hasattr(os, 'SCHED_IDLE'), reason='Linux scheduling policies')
-def test_the_design_worker_is_born_at_sched_idle():
-    # The worker imports the node's main module before its initializer runs: the fork server
-    # it is forked from must already be at SCHED_IDLE, or that import takes a core at the
-    # default priority (and the worker's policy alone would not show it).
-    import multiprocessing.forkserver as forkserver
+def test_the_design_worker_runs_at_sched_idle():
+    # Started (imports and all) when the node configures, before the loop runs; from then on
+    # at SCHED_IDLE, where the re-designs run.
     pool = node_module._design_pool()
     pool.submit(os.getpid).result()
-    assert _policy(forkserver._forkserver._forkserver_pid) == os.SCHED_IDLE
-    assert all(_policy(pid) == os.SCHED_IDLE for pid in pool._processes)
+    assert pool._processes and all(_policy(pid) == os.SCHED_IDLE for pid in pool._processes)
     assert _policy(os.getpid()) != os.SCHED_IDLE  # this process and its threads are not

@@ -73,12 +73,12 @@ from beatup_sim.model import BeaterParams
 
 __all__ = [
     'Design', 'DesignReport', 'DesignRefused', 'design', 'plant', 'loop_transfer',
-    'frequency_grid', 'measurement_noise',
+    'frequency_grid', 'measurement_noise', 'stability_margins',
 ]
 
 #: Points of the frequency grid on which the margins are computed: 80 a decade up to Nyquist.
-#: The margins agree with those of a 2000-point grid to 1e-7 dB and 1e-5 deg (measured), and a
-#: design takes ~50 ms instead of ~220 ms, which is what a live retune blocks the loop for.
+#: The margins agree with those of a 2000-point grid to 1e-7 dB and 1e-5 deg (measured); with
+#: :func:`stability_margins` a design takes about 5 ms (docs/performance.md).
 GRID_POINTS = 400
 
 
@@ -281,6 +281,65 @@ def frequency_response(system: control.StateSpace, omega: np.ndarray) -> np.ndar
     return (c @ x).ravel() + d[0, 0]
 
 
+def stability_margins(system: control.StateSpace, omega: np.ndarray, response: np.ndarray
+                      ) -> tuple[float, float, float, float, float]:
+    """Return ``(gain margin, phase margin [deg], stability margin, ω_pc, ω_gc)`` of a loop.
+
+    python-control's ``stability_margins`` on frequency data (its ``frd`` method), step by
+    step: the crossings of ``arg(-L) = 0`` (where ``Re L <= 0``) and of ``|L| = 1`` bracketed
+    on the grid ``omega`` and refined with ``brentq``, the local minima of ``|1 + L|`` refined
+    with ``minimize_scalar``; the smallest ``|log GM|``, ``|PM|`` and ``|1 + L|`` win. The one
+    difference: the refinement evaluates the loop itself, ``system`` at ``z = e^{jωT}``, where
+    python-control evaluates a spline through ``response`` one frequency at a time. The
+    margins are those of the loop (on the grid the same numbers), and a live re-design, which
+    is mostly this, takes a quarter of the time: on a machine with few cores, its work on
+    another core slows the control path for as long as it runs.
+    """
+    from scipy import optimize
+    a, b, c, d = (np.asarray(m) for m in (system.A, system.B, system.C, system.D))
+    eye, T = np.eye(a.shape[0]), system.dt
+
+    def at(w: float) -> complex:
+        return complex((c @ np.linalg.solve(np.exp(1j * w * T) * eye - a, b))[0, 0]
+                       + d[0, 0])
+
+    def arg(w: float) -> float:
+        return float(np.angle(-at(w)))
+
+    def mod(w: float) -> float:
+        return abs(at(w)) - 1.0
+
+    def dstab(w: float) -> float:
+        return abs(at(w) + 1.0)
+
+    on_grid = np.angle(-response)
+    idx = np.nonzero(np.diff(np.sign(on_grid)))[0]
+    idx = idx[response.real[idx] <= 0]
+    w180 = [optimize.brentq(arg, omega[i], omega[i + 1]) for i in idx]
+    idx = np.nonzero(np.diff(np.sign(np.abs(response) - 1.0)))[0]
+    wc = [optimize.brentq(mod, omega[i], omega[i + 1]) for i in idx]
+    idx = np.nonzero(np.diff(np.sign(np.diff(np.abs(response + 1.0)))) > 0)[0]
+    ws = [optimize.minimize_scalar(dstab, bracket=(omega[i], omega[i + 1])).x for i in idx]
+    ws = [w for w in ws if omega[0] <= w <= omega[-1]]
+    with np.errstate(divide='ignore'):
+        gms = [1.0 / abs(at(w)) for w in w180]
+    pms = [float(np.remainder(np.angle(at(w), deg=True), 360.0) - 180.0) for w in wc]
+    sms = [dstab(w) for w in ws]
+    finite = [g for g in gms if not math.isinf(g)]
+    if finite:
+        kg = int(np.argmin(np.abs(np.log(gms))))
+        gm, wpc = gms[kg], w180[kg]
+    else:
+        gm, wpc = math.inf, math.nan
+    if pms:
+        kp = int(np.argmin(np.abs(pms)))
+        pm, wgc = pms[kp], wc[kp]
+    else:
+        pm, wgc = math.inf, math.nan
+    sm = min(sms) if sms else math.inf
+    return gm, pm, sm, wpc, wgc
+
+
 def _bandwidth(loop: np.ndarray, omega: np.ndarray) -> float:
     """-3 dB bandwidth of L/(1+L) from the loop response ``loop`` on the grid ``omega``."""
     mag = 20.0 * np.log10(np.abs(loop / (1.0 + loop)))
@@ -340,7 +399,7 @@ def design(beater: BeaterParams, feedback: FeedbackParams) -> Design:
     closed_poles = np.linalg.eigvals(np.asarray(control.feedback(loop, 1).A))
     omega = frequency_grid(T)
     response = frequency_response(loop, omega)
-    gm, pm, sm, wpc, wgc, _ = control.stability_margins(control.frd(response, omega))
+    gm, pm, sm, wpc, wgc = stability_margins(loop, omega, response)
     gm_db = 20.0 * math.log10(gm) if np.isfinite(gm) and gm > 0 else math.inf
     radius = float(np.max(np.abs(closed_poles)))
     reasons = []

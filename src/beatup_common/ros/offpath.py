@@ -8,7 +8,7 @@ node (``_<node>_offpath``, no rosout, no global remaps), that serves
 
 - the node's **parameter services** (``<node>/set_parameters``, ``get_parameters``, ... under
   the node's own name, so ``ros2 param`` sees nothing different): a ``set_parameters``
-  request is validated, and its cost (a feedback design, 50 to 70 ms) paid, in this thread;
+  request is validated, and its cost (a feedback design, about 5 ms) paid, in this thread;
 - **timers** for the node's slow work (diagnostics composition, draining the
   :class:`Handoff` of the control path);
 

@@ -26,7 +26,7 @@ state, update the controller, publish the command. Everything else runs in the n
 off-path thread (:class:`beatup_common.ros.offpath.OffPath`), handed values through a
 lock-free :class:`~beatup_common.ros.offpath.Handoff`: the reference publication, the
 per-pick log and metrics, the timing statistics, the diagnostics composition, the parameter
-services and their validation. A live feedback re-design (50 to 70 ms of python-control)
+services and their validation. A live feedback re-design (about 5 ms of python-control)
 runs in a worker process (``design_worker``) while the parameter service waits for it; the
 accepted change is then swapped in by the node's executor between two callbacks, at a period
 boundary (bumplessly, :meth:`ControlLaw.swap`), so ``ros2 param set`` never holds up a
@@ -124,6 +124,8 @@ _RUNNING = int(Flags.RUNNING)
 _RESET_LOG, _RESET_ALL = 'reset_log', 'reset_all'
 #: How often the off-path thread drains the handoff [s].
 _DRAIN_PERIOD = 0.005
+#: How long configuring waits for the design worker to start [s].
+_WORKER_START = 30.0
 _POOL: Any = None
 
 
@@ -131,7 +133,8 @@ def _design_pool() -> Any:
     """Return the worker process live re-designs run in (one per process), or None.
 
     None where this process may not start one (a daemonic multiprocessing child): the
-    design then runs in the off-path thread.
+    design then runs in the off-path thread. The node starts the worker when it configures
+    (:meth:`BeatupControllerNode._start_design_worker`), before its loop runs.
     """
     global _POOL
     if _POOL is None:
@@ -139,35 +142,14 @@ def _design_pool() -> Any:
         import multiprocessing
         if multiprocessing.current_process().daemon:
             return None
-        # forkserver: the worker never inherits the DDS threads of this process; SCHED_IDLE:
-        # on a machine with few cores its work only takes what the loop's processes leave.
-        _start_idle_forkserver()
+        # forkserver: the worker never inherits the DDS threads of this process; SCHED_IDLE
+        # once started: on a machine with few cores its work only takes what the loop's
+        # processes leave.
         _POOL = concurrent.futures.ProcessPoolExecutor(
             max_workers=1, mp_context=multiprocessing.get_context('forkserver'),
-            initializer=idle_thread)  # (a fork server started elsewhere: idle all the same)
+            initializer=idle_thread)
         atexit.register(_POOL.shutdown, wait=True, cancel_futures=True)
     return _POOL
-
-
-def _start_idle_forkserver() -> None:
-    """Start multiprocessing's fork server at SCHED_IDLE, so every worker is born there.
-
-    A worker first imports this process's main module (multiprocessing's "safe importing of
-    main": rclpy, numpy, python-control, about 1 s of a core) and only then runs its
-    initializer; started from the fork server at the default priority, that second took a
-    core from the loop at the first retune. The fork server inherits the policy of the
-    thread that starts it, and the workers inherit the fork server's.
-    """
-    import multiprocessing.forkserver
-    import threading
-
-    def start() -> None:
-        idle_thread()
-        multiprocessing.forkserver.ensure_running()
-
-    thread = threading.Thread(target=start, name='forkserver-start')
-    thread.start()
-    thread.join()
 
 
 def _design_in_worker(beater: BeaterParams, feedback: FeedbackParams) -> tuple[bool, Any]:
@@ -263,7 +245,7 @@ class BeatupControllerNode(LifecycleNode):
         """Refuse a parameter set whose design or profile would be refused (no side effects).
 
         The feedback is designed only when the beater or feedback group differs from the one
-        in force (a design takes a noticeable fraction of a second), the profile checked only
+        in force (a design takes about 5 ms of python-control), the profile checked only
         when the beater, profile or shaft group does.
         """
         beater, profile, feedback = groups['beater'], groups['profile'], groups['feedback']
@@ -301,6 +283,28 @@ class BeatupControllerNode(LifecycleNode):
                 raise DesignRefused(result)
             return result
         return design(beater, feedback)
+
+    def _start_design_worker(self, beater: BeaterParams, feedback: FeedbackParams) -> None:
+        """Start the design worker now, before the loop runs, with one design to warm it.
+
+        A worker's start (the fork, then the imports of this process's main module: rclpy,
+        numpy, python-control) takes about a second of a core. Paid at the first retune, it
+        ran beside the loop, and on a machine with few cores any work on another core slows
+        the control path, whatever its priority (docs/realtime.md). Here it is paid while the
+        node configures, at the node's priority; the worker then puts itself at SCHED_IDLE
+        (its initializer), where the re-designs run.
+        """
+        pool = _design_pool()
+        if pool is None:
+            return
+        t0 = time.monotonic()
+        try:
+            pool.submit(_design_in_worker, beater, feedback).result(timeout=_WORKER_START)
+        except Exception as err:  # noqa: BLE001 - a retune then starts it, as before
+            self.get_logger().warning(f'the design worker did not start in {_WORKER_START} s '
+                                      f'({err!r}); the first retune will start it')
+            return
+        self.get_logger().debug(f'design worker ready in {time.monotonic() - t0:.2f} s')
 
     def _on_parameters(self, old: dict[str, Any], new: dict[str, Any]) -> None:
         """Take an accepted change: at once, or at a period boundary when set off the path."""
@@ -374,6 +378,8 @@ class BeatupControllerNode(LifecycleNode):
             return _FAILURE
         self._log_report(self.controller.report, 'designed')
         p: ControllerNodeParams = g['node']
+        if p.design_worker == 'process':
+            self._start_design_worker(g['beater'], g['feedback'])
         self._horizon = p.command_horizon
         self._cmd = new_command_message(horizon=p.command_horizon)
         self._cmd_pub = self.create_publisher(JointState, JOINT_COMMANDS, QOS[JOINT_COMMANDS])
