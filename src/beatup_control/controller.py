@@ -60,8 +60,9 @@ API
     After an update: the commands it predicts for the next ``periods`` states (the
     feedforward of the schedule in force and the feedback on the estimate propagated
     without measurement), which the drive applies in turn when the next commands are late
-    or lost (docs/CONTRACT.md); :meth:`skip` then coasts the estimate with them. Impacts and
-    re-plans ahead are not foreseen.
+    or lost (docs/CONTRACT.md); :meth:`skip` then coasts the estimate with them. Once an
+    impact has been seen, an impact ahead is foreseen (the velocity jump of the last one) and
+    the entries after it come from a preview of the re-plan there.
 ``report``, ``counters``, ``beater``, ``profile``, ``feedback``, ``state``
     The design report; counts of impacts, re-plans, detections, re-locks, late segments and
     saturated periods; the parameters in force; ``idle | running | stopping | stopped``.
@@ -95,7 +96,14 @@ from beatup_control.design import Design, DesignReport, design
 from beatup_control.law import NIS_LIMIT, ControlLaw, held_feedforward
 from beatup_control.learning import ModelLearner
 from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
-from beatup_control.profile import DrrdGenerator, NominalDrrd, RefPoint, Segment, nominal_drrd
+from beatup_control.profile import (
+    STAGES,
+    DrrdGenerator,
+    NominalDrrd,
+    RefPoint,
+    Segment,
+    nominal_drrd,
+)
 from beatup_sim.model import TWO_PI, BeaterParams, transition
 
 __all__ = ['BeatupController', 'Command', 'ReferencePoint', 'Flags', 'ImpactLike']
@@ -134,6 +142,8 @@ _STOPPING, _STOPPED, _REDESIGNED, _IDLE = 128, 256, 512, 1024
 _STATE_FLAGS = {'idle': _IDLE, 'running': _RUNNING, 'stopping': _STOPPING,
                 'stopped': _STOPPED}
 _tuple_new = tuple.__new__
+#: Generator stages in which an impact is taken (and foreseen by the forecast).
+_IMPACT_STAGES = (STAGES.index('rise'), STAGES.index('return'))
 #: Above this |θ'| [rad/s] a start finds the beater moving and brings it to rest first.
 _MOVING = 1e-2
 
@@ -214,6 +224,7 @@ class BeatupController:
         self._stop_requested = False
         self._impacts: list[ImpactLike] = []
         self._last_replan = -math.inf
+        self._jump: float | None = None  # velocity jump at the last impact (forecast)
         self._redesigned = False
         self._stamp = math.nan  # stamp of the last update [s]
         self._forecast: tuple[float, ...] = ()  # the last forecast (what the drive goes on with)
@@ -391,6 +402,7 @@ class BeatupController:
         new = designed if designed is not None else design(beater, self._feedback)
         self._beater = beater
         self._set_model(beater)
+        self._jump = None  # a new fell: no impact seen there yet
         self._generator.set_beater(beater)
         self._install(new, self._feedback)
         self._new_learner()
@@ -653,14 +665,26 @@ class BeatupController:
             flags |= _CLAMPED
         return torque, rp, rv, ra, ff, np_, nv, na, flags, law.demand
 
-    def forecast(self, periods: int) -> tuple[float, ...]:
+    def forecast(self, periods: int, impacts: bool = True) -> tuple[float, ...]:
         """Return the commands predicted for the ``periods`` states after the last update.
 
         Entry ``i`` (from 0) is the command for state ``k + 1 + i`` (applied over the period
         from state ``k + 2 + i``), what :meth:`update` would return there if the beater moved
-        as the model predicts under the commands in turn and the schedule in force went on
-        (no impact, re-plan or re-lock foreseen). Only kept for :meth:`skip`: states that
-        never arrive are bridged with these torques, which the drive applied meanwhile.
+        as the model predicts under the commands in turn and the schedule in force went on.
+        Only kept for :meth:`skip`: states that never arrive are bridged with these torques,
+        which the drive applied meanwhile.
+
+        **Through the impact**: once an impact has been seen, a predicted angle that reaches
+        the fell is taken for an impact, and the entries from the first state after it are
+        what :meth:`update` would do there: the estimate restarted at the predicted
+        post-impact state and the reference re-planned from it
+        (:meth:`DrrdGenerator.preview_replan`, the same Ruckig search as :meth:`update`'s
+        re-plan; nothing is installed). The post-impact state is not the plant's law: the
+        velocity jumps by what it jumped at the last impact seen, the difference between
+        the measured velocity and the model's prediction at its first state after it
+        (:attr:`impact_jump`). Before any impact has been seen (and with ``impacts`` False,
+        and in ``feedforward_only``, which re-plans nothing) no impact is foreseen. Re-locks
+        to the shaft and the model learned at the next pick are not foreseen.
         """
         if periods <= 0:
             return ()
@@ -670,7 +694,8 @@ class BeatupController:
             return self._forecast
         T = self._period
         J, c, K = self._J, self._c, self._K
-        tracked = self._generator.tracked
+        gen = self._generator
+        tracked = gen.tracked
         stamp = self._stamp
         _, c_t1, r1, c_t2, r2 = self._cache  # the reference at t + T and t + 2T of the update
         refs = []
@@ -685,8 +710,43 @@ class BeatupController:
             ffs.append(held_feedforward(J, c, K, T, start[0], start[1], mid[0], end[0],
                                         end[1]))
             r1, r2 = start, end
-        self._forecast = tuple(self._law.forecast(refs, ffs))
+        impact = None
+        jump = self._jump
+        if (impacts and jump is not None and state == 'running' and self._closed_loop
+                and gen._stage in _IMPACT_STAGES):
+
+            def replan(i: int, theta: float, omega: float, torque: float) -> None:
+                # The update of state k + 1 + i re-plans from its stamp + T (_replan).
+                t0 = stamp + (i + 2) * T
+                segment = gen.preview_replan(t0, theta, omega,
+                                             (torque - c * omega - K * theta) / J, gen._speed)
+                if segment is None:
+                    return
+                at, t_end, nominal = segment.at, segment.t1, gen.nominal
+                r1 = at(t0)
+                for j in range(i, periods):
+                    t = stamp + (j + 2.5) * T
+                    mid = at(t) if t < t_end else nominal(t)
+                    t = stamp + (j + 3) * T
+                    end = at(t) if t < t_end else nominal(t)
+                    ffs[j] = held_feedforward(J, c, K, T, r1[0], r1[1], mid[0], end[0],
+                                              end[1])
+                    if j + 1 < periods:
+                        refs[j + 1] = (r1[0], r1[1])
+                    r1 = end
+
+            impact = (self._fell, jump, replan)
+        self._forecast = tuple(self._law.forecast(refs, ffs, impact))
         return self._forecast
+
+    @property
+    def impact_jump(self) -> float | None:
+        """The velocity jump the forecast foresees at an impact [rad/s] (None: none seen yet).
+
+        Measured minus predicted velocity at the first state after the last impact taken (the
+        prediction being the model's without an impact, moving forward).
+        """
+        return self._jump
 
     def _take_impact(self, recorded: bool, stamp: float, th: float, om: float, theta: float,
                      omega: float) -> int:
@@ -695,6 +755,7 @@ class BeatupController:
             # This state is after the impact: restart the estimate from it (the velocity has
             # jumped; the filter's prediction has not). The same as when the impact is
             # inferred below, so either message order gives the same command.
+            self._learn_jump(omega)
             self._law.restart_estimate(theta, omega)
             self._last_replan = stamp
             return _IMPACT
@@ -703,11 +764,18 @@ class BeatupController:
             near = self._fell - (abs(om) + abs(law.innovation)) * self._period - 2e-3
             stage = self._generator.stage
             if th > near and stage in ('rise', 'return'):
+                self._learn_jump(omega)
                 law.restart_estimate(theta, omega)  # the measured post-impact state
                 self._last_replan = stamp
                 self.counters['detected'] += 1
                 return _IMPACT | _DETECTED
         return 0
+
+    def _learn_jump(self, omega: float) -> None:
+        """Keep the velocity jump of the impact just taken (the forecast foresees it)."""
+        predicted = self._law.prior_omega  # the model's, without the impact
+        if predicted > 0.0:
+            self._jump = omega - predicted
 
     def _replan(self, stamp: float, shaft_speed: float) -> bool:
         law = self._law

@@ -398,7 +398,7 @@ class ControlLaw:
         self.omega_hat = pw + self._m21 * rt + self._m22 * rw
         return self.theta_hat, self.omega_hat
 
-    def forecast(self, references, feedforwards):  # noqa: ANN001, ANN201
+    def forecast(self, references, feedforwards, impact=None):  # noqa: ANN001, ANN201
         """Return the commands the law would give over the next periods, if nothing surprised it.
 
         Called after :meth:`command` of state k: entry ``i`` (from 0) is the command the law
@@ -410,6 +410,19 @@ class ControlLaw:
         law's state changes. A command that carries these ``forecast`` entries lets the drive
         keep applying what the controller intended when the next commands are late or lost
         (docs/CONTRACT.md, "Late commands").
+
+        ``impact``: None (no impact foreseen), or ``(fell, jump, replan)`` to foresee the
+        first impact the propagated estimate reaches. The first state ``i`` whose predicted
+        angle is at or beyond ``fell`` [rad], moving forward, is taken for the first state
+        after an impact: its velocity jumps by ``jump`` [rad/s] (never to above 0: the cloth
+        cannot be penetrated) and its angle is the fell plus that velocity times the time the
+        prediction spent beyond the fell, as the estimate restarted from a measurement there
+        would be (:meth:`restart_estimate`). As after a re-plan, the reference at that state
+        is the estimate and the delay state is zero (:meth:`rebase`);
+        ``replan(i, theta, omega, torque)`` is called with the state predicted one period on
+        and the torque applied over that period, and may replace the entries from ``i`` on
+        of ``references`` and ``feedforwards`` (lists) in place with those of the reference
+        re-planned there (the reference at ``i`` itself is the estimate).
         """
         limit = self._limit
         mode = self._mode
@@ -427,7 +440,22 @@ class ControlLaw:
         th, om = self.prior_theta, self.prior_omega  # x̂[k+1|k]: under the torque applied now
         applied = self.applied  # u[k], applied over the next period
         fb_prev, integral = self.feedback_prev, self.integral
-        for (rp, rv), ff in zip(references, feedforwards):
+        fell = impact[0] if impact is not None else 0.0
+        for i in range(len(feedforwards)):
+            rp, rv = references[i]
+            if impact is not None and th >= fell and om > 0.0:
+                # The predicted state lies past the fell: the first one after an impact.
+                jump, replan = impact[1], impact[2]
+                impact = None
+                after = om + jump
+                if after > 0.0:
+                    after = 0.0
+                th, om = fell + after * ((th - fell) / om), after
+                fb_prev = 0.0
+                replan(i, p11 * th + p12 * om + g1 * applied,
+                       p21 * th + p22 * om + g2 * applied, applied)
+                rp, rv = th, om
+            ff = feedforwards[i]
             et = th - rp
             ew = om - rv
             raw = ff - (kt * et + kw * ew + ku * fb_prev) + integral

@@ -689,15 +689,10 @@ class DrrdGenerator:
         """
         if self._stage in (_IDLE, _STOP):
             return False
-        speed = max(shaft_speed, self._profile.min_shaft_speed)
-        pick = TWO_PI / speed
-        offset = self._profile.rejoin_fraction * pick
-        hint_speed, hint = self._join_hint
-        if hint > offset and abs(hint_speed - speed) <= 1e-3 * speed:
-            offset = hint  # the earliest join found last time at this speed
+        speed, offset, step = self._join(shaft_speed)
         self.replans += 1
         late = self._replan_from(t0, RefPoint(position, velocity, acceleration), t0 + offset,
-                                 _REJOIN_STEP * pick)
+                                 step)
         override = self._override
         if override is not None and override.end is not self._ret_end():
             self._join_hint = (speed, override.t1 - t0)
@@ -707,26 +702,65 @@ class DrrdGenerator:
             self.late += 1
         return late
 
+    def preview_replan(self, t0: float, position: float, velocity: float, acceleration: float,
+                       shaft_speed: float) -> Segment | None:
+        """Return the segment :meth:`replan` would plan now, changing nothing.
+
+        The same search from the same join hint, the same Ruckig calls and the same numbers
+        (the controller's forecast previews the re-plan after an impact it foresees), but no
+        segment is installed and neither the hint, the version nor a counter moves. None
+        when :meth:`replan` would keep the tracked reference as it is (idle, stopping, or no
+        segment could be planned). The tracked reference once re-planned is the segment
+        before its end and :meth:`nominal` from there on.
+        """
+        if self._stage in (_IDLE, _STOP):
+            return None
+        _, offset, step = self._join(shaft_speed)
+        return self._plan_from(t0, RefPoint(position, velocity, acceleration), t0 + offset,
+                               step)[0]
+
+    def _join(self, shaft_speed: float) -> tuple[float, float, float]:
+        """Return the speed, the first join offset [s] and the step [s] of a re-plan."""
+        speed = max(shaft_speed, self._profile.min_shaft_speed)
+        pick = TWO_PI / speed
+        offset = self._profile.rejoin_fraction * pick
+        hint_speed, hint = self._join_hint
+        if hint > offset and abs(hint_speed - speed) <= 1e-3 * speed:
+            offset = hint  # the earliest join found last time at this speed
+        return speed, offset, _REJOIN_STEP * pick
+
     def _ret_end(self) -> RefPoint | None:
         return None if self._ret is None else self._ret.end
 
     def _replan_from(self, t0: float, start: RefPoint, join: float, step: float) -> bool:
-        """Plan the tracked reference from ``start`` at ``t0`` onto the nominal.
+        """Plan the tracked reference from ``start`` at ``t0`` onto the nominal (install it).
+
+        :meth:`_plan_from`'s segment becomes the override; returns whether it is late (or
+        none could be planned, the tracked reference then kept).
+        """
+        segment, late = self._plan_from(t0, start, join, step)
+        if segment is not None:
+            self._override = segment
+            self.version += 1
+        return late
+
+    def _plan_from(self, t0: float, start: RefPoint, join: float, step: float
+                   ) -> tuple[Segment | None, bool]:
+        """Plan a reference from ``start`` at ``t0`` onto the nominal; change nothing.
 
         Tries to meet the nominal's own state at ``join``, then ``step`` later each time (at
         most :data:`_REJOIN_TRIES` times) while that point lies before the end of the return
         window; a candidate counts only when it is behind the fell on its way back and the
         segment meets it in time. Otherwise the target is rest at the end of the return.
+        Returns the segment (None: none could be planned) and whether it is late.
         """
         ret = self._ret
         if ret is None or self._stage == _WAIT:
             rest = RefPoint(self._profile.back_position, 0.0, 0.0)
             try:
-                self._override = self._planner.plan(start, rest, t0, None)
-                self.version += 1
+                return self._planner.plan(start, rest, t0, None), False
             except InfeasibleProfile:
-                return True
-            return False
+                return None, True
         t_end = ret.t1
         candidate = max(join, ret.t0)
         previous = None  # the last candidate that failed
@@ -745,18 +779,14 @@ class DrrdGenerator:
                             low = mid
                         else:
                             high, segment = mid, better
-                self._override = segment
-                self.version += 1
-                return False
+                return segment, False
             previous = candidate
             candidate += step
         try:
             segment = self._planner.plan(start, ret.end, t0, t_end - t0)
         except InfeasibleProfile:
-            return True
-        self._override = segment
-        self.version += 1
-        return segment.t1 > max(t_end, t0) + _TIME_EPS
+            return None, True
+        return segment, segment.t1 > max(t_end, t0) + _TIME_EPS
 
     def _try_join(self, t0: float, start: RefPoint, join: float) -> Segment | None:
         """Return a segment meeting the nominal at ``join``, or None if it cannot on time."""
