@@ -118,18 +118,20 @@ def test_a_reported_effort_equal_to_the_command_changes_nothing():
     assert out[0] == out[1] and out[0][2] == 0
 
 
-@pytest.mark.parametrize('horizon, min_bias', [(0, 0.05), (5, 1e-4)])
-def test_lost_commands_bias_the_regression_on_own_commands_not_on_the_reported(
-        horizon, min_bias):
+@pytest.mark.parametrize('horizon', [0, 5])
+def test_lost_commands_bias_the_regression_on_own_commands_not_on_the_reported(horizon):
     """Offline lockstep loop, 5 commands lost every 97: forecast entries, hold and brake.
 
-    Horizon 0: the drive holds the last command, then brakes (command_timeout 3 ms);
-    horizon 5: it applies the forecast entries. Regressed on its own commands the learned J
-    is off by ``min_bias`` or more in the worst pick from pick 10 on (measured: 27 % and
-    0.025 %: the forecast entries differ from the commands only where a gap holds an
-    impact's re-plan, 3 periods here); on the torque the loom reports,
-    the substituted periods are left out and J is exact to 1e-6 in every pick (measured:
-    6e-9).
+    Horizon 0: the drive holds the last command, then brakes (command_timeout 3 ms).
+    Regressed on its own commands the learned J is off by 5 % or more in the worst pick from
+    pick 10 on (measured: 27 %); on the torque the loom reports, the substituted periods are
+    left out and J is exact to 1e-6 in every pick (measured: 6e-9).
+
+    Horizon 5: the drive applies the forecast entries, which go through the impact (the
+    re-plan after it foreseen), so they are what the controller commanded to within
+    ``EFFORT_TOLERANCE`` even where a gap holds an impact: no period is substituted and J is
+    exact to 1e-6 on its own commands too (measured 6e-9; a forecast that foresees no impact
+    left 0.025 % and 3 substituted periods).
     """
     shaft = ShaftParams(picks_per_minute=300.0, run_up_time=0.0)
     worst = {}
@@ -144,8 +146,11 @@ def test_lost_commands_bias_the_regression_on_own_commands_not_on_the_reported(
                               if n >= 10)
         assert r.learning['picks_learned'] >= 25
         if reported:
-            assert r.learning['periods_substituted'] > 0
-    assert worst[False] > min_bias
+            assert (r.learning['periods_substituted'] > 0) == (horizon == 0)
+    if horizon == 0:
+        assert worst[False] > 0.05
+    else:
+        assert worst[False] < 1e-6
     assert worst[True] < 1e-6
 
 

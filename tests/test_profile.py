@@ -211,6 +211,33 @@ def test_replan_from_a_jumped_state_rejoins_and_reaches_rest_in_the_window(ppm):
     assert all(o[1] == RefPoint(p.back_position, 0.0, 0.0) for o in tracked_end)
 
 
+@pytest.mark.parametrize('rejoin', [None, 1.0])
+def test_preview_replan_is_the_replan_and_changes_nothing(rejoin):
+    """The segment a re-plan would install, from the same join hint; nothing moves.
+
+    ``rejoin`` 1.0: no join can be met, the fallback to rest at the end of the return.
+    """
+    p = PROFILE if rejoin is None else dataclasses.replace(PROFILE, rejoin_fraction=rejoin)
+    ppm = 600.0
+    pick = 60.0 / ppm
+    gen = DrrdGenerator(p, BEATER, PERIOD)
+    gen.start()
+    t = math.floor(p.rise_end * pick / PERIOD) * PERIOD + PERIOD
+    drive(gen, ppm, 0.0, t)
+    start = (BEATER.fell_position - 3e-4, -12.8, 150.0)
+    for _ in range(2):  # the second time from the join hint the first re-plan left
+        state = (gen.version, gen.replans, gen.late, gen._join_hint, gen._override)
+        preview = gen.preview_replan(t + PERIOD, *start, speed(ppm))
+        assert (gen.version, gen.replans, gen.late, gen._join_hint, gen._override) == state
+        gen.replan(t + PERIOD, *start, speed(ppm))
+        seg = gen._override
+        assert preview is not seg and (preview.t0, preview.t1) == (seg.t0, seg.t1)
+        grid = np.linspace(seg.t0, seg.t1, 50)
+        assert [preview.at(x) for x in grid] == [seg.at(x) for x in grid]
+    idle = DrrdGenerator(p, BEATER, PERIOD)
+    assert idle.preview_replan(0.0, *start, speed(ppm)) is None  # replan() does nothing
+
+
 def test_replan_falls_back_to_rest_by_the_end_of_the_return_window():
     # a join the limits cannot meet (rejoin at the very end): rest at window end instead
     p = dataclasses.replace(PROFILE, rejoin_fraction=1.0)
