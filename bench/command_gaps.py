@@ -33,6 +33,7 @@ kept).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 import subprocess
@@ -59,14 +60,17 @@ from benchlib import (
 )
 import numpy as np
 
+from beatup_control import profile as profile_module
 from beatup_control.gaps import GapResult, command_gaps
 from beatup_control.metrics import pick_metrics
-from beatup_control.params import LearningParams, ProfileParams
+from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_control.ros.node_params import ControllerNodeParams
 from beatup_sim.faults import hold_limit
-from beatup_sim.model import ShaftParams
+from beatup_sim.model import BeaterParams, ShaftParams
+from beatup_sim.sensor import Sensor
 
 GAPS = (1, 2, 5, 10)
+RISE_LEAD_DEFAULT = profile_module.RISE_LEAD
 #: Period of the injected runs in the realtime part [periods]: not a multiple of the pick
 #: (200 periods at 300 ppm, 100 at 600), so that successive runs start at every phase.
 EVERY = 211
@@ -90,8 +94,21 @@ def main(argv: list[str] | None = None) -> int:
                         help='two realtime processes per gap, horizon and speed (ROS)')
     parser.add_argument('--seconds', type=float, default=40.0,
                         help='realtime: measured window of each run [s]')
-    parser.add_argument('--gaps', type=int, nargs='+', default=[0, *GAPS],
-                        help='realtime: gap lengths (0: no injection, the jitter floor)')
+    parser.add_argument('--gaps', type=int, nargs='+', default=None,
+                        help='gap lengths (lockstep default 1 2 5 10; realtime 0 1 2 5 10, '
+                        '0: no injection, the jitter floor)')
+    parser.add_argument('--inertia-scale', type=float, default=1.0,
+                        help="lockstep: the loom's J times this (the controller is told it)")
+    parser.add_argument('--told-nominal', action='store_true',
+                        help='lockstep: the controller is told the default beater, not the '
+                        "loom's")
+    parser.add_argument('--encoder-counts', type=int, default=0,
+                        help='lockstep: a quantised angle (counts/rev), the controller told')
+    parser.add_argument('--velocity-noise', type=float, default=0.0,
+                        help='lockstep: velocity noise [rad/s] (seeded), the controller told')
+    parser.add_argument('--rise-lead', type=int, default=None,
+                        help='lockstep study: plan the rise this many periods ahead '
+                        '(beatup_control.profile.RISE_LEAD of the generator, default 12)')
     parser.add_argument('--every', type=int, default=EVERY,
                         help='realtime: drop_commands_every [periods]')
     parser.add_argument('--set', action='append', default=[], type=lambda s: s.split('=', 1),
@@ -100,27 +117,50 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.realtime:
         args.out = args.out or REPO / 'bench' / 'results' / 'command_gaps_realtime'
+        args.gaps = args.gaps or [0, *GAPS]
         return realtime(args, argv if argv is not None else sys.argv[1:])
     args.out = args.out or REPO / 'bench' / 'results' / 'command_gaps'
     learning = LearningParams(learning=False) if args.no_learning else None
+    if args.rise_lead is not None:
+        # A study of longer horizons: the generator reads the module's constant each period
+        # (the batch mode and the pick-to-pick map keep their own).
+        profile_module.RISE_LEAD = args.rise_lead
+    told = BeaterParams()
+    beater = dataclasses.replace(told, shaft_inertia=told.shaft_inertia * args.inertia_scale,
+                                 beater_inertia=told.beater_inertia * args.inertia_scale)
+    feedback = FeedbackParams()
+    sensor = None
+    if args.encoder_counts or args.velocity_noise:
+        feedback = dataclasses.replace(
+            feedback, encoder_counts=args.encoder_counts,
+            velocity_noise=args.velocity_noise or feedback.velocity_noise)
+
+        def sensor() -> Sensor:
+            return Sensor(args.encoder_counts, args.velocity_noise, seed=1)
     rows = []
     for ppm in args.ppm:
         shaft = ShaftParams(picks_per_minute=ppm)
         for horizon in args.horizons:
-            for gap in GAPS:
+            for gap in args.gaps or GAPS:
                 t0 = time.perf_counter()
                 r = command_gaps(gap, horizon, shaft=shaft, phases=slice(0, None, args.stride),
-                                 learning=learning)
+                                 learning=learning, beater=beater, feedback=feedback,
+                                 controller_beater=told if args.told_nominal else None,
+                                 sensor=sensor)
                 rows.append(lockstep_row(ppm, r))
                 log(f'{ppm:g} ppm, horizon {horizon:2d}, gap {gap:2d}: worst '
                     f'{100 * r.worst_error:.3f} %, settling {1e3 * r.settling_time.max():.1f} '
                     f'ms ({time.perf_counter() - t0:.0f} s)')
-    table = lockstep_markdown(rows, args.stride, args.no_learning)
+    table = lockstep_markdown(rows, args.stride, args.no_learning,
+                              lockstep_command(args, argv if argv is not None else sys.argv[1:]),
+                              lockstep_variant(args))
     print(table)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix('.md').write_text(table)
     args.out.with_suffix('.json').write_text(json.dumps(
-        {'stride': args.stride, 'learning': not args.no_learning, 'rows': rows}, indent=1))
+        {'stride': args.stride, 'learning': not args.no_learning,
+         'command': lockstep_command(args, argv if argv is not None else sys.argv[1:]),
+         'variant': lockstep_variant(args), 'rows': rows}, indent=1))
     return 0
 
 
@@ -142,17 +182,57 @@ def drive(braked: bool, horizon: int) -> str:
     return 'brakes' if braked else ('forecast' if horizon else 'holds')
 
 
-def lockstep_markdown(rows: list[dict[str, Any]], stride: int, no_learning: bool = False
-                      ) -> str:
+def lockstep_command(args: argparse.Namespace, argv: list[str]) -> str:
+    """Return the command line of a lockstep run, as published (no machine path)."""
+    words = ['.venv/bin/python', 'bench/command_gaps.py']
+    skip = False
+    for word in argv:
+        if skip:
+            skip = False
+            try:
+                words.append(str(Path(word).resolve().relative_to(REPO)))
+            except ValueError:
+                words.append(Path(word).name)  # outside the repository: its name only
+            continue
+        words.append(word)
+        skip = word == '--out'
+    return ' '.join(words)
+
+
+def lockstep_variant(args: argparse.Namespace) -> str:
+    """Describe what differs from the default plant, sensor and controller."""
+    parts = []
+    if args.no_learning:
+        parts.append('Learning of J, c, K off.')
+    if args.inertia_scale != 1.0:
+        parts.append(f"The loom's J x {args.inertia_scale:g}"
+                     + (' (the controller told the default J).' if args.told_nominal
+                        else ' (the controller told it).'))
+    elif args.told_nominal:
+        parts.append('The controller told the default beater.')
+    if args.rise_lead is not None:
+        parts.append(f'The rise planned {args.rise_lead} periods ahead (RISE_LEAD; default '
+                     f'{RISE_LEAD_DEFAULT}).')
+    if args.encoder_counts or args.velocity_noise:
+        parts.append(f'Sensor: {args.encoder_counts} counts/rev (0: exact), velocity noise '
+                     f'{args.velocity_noise:g} rad/s (seed 1), the controller told.')
+    return ' '.join(parts)
+
+
+def lockstep_markdown(rows: list[dict[str, Any]], stride: int, no_learning: bool = False,
+                      command: str | None = None, variant: str | None = None) -> str:
     """Return the lockstep table, one line per speed, horizon and gap."""
     speeds = ' '.join(f'{p:g}' for p in dict.fromkeys(r['ppm'] for r in rows))
+    if command is None:
+        command = (f'.venv/bin/python bench/command_gaps.py --stride {stride} --ppm {speeds}'
+                   + (' --no-learning' if no_learning else ''))
+    if variant is None:
+        variant = 'Learning of J, c, K off.' if no_learning else ''
     lines = [
         f'Command gaps started at every {stride}. phase of a steady pick (command_timeout '
         '3 ms, safe_damping 5 N*m*s/rad), worst of the two picks after the gap; impact error '
         'against the set point (3 rad/s). Lockstep core (`beatup_control.gaps`), deterministic.',
-        ('Learning of J, c, K off. ' if no_learning else '')
-        + f'Command: `.venv/bin/python bench/command_gaps.py --stride {stride} --ppm {speeds}'
-        + (' --no-learning' if no_learning else '') + '`.',
+        (variant + ' ' if variant else '') + f'Command: `{command}`.',
         '',
         '| ppm | horizon | gap (periods) | drive | impact error worst / median % | phases '
         'within 1 % | worst at phase | settling worst ms (no gap) |',

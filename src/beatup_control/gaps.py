@@ -24,11 +24,12 @@ This module imports nothing from ROS.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 import dataclasses
 
 import numpy as np
 
-from beatup_control.offline import run
+from beatup_control.offline import SensorLike, run
 from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_sim.faults import GapInjector, hold_limit
 from beatup_sim.model import BeaterParams, ShaftParams
@@ -68,12 +69,18 @@ def command_gaps(gap: int, horizon: int, *, beater: BeaterParams | None = None,
                  feedback: FeedbackParams | None = None, command_timeout: float = 0.003,
                  warm_picks: int = 3, measured_picks: int = 2,
                  phases: slice | None = None,
-                 learning: LearningParams | None = None) -> GapResult:
+                 learning: LearningParams | None = None,
+                 controller_beater: BeaterParams | None = None,
+                 sensor: Callable[[], SensorLike] | None = None) -> GapResult:
     """Lose ``gap`` commands from each phase of pick ``warm_picks``; see the module docstring.
 
     The picks ``warm_picks`` to ``warm_picks + measured_picks - 1`` are measured (a gap late
     in a pick shows in the next). ``command_timeout`` and the brake are the loom node's
     defaults unless given, and so is the controller's learning (``learning``: on).
+    ``beater`` is the loom's truth and ``controller_beater`` what the controller is told
+    (default: the truth); ``sensor`` makes the sensor of each run (e.g. a seeded
+    ``beatup_sim.sensor.Sensor``, the same seed each time, so that every run sees the same
+    noise; default: the exact state).
     """
     beater = beater or BeaterParams()
     shaft = shaft or ShaftParams()
@@ -87,7 +94,9 @@ def command_gaps(gap: int, horizon: int, *, beater: BeaterParams | None = None,
 
     def measure(lose: GapInjector | None) -> tuple[float, float]:
         r = run(beater, shaft, profile, feedback, picks=picks, horizon=horizon, lose=lose,
-                command_timeout=command_timeout, learning=learning)
+                command_timeout=command_timeout, learning=learning,
+                controller_beater=controller_beater,
+                sensor=None if sensor is None else sensor())
         m = r.metrics()
         v = m.impact_velocity[measured]
         err = float(np.nanmax(np.abs(v / target - 1.0))) if v.size else float('nan')

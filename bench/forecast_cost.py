@@ -1,0 +1,147 @@
+"""What the forecast through the impact costs the control callback: update + forecast, A/B.
+
+Two controllers are fed the same states, those of an offline lockstep run (``--ppm``, default
+300 and 600, ``--picks`` picks), each state to both in turn (the order swapped every pick),
+impact records first as the loom sends them:
+
+- **A**: ``update`` then ``forecast(H, impacts=False)``, the forecast that foresees no impact
+  (what the controller forecast before);
+- **B**: ``update`` then ``forecast(H)``, through the predicted impact (the re-plan there
+  previewed: one Ruckig search per forecast whose horizon holds an impact).
+
+Timed per call with ``time.perf_counter``: the update, the forecast and their sum, for each.
+Reported: the ratio B/A of the mean sum over all periods (what the loop pays on average),
+the ratios of the 99th percentile and of the worst period, and the same over the periods
+whose forecast foresaw an impact (B's preview ran). The two controllers interleave in one
+run, so the ratios hold under the same machine load. Writes
+``bench/results/forecast_cost.{md,json}``.
+
+    .venv/bin/python bench/forecast_cost.py [--picks 40] [--horizons 10 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+import time
+
+from benchlib import REPO, log, machine
+import numpy as np
+
+from beatup_control.controller import BeatupController
+from beatup_control.offline import run
+from beatup_control.params import FeedbackParams, ProfileParams
+from beatup_sim.model import BeaterParams, ShaftParams
+
+
+def measure(ppm: float, picks: int, horizon: int) -> dict:
+    """Time A and B over one run's states; return the per-period arrays' summary."""
+    shaft = ShaftParams(picks_per_minute=ppm)
+    ref = run(shaft=shaft, picks=picks)
+    T = FeedbackParams().period
+    impacts: dict[int, list] = {}
+    for rec in ref.impacts:
+        impacts.setdefault(math.ceil(rec.time / T - 1e-9), []).append(rec)
+    ctls = [BeatupController(BeaterParams(), ProfileParams(), FeedbackParams(),
+                             shaft_speed=shaft.speed) for _ in range(2)]
+    for c in ctls:
+        c.start()
+    n = ref.t.size - 1
+    upd = np.zeros((2, n))
+    fc = np.zeros((2, n))
+    foreseen = np.zeros(n, bool)
+    clock = time.perf_counter
+    per_pick = round(60.0 / ppm / T)
+    for k in range(n):
+        args = (ref.t[k], ref.theta[k], ref.omega[k], ref.shaft_angle[k], ref.shaft_speed[k])
+        order = (0, 1) if (k // per_pick) % 2 == 0 else (1, 0)
+        for which in order:
+            ctl = ctls[which]
+            for rec in impacts.get(k, ()):
+                ctl.on_impact(rec)
+            t0 = clock()
+            ctl.update_values(*args)
+            t1 = clock()
+            ctl.forecast(horizon, impacts=which == 1)
+            t2 = clock()
+            upd[which, k] = t1 - t0
+            fc[which, k] = t2 - t1
+    # The periods whose forecast foresaw an impact: B's entries differ from A's there.
+    check = BeatupController(BeaterParams(), ProfileParams(), FeedbackParams(),
+                             shaft_speed=shaft.speed)
+    check.start()
+    for k in range(n):
+        for rec in impacts.get(k, ()):
+            check.on_impact(rec)
+        check.update_values(ref.t[k], ref.theta[k], ref.omega[k], ref.shaft_angle[k],
+                            ref.shaft_speed[k])
+        foreseen[k] = check.forecast(horizon) != check.forecast(horizon, impacts=False)
+    skip = 2 * per_pick  # the first picks: start-up
+    total = upd + fc
+    sel_all = np.arange(n) >= skip
+    sel_imp = sel_all & foreseen
+
+    def stats(sel: np.ndarray) -> dict:
+        a, b = total[0, sel], total[1, sel]
+        return dict(periods=int(sel.sum()),
+                    mean_us=[1e6 * a.mean(), 1e6 * b.mean()],
+                    p99_us=[1e6 * np.percentile(a, 99), 1e6 * np.percentile(b, 99)],
+                    max_us=[1e6 * a.max(), 1e6 * b.max()],
+                    forecast_mean_us=[1e6 * fc[0, sel].mean(), 1e6 * fc[1, sel].mean()],
+                    ratio_mean=float(b.mean() / a.mean()),
+                    ratio_p99=float(np.percentile(b, 99) / np.percentile(a, 99)),
+                    ratio_max=float(b.max() / a.max()))
+
+    return dict(ppm=ppm, picks=picks, horizon=horizon, all=stats(sel_all),
+                impact=stats(sel_imp))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--picks', type=int, default=40)
+    parser.add_argument('--ppm', type=float, nargs='+', default=[300.0, 600.0])
+    parser.add_argument('--horizons', type=int, nargs='+', default=[10, 20])
+    parser.add_argument('--out', type=Path,
+                        default=REPO / 'bench' / 'results' / 'forecast_cost')
+    args = parser.parse_args(argv)
+    rows = []
+    for ppm in args.ppm:
+        for horizon in args.horizons:
+            log(f'{ppm:g} ppm, horizon {horizon}: {args.picks} picks')
+            rows.append(measure(ppm, args.picks, horizon))
+    lines = [
+        'The control callback\'s core per period: `update` + `forecast(H)`, A = the forecast '
+        'that foresees no impact (`impacts=False`), B = through the predicted impact (the '
+        're-plan previewed). Both controllers fed the same states in one run, the order '
+        'swapped every pick; the first two picks left out. Times in microseconds '
+        '(`perf_counter`), A / B; ratio B/A.',
+        f'Command: `.venv/bin/python bench/forecast_cost.py --picks {args.picks} --ppm '
+        + ' '.join(f'{p:g}' for p in args.ppm) + ' --horizons '
+        + ' '.join(str(h) for h in args.horizons) + '`.',
+        '',
+        '| ppm | H | periods | mean A / B | ratio | p99 A / B | ratio | worst A / B | ratio '
+        '| forecast alone mean A / B |',
+        '|---|---|---|---|---|---|---|---|---|---|']
+    for r in rows:
+        for name in ('all', 'impact'):
+            s = r[name]
+            label = 'all' if name == 'all' else 'impact in horizon'
+            lines.append(
+                f"| {r['ppm']:g} | {r['horizon']} | {label}: {s['periods']} | "
+                f"{s['mean_us'][0]:.1f} / {s['mean_us'][1]:.1f} | {s['ratio_mean']:.2f} | "
+                f"{s['p99_us'][0]:.1f} / {s['p99_us'][1]:.1f} | {s['ratio_p99']:.2f} | "
+                f"{s['max_us'][0]:.0f} / {s['max_us'][1]:.0f} | {s['ratio_max']:.2f} | "
+                f"{s['forecast_mean_us'][0]:.1f} / {s['forecast_mean_us'][1]:.1f} |")
+    table = '\n'.join(lines) + '\n'
+    print(table)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.with_suffix('.md').write_text(table)
+    args.out.with_suffix('.json').write_text(json.dumps(
+        {'machine': machine(), 'rows': rows}, indent=1))
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
