@@ -106,6 +106,8 @@ def main(argv: list[str] | None = None) -> int:
                         help='lockstep: a quantised angle (counts/rev), the controller told')
     parser.add_argument('--velocity-noise', type=float, default=0.0,
                         help='lockstep: velocity noise [rad/s] (seeded), the controller told')
+    parser.add_argument('--warm-picks', type=int, default=3,
+                        help='lockstep: picks run before the gap (the learning converging)')
     parser.add_argument('--rise-lead', type=int, default=None,
                         help='lockstep study: plan the rise this many periods ahead '
                         '(beatup_control.profile.RISE_LEAD of the generator, default 12)')
@@ -146,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
                 r = command_gaps(gap, horizon, shaft=shaft, phases=slice(0, None, args.stride),
                                  learning=learning, beater=beater, feedback=feedback,
                                  controller_beater=told if args.told_nominal else None,
-                                 sensor=sensor)
+                                 sensor=sensor, warm_picks=args.warm_picks)
                 rows.append(lockstep_row(ppm, r))
                 log(f'{ppm:g} ppm, horizon {horizon:2d}, gap {gap:2d}: worst '
                     f'{100 * r.worst_error:.3f} %, settling {1e3 * r.settling_time.max():.1f} '
@@ -210,6 +212,8 @@ def lockstep_variant(args: argparse.Namespace) -> str:
                         else ' (the controller told it).'))
     elif args.told_nominal:
         parts.append('The controller told the default beater.')
+    if args.warm_picks != 3:
+        parts.append(f'The gap in pick {args.warm_picks} (default 3).')
     if args.rise_lead is not None:
         parts.append(f'The rise planned {args.rise_lead} periods ahead (RISE_LEAD; default '
                      f'{RISE_LEAD_DEFAULT}).')

@@ -17,7 +17,7 @@ import pytest
 from beatup_control.controller import BeatupController
 from beatup_control.gaps import command_gaps
 from beatup_control.offline import run
-from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
+from beatup_control.params import FeedbackParams, ProfileParams
 from beatup_control.ros.node_params import ControllerNodeParams
 from beatup_sim.model import BeaterParams, ShaftParams
 

@@ -84,8 +84,9 @@ def test_forecast_predicts_the_next_commands_and_changes_nothing():
     # The forecast leaves the loop's commands as they were: the offline loop's, bit for bit.
     np.testing.assert_array_equal(commands, ref.command[:800])
     # Entry 0 is the next command exactly, but where the next state surprises the model: the
-    # periods of an impact (100 ms into each pick) and of a rise's start (26 ms, planned
-    # two periods ahead only). Elsewhere it agrees to rounding.
+    # periods of an impact (100 ms into each pick: the forecast through it agrees to 1e-3 N*m,
+    # tests/test_forecast.py, not to rounding) and of a rise's start (26 ms). Elsewhere it
+    # agrees to rounding.
     k = np.arange(799)
     phase = k % 200
     surprise = ((phase >= 95) & (phase <= 100)) | ((phase >= 20) & (phase <= 28))
@@ -162,8 +163,9 @@ FAST = ShaftParams(picks_per_minute=600.0)
 def test_gaps_inside_the_horizon_at_600_ppm_without_learning(gap):
     """Every 10th phase of a 100-period pick, the impact (phase 50) among them.
 
-    The forecast cannot know the impact: a gap from it leaves the drive on pre-impact torques
-    for ``gap`` periods, which the controller's feedback corrects in the pick.
+    The forecast goes through the impact (the jump of the last one seen, the re-plan
+    previewed), so a gap from it leaves the drive on the torques the controller commands
+    after it (tests/test_forecast.py).
     """
     fixed = LearningParams(learning=False)
     r = command_gaps(gap, H, shaft=FAST, phases=slice(0, None, 10), learning=fixed)
@@ -177,8 +179,9 @@ def test_a_gap_at_the_impact_at_600_ppm_with_learning():
 
     The learner leaves out the periods the drive did not apply its command (it reads the
     reported effort) and the estimator predicts under what was applied: a gap of 5 from the
-    periods just before the impact stays within 1 % (measured 0.60 % at phase 50). A gap of
-    10 from there does not quite (1.07-1.45 % at phases 47-50; docs/realtime.md).
+    periods just before the impact stays within 1 % (measured 0.055 %, the error without a
+    gap; 0.60 % at phase 50 with a forecast that foresaw no impact). A gap of 10 from there:
+    tests/test_forecast.py.
     """
     r = command_gaps(5, H, shaft=FAST, phases=slice(44, 51))
     assert not r.braked

@@ -682,9 +682,12 @@ class BeatupController:
         re-plan; nothing is installed). The post-impact state is not the plant's law: the
         velocity jumps by what it jumped at the last impact seen, the difference between
         the measured velocity and the model's prediction at its first state after it
-        (:attr:`impact_jump`). Before any impact has been seen (and with ``impacts`` False,
+        (:attr:`impact_jump`; kept over :meth:`restart`, the loom being the same, forgotten
+        by :meth:`set_beater`). Before any impact has been seen (and with ``impacts`` False,
         and in ``feedforward_only``, which re-plans nothing) no impact is foreseen. Re-locks
-        to the shaft and the model learned at the next pick are not foreseen.
+        to the shaft, stops, re-designs and the model learned at the next pick are not
+        foreseen. Cost: one more comparison an entry, and when the horizon holds an impact
+        one re-plan preview (one Ruckig call in steady running, from the join hint).
         """
         if periods <= 0:
             return ()
