@@ -63,7 +63,9 @@ _REJOIN_REFINE = 2
 #: command) reaches ``horizon + 2`` periods ahead: with the rise planned this early a
 #: forecast of up to 10 entries sees the rise begin instead of more dwell. At the fastest
 #: feasible speed (about 690 ppm, 87 periods a pick) the plan still comes after the pick's
-#: start (phase 0.15 - 12/87 > 0), where the pick-to-pick map takes its section.
+#: start (phase 0.15 - 12/87 > 0), where the pick-to-pick map takes its section. A longer
+#: horizon needs this at least ``horizon + 2`` (20 entries: 22, which at 600 ppm plans the
+#: rise before the pick's start; docs/realtime.md, "The default horizon").
 RISE_LEAD = 12
 #: Stages of the generator, in order of a pick.
 STAGES = ('idle', 'wait', 'rise', 'return', 'stop')
