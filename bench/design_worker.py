@@ -2,8 +2,9 @@
 
 The GIL question of the controller node (docs/realtime.md, "The control path"): the node's
 off-path thread waits for a live re-design (``beatup_control.design.design``, python-control,
-about 5 ms, 50 to 70 ms when this benchmark was recorded). Done in that thread, the design holds the GIL in chunks; done in a worker process
-(``concurrent.futures.ProcessPoolExecutor``, the design's inputs pickled), the thread only waits.
+about 5 ms; 50 to 70 ms when this benchmark was recorded). Done in that thread, the design
+holds the GIL in chunks; done in a worker process (``concurrent.futures.ProcessPoolExecutor``,
+the design's inputs pickled), the thread only waits.
 
 In one process, the main thread runs a stand-in control loop: it sleeps until each 1 ms
 deadline, then does about 100 µs of Python work (the controller callback's order of cost).
