@@ -13,6 +13,8 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
+import subprocess
+import sys
 import threading
 import time
 
@@ -392,6 +394,45 @@ def test_a_thread_design_worker_starts_no_process(monkeypatch):
             Parameter('use_sim_time', value=False), Parameter('design_worker',
                                                               value='thread')]))
         assert node_module._POOL is None
+
+
+_POOL_HOLDER = '''
+import os, sys
+from beatup_control.ros import node
+import multiprocessing.forkserver as fs
+pool = node._design_pool()
+print(pool.submit(os.getpid).result(), fs._forkserver._forkserver_pid, flush=True)
+sys.stdin.read()
+'''
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f'/proc/{pid}/stat') as f:
+            return f.read().rsplit(')', 1)[1].split()[0] != 'Z'
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not hasattr(os, 'pidfd_open'), reason='pidfd (Linux 5.3+)')
+def test_the_design_worker_goes_with_a_killed_node():
+    # SIGKILL runs no atexit: the worker (waiting on a queue it holds both ends of) and
+    # the fork server (whose liveness pipe the worker holds) stayed behind for good.
+    proc = subprocess.Popen([sys.executable, '-c', _POOL_HOLDER], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)))
+    try:
+        worker, server = (int(x) for x in proc.stdout.readline().split())
+        assert _alive(worker) and _alive(server)
+        proc.kill()
+        proc.wait()
+        deadline = time.monotonic() + 10.0
+        while (_alive(worker) or _alive(server)) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _alive(worker) and not _alive(server)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
 
 
 def test_design_in_the_worker_equals_the_design_in_process():

@@ -66,7 +66,10 @@ from __future__ import annotations
 import atexit
 from collections import deque
 import math
+import os
+import select
 import sys
+import threading
 import time
 from typing import Any
 
@@ -147,9 +150,33 @@ def _design_pool() -> Any:
         # processes leave.
         _POOL = concurrent.futures.ProcessPoolExecutor(
             max_workers=1, mp_context=multiprocessing.get_context('forkserver'),
-            initializer=idle_thread)
+            initializer=_worker_start, initargs=(os.getpid(),))
         atexit.register(_POOL.shutdown, wait=True, cancel_futures=True)
     return _POOL
+
+
+def _worker_start(node_pid: int) -> None:
+    """Start a design worker: at SCHED_IDLE, and gone when the node's process is.
+
+    A worker of ``ProcessPoolExecutor`` waits on its call queue, whose write end it holds
+    itself, and it holds the fork server's liveness pipe: a node killed outright (SIGKILL,
+    no ``atexit``) would leave both processes behind for good. A thread waits on a pidfd of
+    the node's process and ends the worker with it; the fork server then sees its pipe close
+    and exits too.
+    """
+    idle_thread()
+    try:
+        fd = os.pidfd_open(node_pid)
+    except ProcessLookupError:
+        os._exit(0)  # already gone
+    except (AttributeError, OSError):  # no pidfd here (not Linux 5.3+): as before
+        return
+
+    def watch() -> None:
+        select.select([fd], [], [])
+        os._exit(0)
+
+    threading.Thread(target=watch, name='node-watch', daemon=True).start()
 
 
 def _design_in_worker(beater: BeaterParams, feedback: FeedbackParams) -> tuple[bool, Any]:
