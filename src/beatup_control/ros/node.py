@@ -93,6 +93,7 @@ from beatup_common.interfaces import (
 )
 from beatup_common.realtime import idle_thread
 from beatup_common.ros.executors import run_node
+from beatup_common.ros.fastlog import FastLogger
 from beatup_common.ros.messages import (
     STALE,
     Rejection,
@@ -245,6 +246,9 @@ class BeatupControllerNode(LifecycleNode):
         self._last_horizon: tuple[float, ...] = ()
         # Opt-in timing (BEATUP_TRACE, bench/loop_latency.py); nothing is wrapped when off.
         self._trace = LoopTrace.from_env(self.get_fully_qualified_name())
+        # Logging from the running loop and the off-path thread: rclpy's logger inspects the
+        # caller's frame at every call (0.4 ms, throttled or not; beatup_common.ros.fastlog).
+        self._rt_log = FastLogger(self.get_logger())
         self._designed: tuple[Any, Any, Any] | None = None
         self.offpath: OffPath | None = None
         self._params = ParameterBinding(self, _groups(), validator=self._validate,
@@ -515,7 +519,7 @@ class BeatupControllerNode(LifecycleNode):
                              max_velocity=p.plausible_velocity)
         if isinstance(state, Rejection):
             self.rejections.add(state)
-            self.get_logger().warning(f'state refused: {state}', throttle_duration_sec=1.0)
+            self._rt_log.warning(f'state refused: {state}', 1.0)
             if state.reason == STALE:
                 # Answer a stale state with the safe torque, so the drive is never left
                 # holding an old command.
@@ -596,10 +600,10 @@ class BeatupControllerNode(LifecycleNode):
         self.resyncs += 1
         jump = f'new time line: state stamped {stamp_ns * 1e-9:.6f} s after {last_ns * 1e-9:.6f} s'
         if self.controller.restart():
-            self.get_logger().warning(f'{jump}; controller restarted, DRRD from the next pick')
+            self._rt_log.warning(f'{jump}; controller restarted, DRRD from the next pick')
         else:
             # Not active (or stopping): nothing restarts; the time base is all that changes.
-            self.get_logger().debug(f'{jump}; new time base ({self.lifecycle_state}, no DRRD)')
+            self._rt_log.debug(f'{jump}; new time base ({self.lifecycle_state}, no DRRD)')
         self._t0_ns = None
         self._handoff.append(_RESET_LOG)
 
@@ -669,7 +673,7 @@ class BeatupControllerNode(LifecycleNode):
 
     def _log_report(self, report: Any, what: str) -> None:
         text = ', '.join(f'{k} {v}' for k, v in report.summary().items())
-        self.get_logger().info(f'feedback {what}: {text}')
+        self._rt_log.info(f'feedback {what}: {text}')
 
     def diagnostics(self) -> Any:
         """Return the node's DiagnosticStatus: level, design report, metrics, timing."""

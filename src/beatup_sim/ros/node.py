@@ -80,6 +80,7 @@ from beatup_common.interfaces import (
     encode_impact,
 )
 from beatup_common.ros.executors import run_node
+from beatup_common.ros.fastlog import FastLogger
 from beatup_common.ros.messages import (
     Command,
     Rejection,
@@ -128,6 +129,9 @@ class LoomSimNode(Node):
                  qos: Mapping[str, QoSProfile] | None = None, **kwargs: Any) -> None:
         kwargs.setdefault('start_parameter_services', False)  # served off the path
         super().__init__(node_name, **kwargs)
+        # Logging from the running loop: rclpy's logger inspects the caller's frame at every
+        # call (0.4 ms, throttled or not; beatup_common.ros.fastlog).
+        self._rt_log = FastLogger(self.get_logger())
         profiles = {**QOS, **(qos or {})}
         self._params = ParameterBinding(
             self, {'beater': BeaterParams(), 'shaft': ShaftParams(), 'node': LoomNodeParams()},
@@ -393,7 +397,7 @@ class LoomSimNode(Node):
                                      max_age_ns=limit) or result
         if isinstance(result, Rejection):
             self.rejections.add(result)
-            self.get_logger().warning(f'command refused: {result}', throttle_duration_sec=1.0)
+            self._rt_log.warning(f'command refused: {result}', 1.0)
             return
         gaps = self._gaps
         if gaps is not None and gaps(round((result.stamp_ns - self._stamp_base_ns)
@@ -501,7 +505,7 @@ class LoomSimNode(Node):
             self._held = p.safe_torque
         changed = [f.name for g in new for f in dataclasses.fields(new[g])
                    if getattr(new[g], f.name) != getattr(old[g], f.name)]
-        self.get_logger().info(f'parameters changed: {", ".join(changed)}')
+        self._rt_log.info(f'parameters changed: {", ".join(changed)}')
 
     # -- diagnostics ----------------------------------------------------------------------
 
