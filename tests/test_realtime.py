@@ -285,8 +285,13 @@ def test_realtime_loom_bridges_lost_commands_with_the_forecast(frozen_heap):
         sim = ros.add(LoomSimNode(context=ros.context, parameter_overrides=[
             Parameter('drop_commands', value=3), Parameter('drop_commands_every', value=97)]))
         assert ros.spin_until(lambda: len(rec.impacts) >= 8, 180.0)
-        dropped, bridged = sim.commands_dropped, sim.forecast_periods
+        dropped = sim.commands_dropped
         status = rosutil.values_of(sim.diagnostics())
+        # A command is counted lost when it arrives and bridged at the period it would have
+        # been applied in: let the periods of the losses counted so far be stepped.
+        step = sim.step_index
+        assert ros.spin_until(lambda: sim.step_index >= step + 10, 10.0)
+        bridged = sim.forecast_periods
     # Every lost command was bridged by a forecast entry (late ones from ordinary jitter
     # too); the diagnostics count both.
     assert dropped >= 3 * 10 and bridged >= dropped
