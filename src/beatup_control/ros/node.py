@@ -243,6 +243,7 @@ class BeatupControllerNode(LifecycleNode):
         self._changes: deque[tuple[dict[str, Any], dict[str, Any], Any]] = deque()
         self._handoff = Handoff()
         self._horizon = 0
+        self._impacts = True
         self._last_horizon: tuple[float, ...] = ()
         # Opt-in timing (BEATUP_TRACE, bench/loop_latency.py); nothing is wrapped when off.
         self._trace = LoopTrace.from_env(self.get_fully_qualified_name())
@@ -412,6 +413,11 @@ class BeatupControllerNode(LifecycleNode):
         if p.design_worker == 'process':
             self._start_design_worker(g['beater'], g['feedback'])
         self._horizon = p.command_horizon
+        # The forecast through the impact on sim time (lockstep) only: on the wall clock,
+        # with participants joining, it gave picks several times the set velocity that the
+        # forecast without impacts did not (docs/realtime.md, "Late commands"); until that
+        # is understood, realtime keeps the forecast that foresees no impact.
+        self._impacts = self._use_sim_time()
         self._cmd = new_command_message(horizon=p.command_horizon)
         self._cmd_pub = self.create_publisher(JointState, JOINT_COMMANDS, QOS[JOINT_COMMANDS])
         self._send_command = self._cmd_pub.publish
@@ -552,7 +558,7 @@ class BeatupControllerNode(LifecycleNode):
         t = (stamp_ns - self._t0_ns) / 1e9
         cmd = ctl.update(t, state.beater_position, state.beater_velocity,
                          state.shaft_position, state.shaft_velocity, state.beater_effort)
-        horizon = ctl.forecast(self._horizon) if self._horizon else ()
+        horizon = ctl.forecast(self._horizon, self._impacts) if self._horizon else ()
         self._last_torque = cmd.torque
         self._last_horizon = horizon
         # Everything else off the path: reference, per-pick log, timing (RealtimePublisher).
