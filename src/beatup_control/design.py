@@ -325,8 +325,7 @@ def stability_margins(system: control.StateSpace, omega: np.ndarray, response: n
         gms = [1.0 / abs(at(w)) for w in w180]
     pms = [float(np.remainder(np.angle(at(w), deg=True), 360.0) - 180.0) for w in wc]
     sms = [dstab(w) for w in ws]
-    finite = [g for g in gms if not math.isinf(g)]
-    if finite:
+    if any(not math.isinf(g) for g in gms):
         kg = int(np.argmin(np.abs(np.log(gms))))
         gm, wpc = gms[kg], w180[kg]
     else:
