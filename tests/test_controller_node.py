@@ -620,6 +620,32 @@ def test_bad_states_are_refused_counted_and_never_reach_the_controller():
         assert ctl.impacts_received == 0 and updates['impacts'] == 0
 
 
+def test_a_controller_that_falls_behind_answers_the_newest_state():
+    """States queued while the controller could not run: it answers the newest only.
+
+    With the topic's depth of 10 it would answer every queued state, the first one the
+    queue's length of periods late, each command reaching the loom that late (fails so).
+    """
+    with session() as ros:
+        rec = ros.recorder()
+        ctl = ros.controller(use_sim_time=False, state_timeout=1.0)
+        feeder = Feeder(ros)
+        wait_matched((feeder.states, 2), (ctl._cmd_pub, 1))
+        first = feeder.send(position=(0.01, 1.0), velocity=(0.0, 31.4))
+        assert ros.spin_until(lambda: any(s == first for s, _ in rec.commands))
+        # Eight more states, one period apart, while nothing spins.
+        period_ns = round(1e9 / ctl.controller.feedback.control_rate)
+        stamps = [feeder.send(first + i * period_ns, position=(0.01, 1.0 + 0.0314 * i),
+                              velocity=(0.0, 31.4)) for i in range(1, 9)]
+        time.sleep(0.3)  # all of them delivered to the controller's reader
+        assert ros.spin_until(lambda: any(s == stamps[-1] for s, _ in rec.commands))
+        ros.spin_for(0.1)
+        answered = [s for s, _ in rec.commands]
+        assert answered == [first, stamps[-1]]
+        assert ctl.controller.counters['updates'] == 2
+        assert ctl.missed_periods == 7 and ctl.controller.counters['skipped'] == 7
+        assert ctl.resyncs == 0
+
 # -- 6. parameters ----------------------------------------------------------------------
 
 

@@ -21,9 +21,9 @@ from beatup_common.records import ImpactRecord
 __all__ = [
     'BEATER_JOINT', 'SHAFT_JOINT', 'STATE_JOINTS', 'COMMAND_JOINTS',
     'JOINT_STATES', 'JOINT_COMMANDS', 'EFFORT_COMMANDS', 'IMPACT', 'REFERENCE', 'CLOCK',
-    'DIAGNOSTICS', 'STATE_QOS', 'COMMAND_QOS', 'EFFORT_COMMAND_QOS', 'IMPACT_QOS',
-    'REFERENCE_QOS', 'CLOCK_QOS', 'DIAGNOSTICS_QOS', 'QOS', 'IMPACT_FIELDS', 'IMPACT_LABEL',
-    'encode_impact', 'decode_impact',
+    'DIAGNOSTICS', 'STATE_QOS', 'CONTROL_STATE_QOS', 'COMMAND_QOS', 'EFFORT_COMMAND_QOS',
+    'IMPACT_QOS', 'REFERENCE_QOS', 'CLOCK_QOS', 'DIAGNOSTICS_QOS', 'QOS', 'IMPACT_FIELDS',
+    'IMPACT_LABEL', 'encode_impact', 'decode_impact',
 ]
 
 #: The beater's joint: position [rad], velocity [rad/s], effort = applied torque [N*m].
@@ -52,6 +52,12 @@ def _reliable(depth: int) -> QoSProfile:
 
 #: State for a fast control loop: reliable (lockstep must not lose a step), shallow.
 STATE_QOS = _reliable(10)
+#: The controller's reader of the state: reliable, depth 1. A controller that falls behind
+#: (its process starved while a participant joins) takes the newest state and bridges the
+#: ones it never read by prediction, instead of answering a queue of old states whose
+#: commands reach the loom too late (``STATE_QOS`` is the topic's profile for every other
+#: reader and the loom's writer; a reader's depth is not matched against the writer's).
+CONTROL_STATE_QOS = _reliable(1)
 #: Commands: reliable and shallow, like the state they answer.
 COMMAND_QOS = _reliable(10)
 #: Mirror for a ros2_control forward command controller.

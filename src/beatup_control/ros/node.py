@@ -14,12 +14,16 @@ A managed (lifecycle) node, as ros2_control controllers are. It translates betwe
 
 With ``autostart`` (default) the node configures and activates itself at start.
 
-Every ``joint_states`` message is answered on arrival with one ``joint_commands`` message
+Every ``joint_states`` message read is answered on arrival with one ``joint_commands`` message
 stamped with the state's stamp (the topic_based_ros2_control convention), optionally mirrored
 to ``effort_controller/commands``; with ``command_horizon`` > 0 it also carries the torques
 the controller predicts for the next periods (entries ``beater_joint/+1`` ...,
 :meth:`BeatupController.forecast`, docs/CONTRACT.md), which the loom applies when the next
 commands are late or lost. The tracked and nominal references go to ``beater/reference``.
+The node reads ``joint_states`` with depth 1 (``CONTROL_STATE_QOS``): when it falls behind it
+answers the newest state, and the states it never read are bridged by prediction
+(:meth:`BeatupController.skip`), as lost ones are; a queue of old states, each answered by a
+command that reaches the loom ten periods late, is what made picks go off in realtime.
 
 The control path (the ``joint_states`` callback) does only the period's work: decode the
 state, update the controller, publish the command. Everything else runs in the node's
@@ -82,6 +86,7 @@ from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
 
 from beatup_common.interfaces import (
+    CONTROL_STATE_QOS,
     DIAGNOSTICS,
     EFFORT_COMMANDS,
     IMPACT,
@@ -243,7 +248,6 @@ class BeatupControllerNode(LifecycleNode):
         self._changes: deque[tuple[dict[str, Any], dict[str, Any], Any]] = deque()
         self._handoff = Handoff()
         self._horizon = 0
-        self._impacts = True
         self._last_horizon: tuple[float, ...] = ()
         # Opt-in timing (BEATUP_TRACE, bench/loop_latency.py); nothing is wrapped when off.
         self._trace = LoopTrace.from_env(self.get_fully_qualified_name())
@@ -413,11 +417,6 @@ class BeatupControllerNode(LifecycleNode):
         if p.design_worker == 'process':
             self._start_design_worker(g['beater'], g['feedback'])
         self._horizon = p.command_horizon
-        # The forecast through the impact on sim time (lockstep) only: on the wall clock,
-        # with participants joining, it gave picks several times the set velocity that the
-        # forecast without impacts did not (docs/realtime.md, "Late commands"); until that
-        # is understood, realtime keeps the forecast that foresees no impact.
-        self._impacts = self._use_sim_time()
         self._cmd = new_command_message(horizon=p.command_horizon)
         self._cmd_pub = self.create_publisher(JointState, JOINT_COMMANDS, QOS[JOINT_COMMANDS])
         self._send_command = self._cmd_pub.publish
@@ -433,7 +432,7 @@ class BeatupControllerNode(LifecycleNode):
         self._pubs = [x for x in (self._cmd_pub, self._effort_pub, self._ref_pub,
                                   self._diag_pub) if x is not None]
         self._subs = [
-            self.create_subscription(JointState, JOINT_STATES, on_state, QOS[JOINT_STATES]),
+            self.create_subscription(JointState, JOINT_STATES, on_state, CONTROL_STATE_QOS),
             self.create_subscription(Float64MultiArray, IMPACT, self._on_impact,
                                      QOS[IMPACT])]
         steady = RclpyClock(clock_type=ClockType.STEADY_TIME)
@@ -558,7 +557,7 @@ class BeatupControllerNode(LifecycleNode):
         t = (stamp_ns - self._t0_ns) / 1e9
         cmd = ctl.update(t, state.beater_position, state.beater_velocity,
                          state.shaft_position, state.shaft_velocity, state.beater_effort)
-        horizon = ctl.forecast(self._horizon, self._impacts) if self._horizon else ()
+        horizon = ctl.forecast(self._horizon) if self._horizon else ()
         self._last_torque = cmd.torque
         self._last_horizon = horizon
         # Everything else off the path: reference, per-pick log, timing (RealtimePublisher).
