@@ -26,14 +26,17 @@ H = ControllerNodeParams().command_horizon
 FAST = ShaftParams(picks_per_minute=600.0)
 
 
-def _replay(shaft, picks, horizons, learning=None):
+def _replay(shaft, picks, horizons, learning=None, preview=True):
     """Replay an offline run through a fresh controller; forecast ``horizons`` after each.
 
     Returns the run, the controller's update values, and per horizon the forecasts (rows).
+    ``preview`` False: the generator previews no rise (as before it could).
     """
     ref = run(shaft=shaft, picks=picks, learning=learning)
     ctl = BeatupController(BeaterParams(), ProfileParams(), FeedbackParams(),
                            shaft_speed=shaft.speed, learning=learning)
+    if not preview:
+        ctl.generator.preview_rise = lambda until=None: None
     ctl.start()
     impacts = {}
     for rec in ref.impacts:
@@ -83,6 +86,36 @@ def test_entries_past_the_impact_are_the_commands_after_it(ppm):
     assert worst_old > 1.0, worst_old
 
 
+@pytest.mark.parametrize('ppm', [300.0, 600.0])
+def test_a_long_horizon_sees_the_next_rise_before_it_is_planned(ppm):
+    """30 entries from the dwell: the rise they reach is the one planned 12 periods ahead.
+
+    From the states whose horizon reaches a rise not yet planned, entry ``i`` against the
+    command that followed (at 600 ppm some of them from the return before). Measured:
+    8e-8 N*m at 300 ppm, 1.2e-7 at 600 ppm; without the previewed rise the entries hold the
+    dwell, 22-24 N*m off. The bound is a regression guard.
+    """
+    horizon = 30
+    shaft = ShaftParams(picks_per_minute=ppm)
+    p = ProfileParams()
+    pick = 60.0 / ppm
+    worst = {}
+    for preview in (True, False):
+        ref, _, values, fc, _ = _replay(shaft, 4, (horizon,), preview=preview)
+        commands = np.array([v[0] for v in values])
+        np.testing.assert_array_equal(commands, ref.command[:commands.size])
+        worst[preview], checked = 0.0, 0
+        for n_pick in (1, 2, 3):
+            k_rise = round((n_pick + p.rise_start) * pick / T)
+            for k in range(k_rise - horizon - 1, k_rise - 12):
+                later = commands[k + 1:k + 1 + horizon]
+                worst[preview] = max(worst[preview], np.abs(fc[horizon][k] - later).max())
+                checked += 1
+        assert checked == 3 * (horizon + 1 - 12)
+    assert worst[True] < 1e-4, worst
+    assert worst[False] > 1.0, worst
+
+
 def test_no_impact_foreseen_before_one_is_seen():
     """Before the first impact the forecast is the one that foresees none, bit for bit."""
     ref, _, _, fc, jumps = _replay(FAST, 3, (H, -H))
@@ -91,6 +124,41 @@ def test_no_impact_foreseen_before_one_is_seen():
     assert jumps[first] < -10.0  # the paper's law at 600 ppm: 3 rad/s in, -12.8 out
     np.testing.assert_array_equal(fc[H][:first], fc[-H][:first])
     assert not np.array_equal(fc[H][first:], fc[-H][first:])
+
+
+def test_no_jump_is_learned_over_bridged_states():
+    """The state before an impact's first one never arrives: the jump seen before is kept.
+
+    The prior of the state after the gap spans a period no state was seen in (``skip``);
+    its error is not the impact's. Without the gap the same impact changes the jump.
+    """
+    ref = run(shaft=FAST, picks=4)
+    impacts = {}
+    for rec in ref.impacts:
+        impacts.setdefault(math.ceil(rec.time / T - 1e-9), []).append(rec)
+    second = _first_after(ref)[1]
+
+    def replay(gap):
+        ctl = BeatupController(BeaterParams(), ProfileParams(), FeedbackParams(),
+                               shaft_speed=FAST.speed)
+        ctl.start()
+        jumps = {}
+        for k in range(ref.t.size - 1):
+            for rec in impacts.get(k, ()):
+                ctl.on_impact(rec)
+            if gap and k == second - 1:
+                continue  # lost
+            if gap and k == second:
+                ctl.skip(1)
+            ctl.update_values(ref.t[k], ref.theta[k], ref.omega[k], ref.shaft_angle[k],
+                              ref.shaft_speed[k])
+            jumps[k] = ctl.impact_jump
+        return jumps
+
+    plain, gapped = replay(False), replay(True)
+    before = plain[second - 2]
+    assert before is not None and plain[second] != before  # the impact re-learns it
+    assert gapped[second] == before and gapped[second - 2] == before
 
 
 def test_forecasting_changes_nothing():

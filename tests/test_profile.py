@@ -238,6 +238,34 @@ def test_preview_replan_is_the_replan_and_changes_nothing(rejoin):
     assert idle.preview_replan(0.0, *start, speed(ppm)) is None  # replan() does nothing
 
 
+@pytest.mark.parametrize('ppm, before, stage', [(300.0, 40, 'wait'), (600.0, 20, 'wait'),
+                                               (600.0, 30, 'return')])
+def test_preview_rise_is_the_rise_planned_later_and_changes_nothing(ppm, before, stage):
+    """``before`` periods before the second pick's rise: the segments planned later."""
+    p = PROFILE
+    pick = 60.0 / ppm
+    gen = DrrdGenerator(p, BEATER, PERIOD)
+    gen.start()
+    t_rise = (1.0 + p.rise_start) * pick
+    t = math.floor(t_rise / PERIOD - before) * PERIOD
+    drive(gen, ppm, 0.0, t)
+    assert gen.stage == stage and gen.pick == (1 if stage == 'wait' else 0)
+    state = (gen.version, gen._rise, gen._ret, gen.stage)
+    assert gen.preview_rise(t_rise - 1e-3) is None  # starts after that
+    preview = gen.preview_rise()
+    assert gen.preview_rise(t_rise + 1e-3) is preview  # kept for the pick
+    assert (gen.version, gen._rise, gen._ret, gen.stage) == state
+    drive(gen, ppm, t + PERIOD, t_rise)
+    assert gen.stage == 'rise' and gen.preview_rise() is None
+    for previewed, planned in zip(preview, (gen._rise, gen._ret)):
+        assert previewed.t0 == pytest.approx(planned.t0, abs=1e-9)
+        assert previewed.t1 == pytest.approx(planned.t1, abs=1e-9)
+        grid = np.linspace(planned.t0, planned.t1, 50)
+        np.testing.assert_allclose([previewed.at(x) for x in grid],
+                                   [planned.at(x) for x in grid], atol=1e-6)
+    assert DrrdGenerator(p, BEATER, PERIOD).preview_rise() is None  # not started
+
+
 def test_replan_falls_back_to_rest_by_the_end_of_the_return_window():
     # a join the limits cannot meet (rejoin at the very end): rest at window end instead
     p = dataclasses.replace(PROFILE, rejoin_fraction=1.0)

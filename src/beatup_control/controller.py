@@ -87,6 +87,7 @@ Hot path: plain floats and NamedTuples, no numpy.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 import enum
 import math
 from typing import NamedTuple, Protocol
@@ -97,6 +98,7 @@ from beatup_control.law import NIS_LIMIT, ControlLaw, held_feedforward
 from beatup_control.learning import ModelLearner
 from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_control.profile import (
+    RISE_LEAD,
     STAGES,
     DrrdGenerator,
     NominalDrrd,
@@ -144,6 +146,9 @@ _STATE_FLAGS = {'idle': _IDLE, 'running': _RUNNING, 'stopping': _STOPPING,
 _tuple_new = tuple.__new__
 #: Generator stages in which an impact is taken (and foreseen by the forecast).
 _IMPACT_STAGES = (STAGES.index('rise'), STAGES.index('return'))
+#: Forecasts up to this many entries never reach a rise that is not planned yet (a rise
+#: is planned RISE_LEAD periods before it starts, entry i is held over period k + 2 + i).
+_PLANNED_AHEAD = RISE_LEAD - 2
 #: Above this |θ'| [rad/s] a start finds the beater moving and brings it to rest first.
 _MOVING = 1e-2
 
@@ -181,6 +186,19 @@ class ImpactLike(Protocol):
     """What :meth:`BeatupController.on_impact` needs from an impact record: its time [s]."""
 
     time: float
+
+
+def _previewing(tracked: Callable[[float], RefPoint], rise: Segment, ret: Segment
+                ) -> Callable[[float], RefPoint]:
+    """Return ``tracked`` with a previewed rise and return from the rise's start on."""
+    t_rise, t_ret, at_rise, at_ret = rise.t0, rise.t1, rise.at, ret.at
+
+    def at(t: float) -> RefPoint:
+        if t < t_rise:
+            return tracked(t)
+        return at_rise(t) if t < t_ret else at_ret(t)
+
+    return at
 
 
 class BeatupController:
@@ -225,6 +243,7 @@ class BeatupController:
         self._impacts: list[ImpactLike] = []
         self._last_replan = -math.inf
         self._jump: float | None = None  # velocity jump at the last impact (forecast)
+        self._coasted = False  # states bridged (skip) since the last update
         self._redesigned = False
         self._stamp = math.nan  # stamp of the last update [s]
         self._forecast: tuple[float, ...] = ()  # the last forecast (what the drive goes on with)
@@ -434,6 +453,7 @@ class BeatupController:
         """Account for ``periods`` >= 1 control periods whose states never arrived."""
         if periods > 0:
             self._law.coast(periods, self._forecast)
+            self._coasted = True
             self.counters['skipped'] += periods
             if self._learner is not None:
                 self._learner.lost()
@@ -595,6 +615,7 @@ class BeatupController:
                 law.mode = 'off'
         state = self._state
         flags |= _STATE_FLAGS[state]
+        self._coasted = False
         # References: the tracked one at the stamp (feedback) and over [t + T, t + 2T], the
         # period the command is held over (feedforward, averaged over that period).
         if state == 'idle' or state == 'stopped':
@@ -700,6 +721,12 @@ class BeatupController:
         gen = self._generator
         tracked = gen.tracked
         stamp = self._stamp
+        if periods > _PLANNED_AHEAD:
+            # The horizon may reach a rise not planned yet: the one the generator will plan,
+            # previewed.
+            segments = gen.preview_rise(stamp + (periods + 2) * T)
+            if segments is not None:
+                tracked = _previewing(tracked, *segments)
         _, c_t1, r1, c_t2, r2 = self._cache  # the reference at t + T and t + 2T of the update
         refs = []
         ffs = []
@@ -775,9 +802,13 @@ class BeatupController:
         return 0
 
     def _learn_jump(self, omega: float) -> None:
-        """Keep the velocity jump of the impact just taken (the forecast foresees it)."""
+        """Keep the velocity jump of the impact just taken (the forecast foresees it).
+
+        Not after bridged states (:meth:`skip`): the prior then spans periods no state was
+        seen in, and its error would be taken for part of the jump.
+        """
         predicted = self._law.prior_omega  # the model's, without the impact
-        if predicted > 0.0:
+        if predicted > 0.0 and not self._coasted:
             self._jump = omega - predicted
 
     def _replan(self, stamp: float, shaft_speed: float) -> bool:

@@ -36,7 +36,7 @@ This module imports nothing from ROS.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 from ruckig import InputParameter, Result, Ruckig, RuckigError, Trajectory
 
@@ -373,6 +373,9 @@ class DrrdGenerator:
         self._settle_until = -math.inf
         self._speed = 0.0
         self._join_hint = (0.0, 0.0)  # (shaft speed, join offset [s]) of the last re-plan
+        self._rise_due = math.nan  # while waiting: when the rise starts at this speed [s]
+        self._returning = (math.nan, math.nan)  # (t, shaft angle) of the last return period
+        self._preview: tuple[tuple[tuple[Any, ...], float], Any] | None = None  # (key, rise)
         self.version = 0
         """Incremented whenever a segment is planned or dropped: evaluations made under an
         older version may differ (the controller caches evaluations under it)."""
@@ -428,6 +431,7 @@ class DrrdGenerator:
         self._apply_profile()
         rest = self._profile.back_position if position is None else position
         self._rise = self._ret = self._override = None
+        self._rise_due = math.nan
         self._settle_until = -math.inf
         if t0 is not None and position is not None and velocity != 0.0:
             back = RefPoint(self._profile.back_position, 0.0, 0.0)
@@ -549,7 +553,7 @@ class DrrdGenerator:
             if shaft_speed < self._min_speed:
                 return False
             a_r0, a_r1, a_ret = self._angles
-            t_r0 = t + (a_r0 - shaft_angle) / shaft_speed
+            t_r0 = self._rise_due = t + (a_r0 - shaft_angle) / shaft_speed
             if t_r0 <= t + RISE_LEAD * self._period:
                 # The torque up to t + T is committed: the rise starts at t + T at the earliest.
                 late = self._start_rise(t, max(t_r0, t + self._period), shaft_angle,
@@ -569,8 +573,11 @@ class DrrdGenerator:
         if self._stage == _RETURN:
             ret = self._ret
             assert ret is not None
+            self._returning = (t, shaft_angle)  # (preview_rise: the next pick's rise)
             if t >= ret.t1 and self._override is None:
                 self._next_pick(ret.end)
+                if shaft_speed >= self._min_speed:
+                    self._rise_due = t + (self._angles[0] - shaft_angle) / shaft_speed
             elif (shaft_speed >= self._min_speed and t < ret.t1
                   and t + self._period > ret._rk_t0):  # (_rk_t0: t0 + head)
                 predicted = t + (self._angles[2] - shaft_angle) / shaft_speed
@@ -596,6 +603,7 @@ class DrrdGenerator:
 
     def _next_pick(self, rest: RefPoint) -> None:
         self._rest = rest
+        self._rise_due = math.nan
         self._rise = self._ret = None
         self.version += 1
         self._apply_profile()
@@ -720,6 +728,56 @@ class DrrdGenerator:
         _, offset, step = self._join(shaft_speed)
         return self._plan_from(t0, RefPoint(position, velocity, acceleration), t0 + offset,
                                step)[0]
+
+    def preview_rise(self, until: float = math.inf) -> tuple[Segment, Segment] | None:
+        """Return the rise and return :meth:`advance` will plan for the next pick.
+
+        While the generator returns from the beat or waits for a rise it has not planned
+        yet (it plans one :data:`RISE_LEAD` periods before it starts), the segments it will
+        plan if the shaft keeps the speed of the last :meth:`advance`: the same Ruckig calls
+        from the rest to the beat and back, in the windows of that speed; nothing is
+        installed. None when the rise starts at or after ``until`` [s], when there is no
+        such pick (idle, stopping, a rise planned, a settling segment, a profile change
+        pending for the next pick) or the plan fails. The controller's forecast looks past
+        the rise's planning with it. Kept for the pick while the predicted start moves by
+        less than a microsecond (one pair of Ruckig calls a pick in steady running).
+        """
+        stage, speed = self._stage, self._speed
+        if not speed >= self._min_speed:
+            return None
+        if stage == _WAIT:
+            if self._pick < 0 or self._override is not None:
+                return None
+            pick, angles, rest, t_r0 = self._pick, self._angles, self._rest, self._rise_due
+        elif stage == _RETURN and self._next_profile is None:
+            t, angle = self._returning
+            p = self._profile
+            pick = self._pick + 1
+            angles = ((pick + p.rise_start) * TWO_PI, (pick + p.rise_end) * TWO_PI,
+                      (pick + p.return_end) * TWO_PI)
+            t_r0 = t + (angles[0] - angle) / speed
+            rest = self._ret.end  # type: ignore[union-attr]
+        else:
+            return None
+        if not t_r0 < until:
+            return None
+        key = (pick, speed, rest, self._profile, self._beater)
+        cached = self._preview
+        if cached is not None:
+            (old, due), segments = cached
+            if (abs(due - t_r0) < 1e-6 and all(a is b or a == b for a, b in zip(old, key))):
+                return segments
+        a_r0, a_r1, a_ret = angles
+        beat, back = self._targets()
+        approach = self._profile.approach_time
+        try:
+            rise = self._planner.plan(rest, beat, t_r0, (a_r1 - a_r0) / speed, approach)
+            ret = self._planner.plan(beat, back, rise.t1, (a_ret - a_r1) / speed, head=approach)
+            segments: tuple[Segment, Segment] | None = (rise, ret)
+        except InfeasibleProfile:
+            segments = None
+        self._preview = ((key, t_r0), segments)
+        return segments
 
     def _join(self, shaft_speed: float) -> tuple[float, float, float]:
         """Return the speed, the first join offset [s] and the step [s] of a re-plan."""

@@ -56,8 +56,8 @@ class ControllerNodeParams:
     command_horizon: int = param(
         10, 'periods', 'Forecast entries each joint_commands message carries (beater_joint/+1 '
         '...): the torques the controller predicts for the next periods, which the loom '
-        'applies in turn when the next commands are late or lost (0: a plain command; up to 10 '
-        'the entries see the next rise begin)',
+        'applies in turn when the next commands are late or lost (0: a plain command; a rise '
+        'not planned yet is previewed)',
         low=0, high=100)
     design_worker: str = param(
         'process', '', 'Where a live feedback re-design runs: process (a worker process, the '
