@@ -185,6 +185,9 @@ def test_starts_with_the_yaml_and_publishes_at_state_rate(overrides, substeps):
         args += ['-p', f'{name}:={value}']
     with ros_session(args) as session:
         sim = session.add(LoomSimNode(context=session.context))
+        # The stamp grid alone: the base does not follow the node clock here (a VM's clock
+        # moving against the steady clock would move it off whole periods; test_realtime).
+        sim._clock_check = -10**9
         expected = {s.name: s.default for g in (BeaterParams, ShaftParams, LoomNodeParams)
                     for s in specs(g)} | overrides
         assert {n: sim.get_parameter(n).value for n in expected} == expected

@@ -328,6 +328,38 @@ def test_a_stall_is_integrated_in_full_and_published_where_the_loom_is(frozen_he
             str(sim.skipped_periods)
 
 
+def test_the_stamps_follow_a_step_of_the_node_clock(frozen_heap):
+    """The node clock moves 72 ms against the steady clock (seen on a VM under load).
+
+    Before, every later stamp stayed 72 ms behind the node clock, and the controller refused
+    each state as stale for good. Now the stamp base moves with it: the states published
+    after it are on the node clock again, the held command keeps its place in the period
+    sequence, a drift of 0.05 ms is left alone.
+    """
+    with session() as ros:
+        rec = Listener(ros)
+        sim = ros.add(LoomSimNode(context=ros.context))
+        assert ros.spin_until(lambda: len(rec.states) > 20, 10.0)
+        sim._clock_check = -10**9  # the test looks at the clock itself
+        base, steps = sim._stamp_base_ns, sim.clock_steps
+        mono = time.monotonic_ns()
+        offset = sim._clock_offset_ns
+        assert sim._follow_clock(mono + offset + 50_000, mono) == 0  # within the tolerance
+        assert sim._stamp_base_ns == base and sim.clock_steps == steps
+        moved = sim._follow_clock(mono + offset + 72 * MS, mono)
+        assert moved == 72 * MS and sim.clock_steps == steps + 1
+        assert sim._stamp_base_ns == base + 72 * MS
+        n = len(rec.states)
+        assert ros.spin_until(lambda: len(rec.states) > n + 5, 5.0)
+        stamps = [s[0] for s in rec.states]
+        assert max(np.diff(stamps)) >= 72 * MS  # the stamps jumped with the clock
+        # A look that finds the node clock still 72 ms on moves nothing more.
+        mono = time.monotonic_ns()
+        clock = sim.get_clock().now().nanoseconds
+        assert sim._follow_clock(clock + 72 * MS, mono) == 0
+        assert rosutil.values_of(sim.diagnostics())['clock_steps'] == str(steps + 1)
+
+
 def test_parameter_services_run_off_the_path_and_swap_in_at_a_period_boundary(monkeypatch):
     threads: dict[str, int] = {}
     real_apply = BeatupControllerNode._apply

@@ -15,16 +15,17 @@ Two clock modes (parameter ``mode``):
     elapsed time is still integrated, period by period, with what the drive applies, and
     only the state where the loom really is now is published: the stamps jump, the physics
     does not stand still (the unpublished states are counted as ``skipped_periods``, the
-    stall as an overrun). ``header.stamp`` = start stamp (node clock) + k T. The torque over
-    the period that starts at state s is taken from the latest good command received by
-    the end of the period before (one-period delay): its own torque when it answers state
-    s - 1; when it answers an earlier state L (the next commands are late or lost), its
-    forecast entry ``s - 1 - L`` (``beater_joint/+i``, docs/CONTRACT.md), past its forecast
-    the last entry; or the drive's brake while the watchdog is tripped: before the first
-    command, and while the last good command is older than the state being produced by more
-    than ``command_timeout`` and than its forecast covers. The brake is ``safe_torque -
-    safe_damping θ'`` clipped to the torque limit, recomputed at every model step
-    (:func:`beatup_sim.faults.brake_torque`).
+    stall as an overrun). ``header.stamp`` = start stamp (node clock) + k T, the base moved
+    with the node clock when that moves against the steady clock (``clock_steps``). The
+    torque over the period that starts at state s is taken from the latest good command
+    received by the end of the period before (one-period delay): its own torque when it
+    answers state s - 1; when it answers an earlier state L (the next commands are late
+    or lost), its forecast entry ``s - 1 - L`` (``beater_joint/+i``, docs/CONTRACT.md),
+    past its forecast the last entry; or the drive's brake while the watchdog is tripped:
+    before the first command, and while the last good command is older than the state
+    being produced by more than ``command_timeout`` and than its forecast covers. The brake
+    is ``safe_torque - safe_damping θ'`` clipped to the torque limit, recomputed at every
+    model step (:func:`beatup_sim.faults.brake_torque`).
 ``lockstep``
     State k is published with ``/clock`` = k T (sim time from 0); the node then waits for
     the command stamped k and steps k -> k+1 with the command answering state k-1 (for
@@ -107,6 +108,14 @@ NODE_NAME = 'loom_sim'
 #: Below this window real-time factor, realtime mode reports WARN.
 RTF_WARN = 0.9
 _HARDWARE_ID = 'beatup loom_sim'
+#: Realtime: ticks between two looks at the node clock against the steady clock.
+_CLOCK_CHECK_TICKS = 100
+#: A move of the node clock against the steady clock the stamps ignore [ns].
+_CLOCK_TOLERANCE_NS = 100_000
+#: A larger move is a step of the clock (counted, logged) [ns].
+_CLOCK_STEP_NS = 1_000_000
+#: Longest a read of the node clock may take between two steady-clock reads [ns].
+_CLOCK_READ_NS = 50_000
 
 
 class LoomSimNode(Node):
@@ -179,6 +188,9 @@ class LoomSimNode(Node):
         self.impacts_published = 0
         self.overruns = 0
         self.skipped_periods = 0
+        self.clock_steps = 0
+        self._clock_check = 0  # ticks since the last look at the node clock
+        self._clock_offset_ns = self._stamp_base_ns - self._wall_base_ns
         self.real_time_factor = float('nan')
         self._rtf_mark = (self._wall_base_ns, 0)
         self._reported_rejections = 0
@@ -373,7 +385,46 @@ class LoomSimNode(Node):
                 self.state_stamp_ns = self._stamp_ns()
             self._held_cmd = self._latest
         self._last_step_wall_ns = time.monotonic_ns()
+        self._clock_check += 1
+        if self._clock_check >= _CLOCK_CHECK_TICKS:
+            self._clock_check = 0
+            before = time.monotonic_ns()
+            clock_ns = self.get_clock().now().nanoseconds
+            after = time.monotonic_ns()
+            if after - before < _CLOCK_READ_NS:  # (not preempted between the two reads)
+                self._follow_clock(clock_ns, (before + after) // 2)
         self._period_done()
+
+    def _follow_clock(self, clock_ns: int, monotonic_ns: int) -> int:
+        """Keep the stamps on the node clock when it moves against the steady clock [ns].
+
+        The periods are timed on the steady clock and stamped from the node clock read at
+        start; a step of the system clock (or its slewing against the steady clock, seen on
+        virtual machines under load) would leave every later stamp that far from the node
+        clock, and a controller that compares them with its own clock refuses them as stale
+        for good. The stamp base moves by the difference: a few tenths of a millisecond at a
+        time as the clocks drift apart, or at once after a step of the clock (counted in
+        ``clock_steps``, logged). Returns the move [ns].
+        """
+        offset = clock_ns - monotonic_ns
+        moved = offset - self._clock_offset_ns
+        if -_CLOCK_TOLERANCE_NS <= moved <= _CLOCK_TOLERANCE_NS:
+            return 0
+        self._clock_offset_ns = offset
+        self._stamp_base_ns += moved
+        # What was stamped on the old base moves with it: the drive's commands keep their
+        # place in the period sequence (and their forecast entries), the watchdog its age.
+        for name in ('_held_cmd', '_latest'):
+            cmd = getattr(self, name)
+            if cmd is not None:
+                setattr(self, name, cmd._replace(stamp_ns=cmd.stamp_ns + moved))
+        if self.watchdog.last_ns is not None:
+            self.watchdog.last_ns += moved
+        if not -_CLOCK_STEP_NS <= moved <= _CLOCK_STEP_NS:
+            self.clock_steps += 1
+            self._rt_log.warning(f'realtime: the node clock moved {moved / 1e6:+.3f} ms against '
+                                 f'the steady clock; the stamps follow it', 1.0)
+        return moved
 
     def _on_command(self, msg: JointState) -> None:
         if self._held_for_good:
@@ -569,6 +620,7 @@ class LoomSimNode(Node):
             'impacts': model.impact_count, 'impacts_published': self.impacts_published,
             'real_time_factor': self.real_time_factor,
             'overruns': self.overruns, 'skipped_periods': self.skipped_periods,
+            'clock_steps': self.clock_steps,
             'states_dropped': self.states_dropped, 'commands_dropped': self.commands_dropped,
             'forecast_periods': self.forecast_periods,
         })
