@@ -25,12 +25,21 @@ periods it skipped and its watchdog trips, the controller's log its new time lin
 Where the process may use SCHED_FIFO, both nodes run with ``thread_priority:=50`` so that
 other users of the machine cannot starve them (which would make gaps of their own, with any
 transport); elsewhere they run at the default priority and the udp half needs an idle core.
+There a SCHED_FIFO 60 probe thread times its own 1 ms sleeps beside the run: when it woke
+more than 5 periods late, the virtual machine itself did not run for that long (its host
+took the cores; seen here while the VM's clock drifted), and a run with problems is skipped
+with that reason instead of failed: a stall of the whole machine says nothing of the
+transports.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
 from pathlib import Path
 import sys
+import threading
+import time
 
 import pytest
 
@@ -67,13 +76,49 @@ def problems(r: dict) -> list[str]:
     return found
 
 
+class MachineProbe:
+    """A SCHED_FIFO 60 thread beside the run that sleeps a period at a time, timing itself.
+
+    Above the nodes' priority nothing in this VM delays it: a wake-up later than ``MAX_GAP``
+    periods means the VM itself did not run (its host took the cores), which the loop's
+    gaps cannot be told from. Seen on this machine while its clock drifted against the
+    steady clock.
+    """
+
+    def __init__(self) -> None:
+        self.worst = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(60))
+        period = 1e-3
+        while not self._stop.is_set():
+            t = time.monotonic()
+            time.sleep(period)
+            late = time.monotonic() - t - period
+            if late > self.worst:
+                self.worst = late
+
+    def __enter__(self) -> MachineProbe:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
 @pytest.mark.parametrize('variant', [
     'udp', pytest.param('stock', marks=pytest.mark.xfail(strict=False, reason=STOCK_STALLS))])
 def test_joins_leave_the_realtime_loop_alone(variant, tmp_path):
     env_extra, _ = graph_changes.VARIANTS[variant]
-    params = {'thread_priority': 50} if fifo_permitted(50) else {}
-    r = graph_changes.run(variant, JOINS, env_extra=env_extra, params=params,
-                          folder=tmp_path, progress=False)
+    fifo = fifo_permitted(60)
+    params = {'thread_priority': 50} if fifo else {}
+    with contextlib.ExitStack() as stack:
+        probe = stack.enter_context(MachineProbe()) if fifo else None
+        r = graph_changes.run(variant, JOINS, env_extra=env_extra, params=params,
+                              folder=tmp_path, progress=False)
     # The run itself worked: every joiner met both nodes, /diagnostics came before and after.
     assert all(m is not None for m in r['met']), r['met']
     assert min(r['diagnostics_before'].values()) >= 0, r['diagnostics_before']
@@ -82,4 +127,8 @@ def test_joins_leave_the_realtime_loop_alone(variant, tmp_path):
     assert len(transports) == 2
     assert all(('UDPv4 on 127.0.0.1' in line) == (variant == 'udp') for line in transports)
     found = problems(r)
+    if found and probe is not None and probe.worst > MAX_GAP * 1e-3:
+        pytest.skip(f'{variant}: the machine itself stalled {probe.worst * 1e3:.1f} ms (a '
+                    f'SCHED_FIFO probe beside the nodes): {"; ".join(found)} cannot be told '
+                    f'from it (logs and traces: {tmp_path})')
     assert not found, f'{variant}: {"; ".join(found)} (logs and traces: {tmp_path})'
