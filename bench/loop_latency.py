@@ -5,8 +5,10 @@ beatup_sim.ros.node``, config/loom.yaml, ``mode:=realtime``, 1 kHz) against
 
 1. ``echo``: a bare rclpy node (this file with ``--echo``) that answers each
    ``joint_states`` with a ``joint_commands`` message and computes nothing: the same message
-   types, QoS (``beatup_common.interfaces.QOS``), executor and spin loop
-   (``beatup_common.ros.executors``) as the controller; the baseline;
+   types, QoS (``beatup_common.interfaces.QOS``; ``joint_states`` read with the
+   controller's depth 1, ``CONTROL_STATE_QOS``: a late echo answers the newest state, as
+   the controller does), executor and spin loop (``beatup_common.ros.executors``) as the
+   controller; the baseline;
 2. ``controller``: ``python -m beatup_control.ros.node`` with config/loom.yaml and
    config/controller.yaml (autostart, closed loop, Ruckig re-plan after every impact);
 
@@ -67,7 +69,7 @@ def echo_main() -> int:
     from rclpy.executors import ExternalShutdownException
     from sensor_msgs.msg import JointState
 
-    from beatup_common.interfaces import JOINT_COMMANDS, JOINT_STATES, QOS
+    from beatup_common.interfaces import CONTROL_STATE_QOS, JOINT_COMMANDS, JOINT_STATES, QOS
     from beatup_common.ros.executors import make_executor, spin
     from beatup_common.ros.messages import new_command_message
     from beatup_common.ros.trace import LoopTrace
@@ -85,7 +87,7 @@ def echo_main() -> int:
             send(cmd)
 
         cb = on_state if trace is None else trace.wrap('state', on_state)
-        node.create_subscription(JointState, JOINT_STATES, cb, QOS[JOINT_STATES])
+        node.create_subscription(JointState, JOINT_STATES, cb, CONTROL_STATE_QOS)
         executor = make_executor()
         executor.add_node(node)
         node.get_logger().info('echo ready')

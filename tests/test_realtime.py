@@ -343,10 +343,10 @@ def test_the_stamps_follow_a_step_of_the_node_clock(frozen_heap):
         sim._clock_check = -10**9  # the test looks at the clock itself
         base, steps = sim._stamp_base_ns, sim.clock_steps
         mono = time.monotonic_ns()
-        offset = sim._clock_offset_ns
-        assert sim._follow_clock(mono + offset + 50_000, mono) == 0  # within the tolerance
+        offset = sim._clock_follower.offset_ns
+        assert sim._follow_clock(mono + offset + 50_000, mono, mono) == 0  # within the tolerance
         assert sim._stamp_base_ns == base and sim.clock_steps == steps
-        moved = sim._follow_clock(mono + offset + 72 * MS, mono)
+        moved = sim._follow_clock(mono + offset + 72 * MS, mono, mono)
         assert moved == 72 * MS and sim.clock_steps == steps + 1
         assert sim._stamp_base_ns == base + 72 * MS
         n = len(rec.states)
@@ -356,7 +356,7 @@ def test_the_stamps_follow_a_step_of_the_node_clock(frozen_heap):
         # A look that finds the node clock still 72 ms on moves nothing more.
         mono = time.monotonic_ns()
         clock = sim.get_clock().now().nanoseconds
-        assert sim._follow_clock(clock + 72 * MS, mono) == 0
+        assert sim._follow_clock(clock + 72 * MS, mono, mono) == 0
         assert rosutil.values_of(sim.diagnostics())['clock_steps'] == str(steps + 1)
 
 

@@ -101,6 +101,12 @@ def window_durations(profile: ProfileParams, shaft_speed: float) -> tuple[float,
     return profile.rise_fraction * pick, profile.return_fraction * pick
 
 
+def _pick_angles(profile: ProfileParams, pick: int) -> tuple[float, float, float]:
+    """Shaft angles [rad] where ``pick``'s rise starts, its beat comes and its return ends."""
+    return ((pick + profile.rise_start) * TWO_PI, (pick + profile.rise_end) * TWO_PI,
+            (pick + profile.return_end) * TWO_PI)
+
+
 class Segment:
     """A Ruckig trajectory placed in absolute time: starts at ``t0`` [s].
 
@@ -374,7 +380,8 @@ class DrrdGenerator:
         self._speed = 0.0
         self._join_hint = (0.0, 0.0)  # (shaft speed, join offset [s]) of the last re-plan
         self._rise_due = math.nan  # while waiting: when the rise starts at this speed [s]
-        self._returning = (math.nan, math.nan)  # (t, shaft angle) of the last return period
+        self._returned_t = math.nan  # time [s] and shaft angle [rad] of the last return period
+        self._returned_angle = math.nan
         self._preview: tuple[tuple[tuple[Any, ...], float], Any] | None = None  # (key, rise)
         self.version = 0
         """Incremented whenever a segment is planned or dropped: evaluations made under an
@@ -573,11 +580,10 @@ class DrrdGenerator:
         if self._stage == _RETURN:
             ret = self._ret
             assert ret is not None
-            self._returning = (t, shaft_angle)  # (preview_rise: the next pick's rise)
+            # (preview_rise: the next pick's rise from here)
+            self._returned_t, self._returned_angle = t, shaft_angle
             if t >= ret.t1 and self._override is None:
-                self._next_pick(ret.end)
-                if shaft_speed >= self._min_speed:
-                    self._rise_due = t + (self._angles[0] - shaft_angle) / shaft_speed
+                self._next_pick(ret.end, t, shaft_angle, shaft_speed)
             elif (shaft_speed >= self._min_speed and t < ret.t1
                   and t + self._period > ret._rk_t0):  # (_rk_t0: t0 + head)
                 predicted = t + (self._angles[2] - shaft_angle) / shaft_speed
@@ -596,19 +602,20 @@ class DrrdGenerator:
         self._set_pick(pick)
 
     def _set_pick(self, pick: int) -> None:
-        p = self._profile
         self._pick = pick
-        self._angles = ((pick + p.rise_start) * TWO_PI, (pick + p.rise_end) * TWO_PI,
-                        (pick + p.return_end) * TWO_PI)
+        self._angles = _pick_angles(self._profile, pick)
 
-    def _next_pick(self, rest: RefPoint) -> None:
+    def _next_pick(self, rest: RefPoint, t: float, shaft_angle: float,
+                   shaft_speed: float) -> None:
         self._rest = rest
-        self._rise_due = math.nan
         self._rise = self._ret = None
         self.version += 1
         self._apply_profile()
         self._set_pick(self._pick + 1)
         self._stage = _WAIT
+        # When the rise is due at this speed (the wait stage sets it again each period).
+        self._rise_due = (t + (self._angles[0] - shaft_angle) / shaft_speed
+                          if shaft_speed >= self._min_speed else math.nan)
 
     def _drifted(self, predicted: float, planned: float, t: float, window: float) -> bool:
         if abs(predicted - planned) <= self._profile.relock_tolerance:
@@ -750,12 +757,9 @@ class DrrdGenerator:
                 return None
             pick, angles, rest, t_r0 = self._pick, self._angles, self._rest, self._rise_due
         elif stage == _RETURN and self._next_profile is None:
-            t, angle = self._returning
-            p = self._profile
             pick = self._pick + 1
-            angles = ((pick + p.rise_start) * TWO_PI, (pick + p.rise_end) * TWO_PI,
-                      (pick + p.return_end) * TWO_PI)
-            t_r0 = t + (angles[0] - angle) / speed
+            angles = _pick_angles(self._profile, pick)
+            t_r0 = self._returned_t + (angles[0] - self._returned_angle) / speed
             rest = self._ret.end  # type: ignore[union-attr]
         else:
             return None

@@ -97,6 +97,7 @@ from beatup_common.ros.messages import (
 from beatup_common.ros.offpath import OffPath
 from beatup_common.ros.params import ParameterBinding
 from beatup_common.ros.trace import LoopTrace
+from beatup_common.stamps import ClockFollower
 from beatup_sim.faults import DropInjector, GapInjector, brake_torque, hold_limit
 from beatup_sim.model import BeaterParams, ImpactRecord, LoomModel, ShaftParams
 from beatup_sim.ros.node_params import LoomNodeParams, check_groups, offset_ns, period_ns
@@ -110,12 +111,6 @@ RTF_WARN = 0.9
 _HARDWARE_ID = 'beatup loom_sim'
 #: Realtime: ticks between two looks at the node clock against the steady clock.
 _CLOCK_CHECK_TICKS = 100
-#: A move of the node clock against the steady clock the stamps ignore [ns].
-_CLOCK_TOLERANCE_NS = 100_000
-#: A larger move is a step of the clock (counted, logged) [ns].
-_CLOCK_STEP_NS = 1_000_000
-#: Longest a read of the node clock may take between two steady-clock reads [ns].
-_CLOCK_READ_NS = 50_000
 
 
 class LoomSimNode(Node):
@@ -188,9 +183,8 @@ class LoomSimNode(Node):
         self.impacts_published = 0
         self.overruns = 0
         self.skipped_periods = 0
-        self.clock_steps = 0
         self._clock_check = 0  # ticks since the last look at the node clock
-        self._clock_offset_ns = self._stamp_base_ns - self._wall_base_ns
+        self._clock_follower = ClockFollower(self._stamp_base_ns - self._wall_base_ns)
         self.real_time_factor = float('nan')
         self._rtf_mark = (self._wall_base_ns, 0)
         self._reported_rejections = 0
@@ -390,27 +384,25 @@ class LoomSimNode(Node):
             self._clock_check = 0
             before = time.monotonic_ns()
             clock_ns = self.get_clock().now().nanoseconds
-            after = time.monotonic_ns()
-            if after - before < _CLOCK_READ_NS:  # (not preempted between the two reads)
-                self._follow_clock(clock_ns, (before + after) // 2)
+            self._follow_clock(clock_ns, before, time.monotonic_ns())
         self._period_done()
 
-    def _follow_clock(self, clock_ns: int, monotonic_ns: int) -> int:
+    @property
+    def clock_steps(self) -> int:
+        """Steps of the node clock against the steady clock the stamps followed so far."""
+        return self._clock_follower.steps
+
+    def _follow_clock(self, clock_ns: int, before_ns: int, after_ns: int) -> int:
         """Keep the stamps on the node clock when it moves against the steady clock [ns].
 
-        The periods are timed on the steady clock and stamped from the node clock read at
-        start; a step of the system clock (or its slewing against the steady clock, seen on
-        virtual machines under load) would leave every later stamp that far from the node
-        clock, and a controller that compares them with its own clock refuses them as stale
-        for good. The stamp base moves by the difference: a few tenths of a millisecond at a
-        time as the clocks drift apart, or at once after a step of the clock (counted in
-        ``clock_steps``, logged). Returns the move [ns].
+        ``clock_ns`` is the node clock read between the steady-clock reads ``before_ns`` and
+        ``after_ns``. The stamp base moves by what :class:`ClockFollower` finds: a few
+        tenths of a millisecond at a time as the clocks drift apart, or at once after a step
+        of the clock (counted in ``clock_steps``, logged). Returns the move [ns].
         """
-        offset = clock_ns - monotonic_ns
-        moved = offset - self._clock_offset_ns
-        if -_CLOCK_TOLERANCE_NS <= moved <= _CLOCK_TOLERANCE_NS:
+        moved = self._clock_follower.move(clock_ns, before_ns, after_ns)
+        if moved == 0:
             return 0
-        self._clock_offset_ns = offset
         self._stamp_base_ns += moved
         # What was stamped on the old base moves with it: the drive's commands keep their
         # place in the period sequence (and their forecast entries), the watchdog its age.
@@ -420,8 +412,7 @@ class LoomSimNode(Node):
                 setattr(self, name, cmd._replace(stamp_ns=cmd.stamp_ns + moved))
         if self.watchdog.last_ns is not None:
             self.watchdog.last_ns += moved
-        if not -_CLOCK_STEP_NS <= moved <= _CLOCK_STEP_NS:
-            self.clock_steps += 1
+        if self._clock_follower.is_step(moved):
             self._rt_log.warning(f'realtime: the node clock moved {moved / 1e6:+.3f} ms against '
                                  f'the steady clock; the stamps follow it', 1.0)
         return moved
