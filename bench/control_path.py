@@ -31,6 +31,7 @@ import argparse
 import json
 import os
 from pathlib import Path
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -106,7 +107,7 @@ def _client(domain: int, seconds: float, retune_every: float, ready: threading.E
 
 def measure(label: str, seconds: float, retune_every: float, params: dict[str, str],
             pythonpath: str | None = None, skip: float = 3.0,
-            both: dict[str, str] | None = None) -> dict[str, Any]:
+            both: dict[str, str] | None = None, keep: Path | None = None) -> dict[str, Any]:
     domain = random_domain()
     out: dict[str, list] = {'diagnostics': [], 'retunes': []}
     with tempfile.TemporaryDirectory(prefix='beatup-cp-') as tmp:
@@ -139,6 +140,11 @@ def measure(label: str, seconds: float, retune_every: float, params: dict[str, s
             t_end = time.monotonic_ns()
             procs.stop()
         traces = load_traces(trace)
+        if keep is not None:  # the raw traces and the client's times, for a closer look
+            where = keep / label.replace(' ', '_').replace('=', '-')
+            shutil.copytree(trace, where, dirs_exist_ok=True)
+            (where / 'client.json').write_text(json.dumps(
+                {'t_start': t_start, 't_end': t_end, **out}))
     sim, resp = traces['loom_sim'], traces['beatup_controller']
     states, commands = sim['state'], sim['command']
     sel = (states[:, 1] >= t_start) & (states[:, 1] < t_end)
@@ -209,10 +215,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--retune-every', type=float, default=0.7)
     parser.add_argument('--baseline', type=Path, default=None,
                         help='also run the nodes of this source tree (PYTHONPATH)')
-    parser.add_argument('--variants', nargs='+', default=['process', 'thread'])
+    parser.add_argument('--variants', nargs='*', default=['process', 'thread'],
+                        help='design_worker values to run (none: the baseline alone)')
     parser.add_argument('--set', action='append', default=[], metavar='NAME=VALUE',
                         help='a parameter of both nodes in every run (repeatable), e.g. '
                         'scheduler_slice=100')
+    parser.add_argument('--keep', type=Path, default=None, metavar='DIR',
+                        help='keep each run\'s node traces and client times in DIR/<label>')
     parser.add_argument('--out', type=Path, default=REPO / 'bench' / 'results' /
                         'control_path')
     args = parser.parse_args(argv)
@@ -224,11 +233,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.baseline is not None:
         log('baseline ...')
         rows.append(measure('baseline', args.seconds, args.retune_every, {},
-                            pythonpath=str(args.baseline)))  # its own parameters only
+                            pythonpath=str(args.baseline), keep=args.keep))  # its own parameters
     for worker in args.variants:
         log(f'design_worker {worker} ...')
         rows.append(measure(f'design_worker {worker}{tag}', args.seconds, args.retune_every,
-                            {'design_worker': worker}, both=both))
+                            {'design_worker': worker}, both=both, keep=args.keep))
     for r in rows:
         log(f"{r['label']}: retunes {len(r['retunes'])} (ms: "
             f"{', '.join(f'{x:.0f}' for x in r['retune_ms'][:8])} ...), ticks "

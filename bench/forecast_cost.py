@@ -9,6 +9,11 @@ impact records first as the loom sends them:
 - **B**: ``update`` then ``forecast(H)``, through the predicted impact (the re-plan there
   previewed: one Ruckig search per forecast whose horizon holds an impact).
 
+With ``--compare reuse`` the two controllers both forecast through the impact, and **A**
+clears the last forecast's references before each call (every entry evaluated, as the
+controller did before it reused them) while **B** reuses them shifted (only the new entries
+evaluated).
+
 Timed per call with ``time.perf_counter``: the update, the forecast and their sum, for each.
 Reported: the ratio B/A of the mean sum over all periods (what the loop pays on average),
 the ratios of the 99th percentile and of the worst period, and the same over the periods
@@ -16,7 +21,7 @@ whose forecast foresaw an impact (B's preview ran). The two controllers interlea
 run, so the ratios hold under the same machine load. Writes
 ``bench/results/forecast_cost.{md,json}``.
 
-    .venv/bin/python bench/forecast_cost.py [--picks 40] [--horizons 10 20]
+    .venv/bin/python bench/forecast_cost.py [--picks 40] [--horizons 10 20] [--compare reuse]
 """
 
 from __future__ import annotations
@@ -36,7 +41,7 @@ from beatup_control.params import FeedbackParams, ProfileParams
 from beatup_sim.model import BeaterParams, ShaftParams
 
 
-def measure(ppm: float, picks: int, horizon: int) -> dict:
+def measure(ppm: float, picks: int, horizon: int, compare: str = 'impacts') -> dict:
     """Time A and B over one run's states; return the per-period arrays' summary."""
     shaft = ShaftParams(picks_per_minute=ppm)
     ref = run(shaft=shaft, picks=picks)
@@ -64,7 +69,12 @@ def measure(ppm: float, picks: int, horizon: int) -> dict:
             t0 = clock()
             ctl.update_values(*args)
             t1 = clock()
-            ctl.forecast(horizon, impacts=which == 1)
+            if compare == 'impacts':
+                ctl.forecast(horizon, impacts=which == 1)
+            else:
+                if which == 0:
+                    ctl._fc_base = None  # (every entry evaluated)
+                ctl.forecast(horizon)
             t2 = clock()
             upd[which, k] = t1 - t0
             fc[which, k] = t2 - t1
@@ -94,7 +104,7 @@ def measure(ppm: float, picks: int, horizon: int) -> dict:
                     ratio_p99=float(np.percentile(b, 99) / np.percentile(a, 99)),
                     ratio_max=float(b.max() / a.max()))
 
-    return dict(ppm=ppm, picks=picks, horizon=horizon, all=stats(sel_all),
+    return dict(ppm=ppm, picks=picks, horizon=horizon, compare=compare, all=stats(sel_all),
                 impact=stats(sel_imp))
 
 
@@ -103,23 +113,35 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--picks', type=int, default=40)
     parser.add_argument('--ppm', type=float, nargs='+', default=[300.0, 600.0])
     parser.add_argument('--horizons', type=int, nargs='+', default=[10, 20])
-    parser.add_argument('--out', type=Path,
-                        default=REPO / 'bench' / 'results' / 'forecast_cost')
+    parser.add_argument('--compare', choices=('impacts', 'reuse'), default='impacts',
+                        help='A/B: the forecast without / through the impact, or (both '
+                        'through it) every entry evaluated / the last references reused')
+    parser.add_argument('--out', type=Path, default=None,
+                        help='default: bench/results/forecast_cost (_reuse with --compare '
+                        'reuse)')
     args = parser.parse_args(argv)
+    if args.out is None:
+        args.out = REPO / 'bench' / 'results' / ('forecast_cost' if args.compare == 'impacts'
+                                                 else 'forecast_cost_reuse')
     rows = []
     for ppm in args.ppm:
         for horizon in args.horizons:
             log(f'{ppm:g} ppm, horizon {horizon}: {args.picks} picks')
-            rows.append(measure(ppm, args.picks, horizon))
+            rows.append(measure(ppm, args.picks, horizon, args.compare))
+    what = ('A = the forecast that foresees no impact (`impacts=False`), B = through the '
+            'predicted impact (the re-plan previewed)' if args.compare == 'impacts' else
+            'both through the predicted impact, A = every entry evaluated (the last '
+            'forecast\'s references cleared before each call), B = the last references '
+            'reused, shifted (only the new entries evaluated)')
     lines = [
-        'The control callback\'s core per period: `update` + `forecast(H)`, A = the forecast '
-        'that foresees no impact (`impacts=False`), B = through the predicted impact (the '
-        're-plan previewed). Both controllers fed the same states in one run, the order '
+        'The control callback\'s core per period: `update` + `forecast(H)`, ' + what + '. '
+        'Both controllers fed the same states in one run, the order '
         'swapped every pick; the first two picks left out. Times in microseconds '
         '(`perf_counter`), A / B; ratio B/A.',
         f'Command: `.venv/bin/python bench/forecast_cost.py --picks {args.picks} --ppm '
         + ' '.join(f'{p:g}' for p in args.ppm) + ' --horizons '
-        + ' '.join(str(h) for h in args.horizons) + '`.',
+        + ' '.join(str(h) for h in args.horizons)
+        + ('' if args.compare == 'impacts' else ' --compare reuse') + '`.',
         '',
         '| ppm | H | periods | mean A / B | ratio | p99 A / B | ratio | worst A / B | ratio '
         '| forecast alone mean A / B |',

@@ -191,6 +191,57 @@ def test_forecasting_changes_nothing():
     assert forecasting.counters == ref.counters
 
 
+@pytest.mark.parametrize('ppm,horizon', [(300.0, 20), (600.0, 30)])
+def test_the_reused_entries_are_the_fresh_ones(ppm, horizon):
+    """The references of the last forecast, reused shifted, against a fresh forecast.
+
+    Every period, lost states now and then (1 to 3 in a row, bridged by ``skip``), through
+    the impacts, the re-plans and (horizon over 10) the previewed rise: the forecast that
+    reuses the last one's references and evaluates only the new entries equals the one
+    that evaluates them all, to rounding (measured: 2e-12 N*m; the bound is a regression
+    guard), while evaluating less than a tenth of the references (measured: 7-8 %).
+    """
+    shaft = ShaftParams(picks_per_minute=ppm)
+    ref = run(shaft=shaft, picks=4)
+    ctl = BeatupController(BeaterParams(), ProfileParams(), FeedbackParams(),
+                           shaft_speed=shaft.speed)
+    ctl.start()
+    gen = ctl.generator
+    calls = [0]
+    tracked = gen.tracked
+
+    def counted(t):
+        calls[0] += 1
+        return tracked(t)
+
+    gen.tracked = counted
+    impacts = {}
+    for rec in ref.impacts:
+        impacts.setdefault(math.ceil(rec.time / T - 1e-9), []).append(rec)
+    worst, reused, fresh, k = 0.0, 0, 0, 0
+    while k < ref.t.size - 1:
+        for rec in impacts.get(k, ()):
+            ctl.on_impact(rec)
+        ctl.update_values(ref.t[k], ref.theta[k], ref.omega[k], ref.shaft_angle[k],
+                          ref.shaft_speed[k])
+        calls[0] = 0
+        cached = ctl.forecast(horizon)
+        reused += calls[0]
+        base, ctl._fc_base, calls[0] = ctl._fc_base, None, 0
+        worst = max(worst, max(abs(a - b) for a, b in zip(cached, ctl.forecast(horizon))))
+        fresh += calls[0]
+        ctl._fc_base, ctl._forecast = base, cached
+        lost = (k % 97 == 50) * (1 + k % 3)
+        if lost:
+            for j in range(k + 1, k + 1 + lost):
+                for rec in impacts.pop(j, ()):
+                    impacts.setdefault(k + lost + 1, []).append(rec)
+            ctl.skip(lost)
+        k += 1 + lost
+    assert worst < 1e-9, worst
+    assert fresh > 0 and reused < 0.1 * fresh, (reused, fresh)
+
+
 def test_a_10_period_gap_from_2_periods_before_the_impact_at_600_ppm():
     """Within 1 % with the forecast through the impact (learning on, the default).
 

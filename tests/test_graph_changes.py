@@ -11,8 +11,8 @@ periods it skipped and its watchdog trips, the controller's log its new time lin
   more than 5 periods between consecutive ``joint_states`` stamps, no skipped period and no
   overrun at the loom (a stall of the loom's process), no new time line and no stale state
   at the controller (a stall of the controller's process: its states arrive in a burst, the
-  older ones lost), and no watchdog trip: every command carries ``command_horizon`` (10)
-  periods of forecast, so the loom trips only when no command has come for 12 periods.
+  older ones lost), and no watchdog trip: every command carries ``command_horizon`` (20)
+  periods of forecast, so the loom trips only when no command has come for 22 periods.
 - ``stock`` (``BEATUP_DDS_PROFILE=off``): the same checks, expected to fail. Fast DDS's
   shared-memory transport stalls a process for about 1/3 s when it first sends to a
   newcomer whose port fails the health check, which happens for some joins, not all (at

@@ -44,7 +44,7 @@ class ClockFollower:
         """Moves larger than ``step_ns`` so far."""
 
     def move(self, clock_ns: int, before_ns: int, after_ns: int) -> int:
-        """The move of the stamp base [ns] for a node-clock reading between two steady reads."""
+        """Return how far the stamp base moves [ns] for a reading of the node clock."""
         if after_ns - before_ns >= self.read_ns:
             return 0
         moved = clock_ns - (before_ns + after_ns) // 2 - self.offset_ns

@@ -247,6 +247,9 @@ class BeatupController:
         self._redesigned = False
         self._stamp = math.nan  # stamp of the last update [s]
         self._forecast: tuple[float, ...] = ()  # the last forecast (what the drive goes on with)
+        # The last forecast's references and feedforwards, before any impact foreseen:
+        # (key, stamp, refs, ffs, r1, r2), reused shifted by the periods the stamp moved on.
+        self._fc_base: tuple | None = None
         self._cache: tuple[int, float, RefPoint, float, RefPoint] = (
             -1, math.nan, RefPoint(0.0, 0.0, 0.0), math.nan, RefPoint(0.0, 0.0, 0.0))
         self.counters = {'impacts': 0, 'replans': 0, 'detected': 0, 'duplicates': 0,
@@ -472,6 +475,7 @@ class BeatupController:
         self._law = law
         self._new_learner()
         self._generator = DrrdGenerator(self._profile, self._beater, self._period)
+        self._fc_base = None
         self._impacts.clear()
         self._last_replan = -math.inf
         self._cache = (-1, math.nan, RefPoint(0.0, 0.0, 0.0), math.nan,
@@ -721,16 +725,31 @@ class BeatupController:
         gen = self._generator
         tracked = gen.tracked
         stamp = self._stamp
+        segments = None
         if periods > _PLANNED_AHEAD:
             # The horizon may reach a rise not planned yet: the one the generator will plan,
             # previewed.
             segments = gen.preview_rise(stamp + (periods + 2) * T)
             if segments is not None:
                 tracked = _previewing(tracked, *segments)
-        _, c_t1, r1, c_t2, r2 = self._cache  # the reference at t + T and t + 2T of the update
-        refs = []
-        ffs = []
-        for i in range(1, periods + 1):
+        # The references and feedforwards of the entries depend only on the schedule in
+        # force (the generator's version, the preview) and the model: those of the last
+        # forecast are reused, shifted by the periods the stamp moved on, and only the new
+        # entries at the end are evaluated (two reference evaluations each).
+        key = (gen, gen.version, segments, T, J, c, K)
+        base = self._fc_base
+        first = 1
+        if base is not None and base[0] == key and len(base[2]) == periods:
+            moved = (stamp - base[1]) / T
+            shift = round(moved)
+            if 0 <= shift < periods and abs(moved - shift) < 1e-6:
+                refs, ffs, r1, r2 = base[2][shift:], base[3][shift:], base[4], base[5]
+                first = periods - shift + 1
+        if first == 1:
+            _, c_t1, r1, c_t2, r2 = self._cache  # the reference at t + T and t + 2T of the update
+            refs = []
+            ffs = []
+        for i in range(first, periods + 1):
             # State k + i: reference at its stamp, feedforward over the period it is held.
             ref = r1
             start = r2
@@ -740,10 +759,12 @@ class BeatupController:
             ffs.append(held_feedforward(J, c, K, T, start[0], start[1], mid[0], end[0],
                                         end[1]))
             r1, r2 = start, end
+        self._fc_base = (key, stamp, refs, ffs, r1, r2)
         impact = None
         jump = self._jump
         if (impacts and jump is not None and state == 'running' and self._closed_loop
                 and gen._stage in _IMPACT_STAGES):
+            refs, ffs = list(refs), list(ffs)  # (replan changes them; the base stays)
 
             def replan(i: int, theta: float, omega: float, torque: float) -> None:
                 # The update of state k + 1 + i re-plans from its stamp + T (_replan).

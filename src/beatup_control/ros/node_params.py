@@ -54,7 +54,7 @@ class ControllerNodeParams:
     diagnostics_rate: float = param(
         1.0, 'Hz', 'Rate of /diagnostics', low=0.1, high=50.0)
     command_horizon: int = param(
-        10, 'periods', 'Forecast entries each joint_commands message carries (beater_joint/+1 '
+        20, 'periods', 'Forecast entries each joint_commands message carries (beater_joint/+1 '
         '...): the torques the controller predicts for the next periods, which the loom '
         'applies in turn when the next commands are late or lost (0: a plain command; a rise '
         'not planned yet is previewed)',
