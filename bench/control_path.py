@@ -3,8 +3,6 @@
 Runs, on one fresh ROS domain, the realtime loom and the controller (config/loom.yaml,
 config/controller.yaml, 1 kHz, ``BEATUP_TRACE`` on) for ``--seconds``, while this process
 
-- listens to ``/diagnostics`` (both nodes publish once a second) and keeps the monotonic
-  time each status arrives;
 - every ``--retune-every`` seconds calls the controller's ``set_parameters`` service with a
   new ``weight_position`` (alternating 2e6 and 4e6: each a full python-control re-design),
   keeping the monotonic time of the request and of the response.
@@ -12,10 +10,15 @@ config/controller.yaml, 1 kHz, ``BEATUP_TRACE`` on) for ``--seconds``, while thi
 From the loom's trace (every state it sends, every command it receives) each period's round
 trip (state sent to command received) and whether it was served (the command arrived
 before the next state). Periods are classed by the state's send time: *diagnostics tick*
-(from 5 ms before to 1 ms after a status arrived), *retune* (between a request and its
-response, plus 5 ms), and *other*. For each class: periods, p50 / p99 / max round trip, the
-controller callback's p99 / max, the share served, and the ratios of the class's p99 and max
-to those of the other periods in the same run.
+(from 1 ms before a node's diagnostics work starts to 2 ms after its publish returns, both
+nodes publishing once a second; the nodes' traces keep each tick's start and end),
+*retune* (between a request and its response, plus 5 ms), and *other*. With
+``--listen-diagnostics`` this process also subscribes to ``/diagnostics``, as a monitor
+beside the loom would (before, the ticks were timed by their arrival here: the
+subscriber's own work on this 2-core machine was then part of what was measured). For each
+class: periods, p50 / p99 / max round trip, the controller callback's p99 / max, the share
+served, and the ratios of the class's p99 and max to those of the other periods in the same
+run.
 
 Variants, each its own pair of processes: ``design_worker:=process`` (the default) and
 ``design_worker:=thread``; with ``--baseline DIR`` also the nodes of another source tree
@@ -57,8 +60,8 @@ import numpy as np
 
 
 def _client(domain: int, seconds: float, retune_every: float, ready: threading.Event,
-            out: dict[str, list]) -> None:
-    """Listen to /diagnostics and retune the controller, in this process."""
+            out: dict[str, list], listen: bool = False) -> None:
+    """Retune the controller (and with ``listen`` take /diagnostics), in this process."""
     os.environ['ROS_DOMAIN_ID'] = str(domain)
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     from diagnostic_msgs.msg import DiagnosticArray
@@ -74,8 +77,9 @@ def _client(domain: int, seconds: float, retune_every: float, ready: threading.E
     node = rclpy.create_node('bench_client', context=ctx)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
-    node.create_subscription(DiagnosticArray, '/diagnostics',
-                             lambda m: out['diagnostics'].append(time.monotonic_ns()), 10)
+    if listen:
+        node.create_subscription(DiagnosticArray, '/diagnostics',
+                                 lambda m: out['diagnostics'].append(time.monotonic_ns()), 10)
     client = node.create_client(SetParameters, '/beatup_controller/set_parameters')
     try:
         while not client.wait_for_service(timeout_sec=0.5):
@@ -107,7 +111,8 @@ def _client(domain: int, seconds: float, retune_every: float, ready: threading.E
 
 def measure(label: str, seconds: float, retune_every: float, params: dict[str, str],
             pythonpath: str | None = None, skip: float = 3.0,
-            both: dict[str, str] | None = None, keep: Path | None = None) -> dict[str, Any]:
+            both: dict[str, str] | None = None, keep: Path | None = None,
+            listen: bool = False) -> dict[str, Any]:
     domain = random_domain()
     out: dict[str, list] = {'diagnostics': [], 'retunes': []}
     with tempfile.TemporaryDirectory(prefix='beatup-cp-') as tmp:
@@ -131,7 +136,7 @@ def measure(label: str, seconds: float, retune_every: float, params: dict[str, s
                 time.sleep(0.1)
             ready = threading.Event()
             thread = threading.Thread(target=_client, args=(domain, seconds + skip,
-                                                           retune_every, ready, out))
+                                                           retune_every, ready, out, listen))
             thread.start()
             time.sleep(skip)
             ready.set()
@@ -157,8 +162,12 @@ def measure(label: str, seconds: float, retune_every: float, params: dict[str, s
     served = found & (arrival < nxt[:, 1])
     sent = st[:, 1]
     diag = np.zeros(sent.size, bool)
-    for t in out['diagnostics']:
-        diag |= (sent >= t - 5_000_000) & (sent <= t + 1_000_000)
+    ticks = np.concatenate([node.get('diagnostics', np.zeros((0, 3), np.int64))[:, 1:]
+                            for node in (sim, resp)])
+    if ticks.size == 0:
+        raise RuntimeError(f'{label}: no diagnostics tick in the traces (nodes without them?)')
+    for start, end in ticks:
+        diag |= (sent >= start - 1_000_000) & (sent <= end + 2_000_000)
     retune = np.zeros(sent.size, bool)
     for t0, t1, _ in out['retunes']:
         retune |= (sent >= t0) & (sent <= t1 + 5_000_000)
@@ -176,7 +185,9 @@ def measure(label: str, seconds: float, retune_every: float, params: dict[str, s
     result: dict[str, Any] = {'label': label, 'params': params, 'periods': int(sent.size),
                               'retunes': out['retunes'],
                               'retune_ms': [(b - a) * 1e-6 for a, b, _ in out['retunes']],
-                              'diagnostics_ticks': len(out['diagnostics']),
+                              'diagnostics_ticks': int(len(ticks)),
+                              'diagnostics_ms': [float((b - a) * 1e-6) for a, b in ticks],
+                              'listened': len(out['diagnostics']),
                               'retune_profile': profile}
     for name, mask in (('other', other), ('diagnostics', diag), ('retune', retune)):
         r = rt[mask]
@@ -220,6 +231,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--set', action='append', default=[], metavar='NAME=VALUE',
                         help='a parameter of both nodes in every run (repeatable), e.g. '
                         'scheduler_slice=100')
+    parser.add_argument('--listen-diagnostics', action='store_true',
+                        help='also subscribe to /diagnostics in this process (a monitor)')
     parser.add_argument('--keep', type=Path, default=None, metavar='DIR',
                         help='keep each run\'s node traces and client times in DIR/<label>')
     parser.add_argument('--out', type=Path, default=REPO / 'bench' / 'results' /
@@ -233,11 +246,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.baseline is not None:
         log('baseline ...')
         rows.append(measure('baseline', args.seconds, args.retune_every, {},
-                            pythonpath=str(args.baseline), keep=args.keep))  # its own parameters
+                            pythonpath=str(args.baseline), keep=args.keep,
+                            listen=args.listen_diagnostics))  # its own parameters
     for worker in args.variants:
         log(f'design_worker {worker} ...')
         rows.append(measure(f'design_worker {worker}{tag}', args.seconds, args.retune_every,
-                            {'design_worker': worker}, both=both, keep=args.keep))
+                            {'design_worker': worker}, both=both, keep=args.keep,
+                            listen=args.listen_diagnostics))
     for r in rows:
         log(f"{r['label']}: retunes {len(r['retunes'])} (ms: "
             f"{', '.join(f'{x:.0f}' for x in r['retune_ms'][:8])} ...), ticks "
@@ -247,7 +262,8 @@ def main(argv: list[str] | None = None) -> int:
             f'{args.retune_every:g} s; load1 {info["loadavg"][0]:.2f} at start.\n'
             f'Command: `.venv/bin/python bench/control_path.py --seconds {args.seconds:g}'
             f'{" --baseline <previous src>" if args.baseline else ""}'
-            f'{"".join(" --set " + x for x in args.set)}`.\n\n')
+            f'{"".join(" --set " + x for x in args.set)}'
+            f'{" --listen-diagnostics" if args.listen_diagnostics else ""}`.\n\n')
     print(head + table)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix('.md').write_text(head + table)

@@ -87,6 +87,18 @@ class LoopTrace:
 
         return timed
 
+    def record(self, channel: str, stamp_ns: int, before_ns: int, after_ns: int) -> None:
+        """Keep one row in ``channel`` (created at its first row): work timed by the caller."""
+        rows = self._rows.get(channel)
+        if rows is None:
+            rows = self._rows[channel] = np.zeros((self.capacity, 3), dtype=np.int64)
+            self._count[channel] = [0]
+        count = self._count[channel]
+        i = count[0]
+        count[0] = i + 1
+        if i < self.capacity:
+            rows[i] = (stamp_ns, before_ns, after_ns)
+
     def arrays(self) -> dict[str, np.ndarray]:
         """Return the rows kept per channel (views), plus ``<channel>_calls`` counts."""
         out: dict[str, np.ndarray] = {}

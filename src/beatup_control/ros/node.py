@@ -760,6 +760,7 @@ class BeatupControllerNode(LifecycleNode):
         pub, offpath = self._diag_pub, self.offpath
         if self._timer is None or pub is None or offpath is None:
             return  # a tick queued before cleanup destroyed the timer
+        start = time.monotonic_ns()
         self._drain()  # the log and timing up to now
         offpath.yield_to_path()
         try:
@@ -772,7 +773,9 @@ class BeatupControllerNode(LifecycleNode):
         try:
             pub.publish(array)
         except Exception:  # noqa: BLE001 - destroyed by a cleanup meanwhile
-            pass
+            return
+        if self._trace is not None:  # (the tick's work, from its start to the publish)
+            self._trace.record('diagnostics', 0, start, time.monotonic_ns())
 
 
 def main(args: list[str] | None = None) -> int:

@@ -633,6 +633,8 @@ class LoomSimNode(Node):
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
         self.diagnostics_publisher.publish(array)
+        if self._trace is not None:  # (the tick's work, from its start to the publish)
+            self._trace.record('diagnostics', 0, wall, time.monotonic_ns())
 
 
 def main(args: list[str] | None = None) -> int:
