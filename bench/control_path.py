@@ -165,7 +165,12 @@ def measure(label: str, seconds: float, retune_every: float, params: dict[str, s
     ticks = np.concatenate([node.get('diagnostics', np.zeros((0, 3), np.int64))[:, 1:]
                             for node in (sim, resp)])
     if ticks.size == 0:
-        raise RuntimeError(f'{label}: no diagnostics tick in the traces (nodes without them?)')
+        # Nodes from before the traced ticks: their statuses' arrival here, as before
+        # (from 5 ms before to 1 ms after), with --listen-diagnostics.
+        if not out['diagnostics']:
+            raise RuntimeError(f'{label}: no diagnostics tick in the traces (nodes from '
+                               'before them: run with --listen-diagnostics)')
+        ticks = np.array([(t - 4_000_000, t - 1_000_000) for t in out['diagnostics']])
     for start, end in ticks:
         diag |= (sent >= start - 1_000_000) & (sent <= end + 2_000_000)
     retune = np.zeros(sent.size, bool)
