@@ -267,11 +267,15 @@ def test_cli_closes_the_bag_on_signal_with_every_published_message(context, tmp_
                 impacts.publish(sent_impacts[-1])
 
         # One second at the loom's pace, then a burst as fast as rclpy publishes, signalled
-        # at once: what the recorder has not taken yet is in its queue or on the wire.
+        # once the recorder's reader has acknowledged it: what the recorder has not taken
+        # yet is in its queue. (Signalled at once, the burst was partly still on the wire,
+        # and on a slow machine its tail came after the stop's bound of STOP_TIMEOUT: the
+        # bounded stop is the next test's.)
         sent, _ = publish_paced(states, joint_state, paced, rate, impact_every_50)
         for k in range(paced, paced + burst):
             sent.append(joint_state(k))
             states.publish(sent[-1])
+        assert states.wait_for_all_acked(Duration(seconds=15))
         proc.send_signal(signum)
         out, err = proc.communicate(timeout=20)
     finally:
