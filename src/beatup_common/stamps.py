@@ -51,7 +51,7 @@ class ClockFollower:
         if -self.tolerance_ns <= moved <= self.tolerance_ns:
             return 0
         self.offset_ns += moved
-        if not -self.step_ns <= moved <= self.step_ns:
+        if self.is_step(moved):
             self.steps += 1
         return moved
 

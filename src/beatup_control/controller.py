@@ -746,7 +746,8 @@ class BeatupController:
                 refs, ffs, r1, r2 = base[2][shift:], base[3][shift:], base[4], base[5]
                 first = periods - shift + 1
         if first == 1:
-            _, c_t1, r1, c_t2, r2 = self._cache  # the reference at t + T and t + 2T of the update
+            cache = self._cache
+            r1, r2 = cache[2], cache[4]  # the reference at t + T and t + 2T of the update
             refs = []
             ffs = []
         for i in range(first, periods + 1):

@@ -769,7 +769,9 @@ class DrrdGenerator:
         cached = self._preview
         if cached is not None:
             (old, due), segments = cached
-            if (abs(due - t_r0) < 1e-6 and all(a is b or a == b for a, b in zip(old, key))):
+            # (tuple equality tests each item for identity first: the profile and beater
+            # in force are the same objects)
+            if abs(due - t_r0) < 1e-6 and old == key:
                 return segments
         a_r0, a_r1, a_ret = angles
         beat, back = self._targets()
