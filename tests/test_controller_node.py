@@ -70,6 +70,7 @@ PARAMS_FILES = ['--ros-args', '--params-file', str(CONTROLLER_YAML),
 CONTROL_GROUPS = (ProfileParams, FeedbackParams, LearningParams, ControllerNodeParams)
 YAML_GROUPS = CONTROL_GROUPS
 T_NS = 1_000_000  # control period at the default 1 kHz [ns]
+PICK_STEPS = 200  # periods a pick at the default 300 ppm and 1 kHz
 PICKS = 100  # closed-loop run
 SKIP = 10  # start-up picks the goals leave out
 WINDOW = 40  # growth windows, scaled from the 100 picks of 1000 of the goals
@@ -259,9 +260,17 @@ def start_loop(ros: Session, sim_params=None, **ctl_params):
 
 
 def drain(ros: Session, rec: Recorder, sim, ctl) -> None:
-    """Spin until every impact the loom counted reached the recorder and the controller."""
+    """Spin until every impact the loom counted reached the recorder and the controller.
+
+    And until the references reach the last command recorded so far: the controller
+    publishes them from its off-path thread, a few periods behind its commands.
+    """
     assert ros.spin_until(lambda: len(rec.impacts) == sim.impacts_published
                           == ctl.impacts_received, 10.0)
+    if rec.commands:
+        last = rec.commands[-1][0]
+        assert ros.spin_until(lambda: bool(rec.references)
+                              and rec.references[-1][0] >= last, 10.0)
 
 
 @dataclasses.dataclass
@@ -433,6 +442,7 @@ def spin_to_step(ros: Session, sim, step: int) -> None:
 
 
 def test_lifecycle_configure_activate_deactivate_cleanup():
+    profile = ProfileParams()
     with session() as ros:
         rec, ctl, sim = start_loop(ros, autostart=False, diagnostics_rate=20.0)
         # autostart:=false: unconfigured, it answers nothing and the lockstep loom waits.
@@ -459,12 +469,18 @@ def test_lifecycle_configure_activate_deactivate_cleanup():
         spin_to_step(ros, sim, 60)  # shaft phase 0.3 of pick 0: past the rise start
         assert rec.commands and all(torque == 0.0 for _, torque in rec.commands)
 
-        # activate: the DRRD starts with the next pick whose rise has not begun (pick 1).
+        # activate: the DRRD starts with the next pick whose rise has not begun (the waits
+        # above let the loom run on for a while: pick 1 or 2 on this speed of machine).
         assert ctl.trigger_activate() == SUCCESS
         activated = ctl.controller.counters['updates']  # the first update it acts on
         assert ctl.lifecycle_state == 'active'
-        spin_to_step(ros, sim, 460)  # pick 2, phase 0.3: mid-rise
-        assert ros.spin_until(lambda: ctl.controller.counters['updates'] > 460)
+        assert ros.spin_until(lambda: len(rec.states) > activated)
+        shaft = rec.states[activated][4] / TWO_PI  # in picks
+        first = math.floor(shaft) + (shaft % 1.0 >= profile.rise_start)
+        assert first >= 1
+        stop_step = (first + 1) * PICK_STEPS + 60  # the pick after it, phase 0.3: mid-rise
+        spin_to_step(ros, sim, stop_step)
+        assert ros.spin_until(lambda: ctl.controller.counters['updates'] > stop_step)
         assert ctl.trigger_deactivate() == SUCCESS
         stop_at = ctl.controller.counters['updates']
         assert ctl.lifecycle_state == 'inactive'
@@ -485,17 +501,16 @@ def test_lifecycle_configure_activate_deactivate_cleanup():
         ros.spin_for(0.2)
         assert sim.step_index == step
 
-    profile = ProfileParams()
     k = np.arange(len(loop))
-    rise1 = int(np.argmax(loop.shaft >= (1 + profile.rise_start) * TWO_PI))
+    rise1 = int(np.argmax(loop.shaft >= (first + profile.rise_start) * TWO_PI))
     # Before activation: zero torque; after it, the reference holds the beater at rest
-    # until pick 1's rise.
+    # until the first pick's rise.
     assert (loop.command[:activated] == 0.0).all()
     held = (k >= activated) & (k < rise1 - 2)
     assert (loop.tracked[held, 1] == 0.0).all() and (loop.nominal[held, 1] == 0.0).all()
     assert np.abs(loop.command[held]).max() < 1e-6
     assert loop.nominal[rise1 + 1, 1] > 0.0
-    assert [r.pick for r in loop.impacts] == [1]  # pick 0 was not commanded
+    assert [r.pick for r in loop.impacts] == [first]  # the picks before were not commanded
     # deactivate: a jerk-limited Ruckig stop to rest at back_position, then zero torque.
     # Update number stop_at (index stop_at) begins the stop; index stopped_at - 1 is the
     # first update that finds it at rest.
@@ -508,7 +523,7 @@ def test_lifecycle_configure_activate_deactivate_cleanup():
     # ... and ended within a period of rest at back_position.
     assert abs(stop[-1, 0] - profile.back_position) <= profile.max_velocity * T
     assert abs(stop[-1, 1]) <= profile.max_acceleration * T
-    assert not any(r.pick == 2 for r in loop.impacts)  # the stop came before the fell
+    assert not any(r.pick == first + 1 for r in loop.impacts)  # the stop came before the fell
     rest = slice(stopped_at - 1, None)
     assert (loop.command[rest] == 0.0).all() and loop.command[stopped_at - 2] != 0.0
     assert np.abs(loop.theta[rest] - profile.back_position).max() < 1e-3

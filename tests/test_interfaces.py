@@ -24,7 +24,7 @@ def test_names_are_relative_except_clock_and_diagnostics():
 
 @pytest.mark.parametrize('topic, depth', [
     ('joint_states', 10), ('joint_commands', 10), ('effort_controller/commands', 10),
-    ('beater/impact', 1000), ('beater/reference', 10), ('/clock', 1), ('/diagnostics', 10)])
+    ('beater/impact', 1000), ('beater/reference', 200), ('/clock', 1), ('/diagnostics', 10)])
 def test_qos_as_in_the_contract(topic, depth):
     qos = itf.QOS[topic]
     assert qos.reliability == ReliabilityPolicy.RELIABLE

@@ -455,7 +455,12 @@ def call_service(ros, client, request):
 def test_an_integer_for_a_float_parameter_is_taken_as_a_float_through_the_service(ros):
     """``ros2 param set /loom_sim picks_per_minute 450``: an INTEGER, set as DOUBLE 450.0."""
     sim = ros.sim(mode='lockstep', lockstep_resend=0.05, picks_per_minute=1500.0)
-    probe = ros.probe(lambda s: 0.5 if len(probe.states) <= 60 else None)
+    # The probe leaves state 10 unanswered: the lockstep loom waits while the set is served
+    # (a lockstep loop runs on by wall time, so without the wait the change could miss the
+    # pick boundary at period 40 on a fast machine).
+    held = [True]
+    probe = ros.probe(lambda s: 0.5 if len(probe.states) <= 60
+                      and (len(probe.states) <= 10 or not held[0]) else None)
     client_node = ros.add(rclpy.create_node('param_client', context=ros.context))
     set_client = client_node.create_client(SetParameters, '/loom_sim/set_parameters')
     get_client = client_node.create_client(GetParameters, '/loom_sim/get_parameters')
@@ -468,7 +473,7 @@ def test_an_integer_for_a_float_parameter_is_taken_as_a_float_through_the_servic
         return ParameterMsg(name=name, value=ParameterValue(
             type=ParameterType.PARAMETER_BOOL, bool_value=value))
 
-    assert ros.spin_until(lambda: sim.step_index == 10)
+    assert ros.spin_until(lambda: len(probe.states) == 11)
     results = call_service(ros, set_client, SetParameters.Request(parameters=[
         integer('picks_per_minute', 0),  # out of range: refused with the float range
         boolean('picks_per_minute', True),  # a bool is not a number here
@@ -491,6 +496,9 @@ def test_an_integer_for_a_float_parameter_is_taken_as_a_float_through_the_servic
         (ParameterType.PARAMETER_DOUBLE, 450.0, 0), (ParameterType.PARAMETER_INTEGER, 0.0, 3)]
     assert sim.parameters['shaft'].picks_per_minute == 450.0
     assert isinstance(sim.parameters['shaft'].picks_per_minute, float)
+    assert sim.step_index == 10 and len(probe.states) == 11  # the loom waited meanwhile
+    held[0] = False
+    probe.send(probe.states[-1].stamp_ns, 0.5)
     # In force from the next pick (40 periods at 1500 ppm): the shaft turns at 450 ppm.
     assert ros.spin_until(lambda: len(probe.states) == 61)
     assert sim.model.shaft.params.picks_per_minute == 450.0

@@ -219,3 +219,32 @@ def test_missing_reference_samples_are_left_out_of_the_pick():
     assert m.peak_error[0] == pytest.approx(8 * math.exp(-0.1))
     assert math.isnan(m.tracking_rms[1]) and math.isnan(m.peak_error[1])
     assert m.torque_peak[1] == 9.0  # the torque is there
+
+
+def _fed_log():
+    from beatup_control.online import PickLog
+    t, theta, omega, nom_p, nom_v, torque, shaft, impacts = synthetic()
+    log = PickLog()
+    for k in range(t.size):
+        log.append(t[k], theta[k], omega[k], nom_p[k], nom_v[k], torque[k], shaft[k])
+    for rec in impacts:
+        log.add_impact(rec)
+    return log
+
+
+def test_pick_log_in_steps_gives_the_picks_it_gives_at_once():
+    # The node's diagnostics take the completed picks one at a time (a yield to the control
+    # path between two): the same metrics, in order, as one call.
+    from beatup_control.online import concat
+    whole = _fed_log().completed()
+    log = _fed_log()
+    parts = []
+    while (m := log.completed(max_picks=1)) is not None:
+        assert len(m) == 1
+        parts.append(m)
+    assert len(parts) == 3 and log.picks_done == 3 and log.completed() is None
+    stepped = concat(parts)
+    assert list(stepped.pick) == [0, 1, 2]
+    for name, a, b in zip(PickMetrics._fields, whole, stepped):
+        np.testing.assert_array_equal(a, b, err_msg=name)
+    assert stepped.impacts.tolist() == [1, 2, 0]

@@ -480,8 +480,8 @@ def test_design_in_the_worker_equals_the_design_in_process():
     assert ok and remote == design(beater, feedback)
 
 
-def _policy(pid: int) -> int:
-    """Return the scheduling policy of process ``pid`` (field 41 of /proc/<pid>/stat)."""
+def _policy(pid: int | str) -> int:
+    """Return the scheduling policy of ``pid`` (field 41 of /proc/<pid>/stat; pid/task/tid)."""
     with open(f'/proc/{pid}/stat') as f:
         return int(f.read().rsplit(')', 1)[1].split()[38])
 
@@ -489,8 +489,13 @@ def _policy(pid: int) -> int:
 @pytest.mark.skipif(not hasattr(os, 'SCHED_IDLE'), reason='Linux scheduling policies')
 def test_the_design_worker_runs_at_sched_idle():
     # Started (imports and all) when the node configures, before the loop runs; from then on
-    # at SCHED_IDLE, where the re-designs run.
+    # at SCHED_IDLE, where the re-designs run: every thread of it, the math library's pool
+    # too (numpy's import started OpenBLAS's threads at the normal policy before the
+    # worker's initializer ran).
     pool = node_module._design_pool()
     pool.submit(os.getpid).result()
-    assert pool._processes and all(_policy(pid) == os.SCHED_IDLE for pid in pool._processes)
+    tids = [(pid, tid) for pid in pool._processes for tid in os.listdir(f'/proc/{pid}/task')]
+    assert len(tids) > len(pool._processes)  # the worker has threads beside its main one
+    assert pool._processes and all(_policy(f'{pid}/task/{tid}') == os.SCHED_IDLE
+                                   for pid, tid in tids)
     assert _policy(os.getpid()) != os.SCHED_IDLE  # this process and its threads are not

@@ -64,8 +64,10 @@ COMMAND_QOS = _reliable(10)
 EFFORT_COMMAND_QOS = _reliable(10)
 #: Impacts: reliable with a deep history, so a slow subscriber loses none.
 IMPACT_QOS = _reliable(1000)
-#: The controller's reference trajectory.
-REFERENCE_QOS = _reliable(10)
+#: The controller's reference trajectory: one per state, published in bursts by the drain of
+#: its off-path thread (every 5 ms; a lockstep loop runs many periods in 5 ms), so deep
+#: enough that a burst does not overwrite samples a reader has not acknowledged yet.
+REFERENCE_QOS = _reliable(200)
 #: Sim time. Reliable, depth 1; rclpy's TimeSource subscribes best effort, which matches it.
 CLOCK_QOS = _reliable(1)
 #: Diagnostics at about 1 Hz.

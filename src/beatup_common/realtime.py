@@ -28,7 +28,7 @@ from beatup_common.schema import param
 __all__ = ['MCL_CURRENT', 'MCL_FUTURE', 'MAX_PRIORITY', 'MAX_CPU', 'RealtimeRequest', 'Outcome',
            'Syscalls', 'thread_priority_param', 'cpu_affinity_param', 'lock_memory_param',
            'threads', 'apply', 'fifo_permitted', 'current', 'TOOL_NICE', 'add_nice_argument',
-           'yield_cpu', 'idle_thread']
+           'yield_cpu', 'idle_thread', 'idle_process']
 
 MCL_CURRENT, MCL_FUTURE = 1, 2  # <sys/mman.h> on Linux
 
@@ -222,6 +222,26 @@ def idle_thread() -> None:
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # this thread only
     except (AttributeError, OSError):  # pragma: no cover - not Linux
         os.nice(19)
+
+
+def idle_process() -> int:
+    """Put every thread of this process at SCHED_IDLE (:func:`idle_thread`); return how many.
+
+    For a helper process whose imports started threads of their own before it could lower
+    itself (OpenBLAS starts its pool when numpy is imported, at the normal policy): threads
+    started later inherit the policy of their starter.
+    """
+    done = 0
+    for tid in threads():
+        try:
+            os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
+            done += 1
+        except ProcessLookupError:  # ended meanwhile
+            continue
+        except (AttributeError, OSError):  # pragma: no cover - not Linux
+            os.nice(19)
+            return 0
+    return done
 
 
 def fifo_permitted(priority: int = 1) -> bool:

@@ -16,7 +16,7 @@ import numpy as np
 
 from beatup_control.metrics import ImpactLike, PickMetrics, pick_metrics
 
-__all__ = ['PickLog', 'RingStats']
+__all__ = ['PickLog', 'RingStats', 'concat']
 
 _FIELDS = ('t', 'theta', 'omega', 'theta_nom', 'omega_nom', 'torque', 'shaft')
 
@@ -52,10 +52,12 @@ class PickLog:
         """Record an impact of the pick in progress."""
         self._impacts.append(record)
 
-    def completed(self) -> PickMetrics | None:
+    def completed(self, max_picks: int | None = None) -> PickMetrics | None:
         """Return the metrics of the picks completed since the last call (None if none).
 
-        Their samples and impacts are dropped; the pick in progress stays.
+        Their samples and impacts are dropped; the pick in progress stays. With
+        ``max_picks``, at most the oldest that many (the rest stay for the next call: work
+        cut into steps).
         """
         n = self._n
         if n < 2:
@@ -63,6 +65,8 @@ class PickLog:
         d = self._data[:, :n]
         picks = np.floor(d[6] / (2.0 * math.pi))
         last = picks[-1]
+        if max_picks is not None:
+            last = min(last, picks[0] + max_picks)
         keep = int(np.searchsorted(picks, last, side='left'))  # first sample of that pick
         if keep == 0:
             return None
@@ -77,6 +81,13 @@ class PickLog:
         self._impacts = [r for r in self._impacts if r.time >= t_keep]
         self.picks_done += len(m)
         return m
+
+
+def concat(parts: list[PickMetrics]) -> PickMetrics:
+    """Return the picks of ``parts`` (in order) as one :class:`PickMetrics`."""
+    if len(parts) == 1:
+        return parts[0]
+    return PickMetrics(*(np.concatenate(fields) for fields in zip(*parts)))
 
 
 class RingStats:

@@ -26,7 +26,17 @@ calls :meth:`PeriodGate.period_done` when its period's work is done (the command
 is out), and every off-path callback (timers and parameter services) first waits for the
 next such instant, :data:`GATE_TIMEOUT` at most (so nothing waits forever on a loop that is
 not running). Its work then runs in the idle part of the period, while the next message is
-still on its way; long work is cut into steps with :meth:`OffPath.yield_to_path` between.
+still on its way; long work is cut into steps with :meth:`OffPath.yield_to_path` between
+(a parameter set, through :attr:`ParameterBinding.pause
+<beatup_common.ros.params.ParameterBinding.pause>`, between its check, rclpy's parameter
+event and the change), and a parameter service's response is converted and sent in an idle
+part of its own. Work that waits for another process (a feedback design in the worker) waits
+with :meth:`OffPath.wait_for`, which lets what follows run at the next idle instant too.
+
+With a :class:`~beatup_common.ros.trace.LoopTrace`, each piece of off-path work between two
+waits is timed into the trace's channel ``offpath`` (its kind: the timer callback's or the
+service's name, coded in the trace's meta as ``offpath_<name>``), so a trace shows which off-
+path work overlapped a late period.
 
 :class:`Handoff` is the control path's side: a bounded ``collections.deque``, appended by the
 control path and drained by the off-path thread. ``append`` and ``popleft`` are atomic under
@@ -61,6 +71,7 @@ from rclpy.parameter_service import ParameterService
 from rclpy.qos import qos_profile_parameters
 
 from beatup_common.ros.executors import make_executor
+from beatup_common.ros.trace import LoopTrace
 
 __all__ = ['OffPath', 'Handoff', 'PeriodGate', 'SWITCH_INTERVAL', 'GATE_TIMEOUT']
 
@@ -106,13 +117,53 @@ class PeriodGate:
         return False
 
 
+class _Spans:
+    """The off-path thread's pieces of work, timed into a :class:`LoopTrace` (opt-in).
+
+    Channel ``offpath``: one row per piece, from the end of the gate wait that let it run
+    to the next wait or its end; the row's first field is the piece's kind, whose name the
+    trace's meta keeps as ``offpath_<name>`` (its code).
+    """
+
+    __slots__ = ('_trace', '_codes', '_open')
+
+    def __init__(self, trace: LoopTrace | None) -> None:
+        self._trace = trace
+        self._codes: dict[str, int] = {}
+        self._open: tuple[int, int] | None = None
+
+    def begin(self, name: str) -> None:
+        trace = self._trace
+        if trace is None:
+            return
+        code = self._codes.get(name)
+        if code is None:
+            code = self._codes[name] = len(self._codes) + 1
+            trace.meta[f'offpath_{name}'] = code
+        self._open = (code, time.monotonic_ns())
+
+    def end(self) -> int:
+        """Close the open piece; return its kind's code (0: none was open)."""
+        piece, self._open = self._open, None
+        if piece is None or self._trace is None:
+            return 0
+        self._trace.record('offpath', piece[0], piece[1], time.monotonic_ns())
+        return piece[0]
+
+    def reopen(self, code: int) -> None:
+        """Open the next piece of kind ``code`` (after a yield; 0: nothing)."""
+        if code:
+            self._open = (code, time.monotonic_ns())
+
+
 class _RemoteParameterService(ParameterService):
     """rclpy's parameter service for ``target``, its services created on ``host``.
 
     Each request is served at the end of a period of ``target``'s control path (``gate``).
     """
 
-    def __init__(self, target: Node, host: Node, gate: PeriodGate) -> None:  # noqa: D107
+    def __init__(self, target: Node, host: Node, gate: PeriodGate,  # noqa: D107
+                 spans: _Spans) -> None:
         self._node_weak_ref = weakref.ref(target)
         base = target.get_fully_qualified_name()
         for srv, name, cb in (
@@ -124,14 +175,21 @@ class _RemoteParameterService(ParameterService):
                 (SetParameters, 'set_parameters', self._set_parameters_callback),
                 (SetParametersAtomically, 'set_parameters_atomically',
                  self._set_parameters_atomically_callback)):
-            host.create_service(srv, f'{base}/{name}', _gated(gate, cb),
+            host.create_service(srv, f'{base}/{name}', _gated(gate, cb, spans, name),
                                 qos_profile=qos_profile_parameters)
 
 
-def _gated(gate: PeriodGate, callback: Callable[..., Any]) -> Callable[..., Any]:
+def _gated(gate: PeriodGate, callback: Callable[..., Any], spans: _Spans,
+           name: str) -> Callable[..., Any]:
     def serve(*args: Any) -> Any:
         gate.wait()
-        return callback(*args)
+        spans.begin(name)
+        try:
+            response = callback(*args)
+        finally:
+            spans.end()
+        gate.wait()  # its conversion and send (when the callback returns) in the next idle part
+        return response
     return serve
 
 
@@ -180,10 +238,13 @@ class OffPath:
     ----------
     node : Node
         The node, created with ``start_parameter_services=False``.
+    trace : LoopTrace, optional
+        The node's opt-in trace: every piece of off-path work is timed into its channel
+        ``offpath`` (:class:`_Spans`).
 
     """
 
-    def __init__(self, node: Node) -> None:
+    def __init__(self, node: Node, trace: LoopTrace | None = None) -> None:
         # Weak: a node dropped without destroy_node must not be kept alive (and publishing)
         # by its own off-path thread; the thread ends when the node is gone.
         self._node = weakref.ref(node)
@@ -194,7 +255,8 @@ class OffPath:
             use_global_arguments=False)
         self.gate = PeriodGate()
         """The control path's idle instants; the node calls ``gate.period_done()``."""
-        self._parameters = _RemoteParameterService(node, self.helper, self.gate)
+        self._spans = _Spans(trace)
+        self._parameters = _RemoteParameterService(node, self.helper, self.gate, self._spans)
         self.executor = make_executor(node.context)  # the EventsExecutor: light to wake
         self.executor.add_node(self.helper)
         self._stop = threading.Event()
@@ -212,7 +274,8 @@ class OffPath:
     def create_timer(self, period: float, callback: Callable[[], None]) -> Any:
         """Return a steady-clock timer running ``callback`` (a node's method) off the path."""
         method = weakref.WeakMethod(callback)  # type: ignore[arg-type]
-        stop, gate = self._stop, self.gate
+        stop, gate, spans = self._stop, self.gate, self._spans
+        name = callback.__name__.lstrip('_')
 
         def tick() -> None:
             if method() is None:
@@ -221,7 +284,11 @@ class OffPath:
             gate.wait()
             fn = method()
             if fn is not None:
-                fn()
+                spans.begin(name)
+                try:
+                    fn()
+                finally:
+                    spans.end()
 
         return self.helper.create_timer(period, tick, clock=self._steady)
 
@@ -235,7 +302,25 @@ class OffPath:
         Work longer than a period's idle part calls this between its steps.
         """
         if self.in_thread():
+            spans = self._spans
+            code = spans.end()
             self.gate.wait()
+            spans.reopen(code)
+
+    def wait_for(self, future: Any) -> Any:
+        """Return ``future.result()``, then wait for the next end of a period (off the path).
+
+        What follows the wait (the result's use) runs in an idle part of a period, and the
+        wait itself is not counted as the thread's work in the trace.
+        """
+        if not self.in_thread():
+            return future.result()
+        code = self._spans.end()
+        try:
+            return future.result()
+        finally:
+            self.gate.wait()
+            self._spans.reopen(code)
 
     def call_soon(self, fn: Callable[[], None], *, unless_running: bool = False) -> None:
         """Run ``fn`` in the node's executor between two callbacks (at once without one).

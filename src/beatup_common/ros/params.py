@@ -111,6 +111,10 @@ class ParameterBinding:
         if validator is not None:
             validator(self.groups)
         self._pending: dict[str, Any] | None = None
+        self.pause: Callable[[], None] = _nothing
+        """Called between the steps of a set (the node's ``OffPath.yield_to_path``): after
+        the check, before rclpy publishes the parameter event; after it, before the change
+        is taken."""
         node.add_pre_set_parameters_callback(self._pre_set)
         node.add_on_set_parameters_callback(self._on_set)
         node.add_post_set_parameters_callback(self._post_set)
@@ -175,6 +179,7 @@ class ParameterBinding:
                 f'parameter check failed:\n{traceback.format_exc()}')
             return SetParametersResult(successful=False, reason=self._reason(
                 params, f'could not be checked ({type(err).__name__}: {err})'))
+        self.pause()
         return SetParametersResult(successful=True)
 
     def _reason(self, params: list[Parameter], err: ParameterError | str) -> str:
@@ -193,6 +198,7 @@ class ParameterBinding:
         new, self._pending = self._pending, None
         if new is None:
             return
+        self.pause()
         old, self.groups = self.groups, new
         changed = {g for g in new if not _same(old[g], new[g])}
         if changed and self._on_change is not None:
@@ -204,6 +210,10 @@ def _as_double(param: Parameter) -> Parameter:
     if param.type_ is not Parameter.Type.INTEGER:
         return param
     return Parameter(param.name, Parameter.Type.DOUBLE, float(param.value))
+
+
+def _nothing() -> None:
+    pass
 
 
 def _same(a: Any, b: Any) -> bool:

@@ -96,7 +96,7 @@ from beatup_common.interfaces import (
     REFERENCE,
     decode_impact,
 )
-from beatup_common.realtime import idle_thread
+from beatup_common.realtime import idle_process
 from beatup_common.ros.executors import run_node
 from beatup_common.ros.fastlog import FastLogger
 from beatup_common.ros.messages import (
@@ -116,7 +116,7 @@ from beatup_common.ros.trace import LoopTrace
 from beatup_common.schema import ParameterError
 from beatup_control.controller import BeatupController, Flags
 from beatup_control.design import DesignRefused, design
-from beatup_control.online import PickLog, RingStats
+from beatup_control.online import PickLog, RingStats, concat
 from beatup_control.params import FeedbackParams, LearningParams, ProfileParams
 from beatup_control.profile import InfeasibleProfile, nominal_drrd
 from beatup_control.ros.node_params import ControllerNodeParams
@@ -133,6 +133,8 @@ _RUNNING = int(Flags.RUNNING)
 _RESET_LOG, _RESET_ALL = 'reset_log', 'reset_all'
 #: How often the off-path thread drains the handoff [s].
 _DRAIN_PERIOD = 0.005
+#: Items drained between two yields to the control path (about 60 µs each).
+_DRAIN_STEP = 5
 #: How long configuring waits for the design worker to start [s].
 _WORKER_START = 30.0
 _POOL: Any = None
@@ -164,13 +166,16 @@ def _design_pool() -> Any:
 def _worker_start(node_pid: int) -> None:
     """Start a design worker: at SCHED_IDLE, and gone when the node's process is.
 
+    Every thread of the worker is put at SCHED_IDLE, the math library's too: numpy, imported
+    to unpickle this initializer, has started OpenBLAS's threads at the normal policy.
+
     A worker of ``ProcessPoolExecutor`` waits on its call queue, whose write end it holds
     itself, and it holds the fork server's liveness pipe: a node killed outright (SIGKILL,
     no ``atexit``) would leave both processes behind for good. A thread waits on a pidfd of
     the node's process and ends the worker with it; the fork server then sees its pipe close
     and exits too.
     """
-    idle_thread()
+    idle_process()
     try:
         fd = os.pidfd_open(node_pid)
     except ProcessLookupError:
@@ -258,7 +263,8 @@ class BeatupControllerNode(LifecycleNode):
         self.offpath: OffPath | None = None
         self._params = ParameterBinding(self, _groups(), validator=self._validate,
                                         on_change=self._on_parameters)
-        self.offpath = OffPath(self)
+        self.offpath = OffPath(self, self._trace)
+        self._params.pause = self.offpath.yield_to_path  # a set in steps, off the path
         p: ControllerNodeParams = self._params['node']
         self._compute = RingStats(p.timing_window)
         self._latency = RingStats(p.timing_window)
@@ -313,8 +319,8 @@ class BeatupControllerNode(LifecycleNode):
         pool = (_design_pool() if offpath is not None and offpath.in_thread()
                 and self._params['node'].design_worker == 'process' else None)
         if pool is not None:
-            ok, result = pool.submit(_design_in_worker, beater, feedback).result()
-            offpath.yield_to_path()  # what follows (install, log) in an idle part of a period
+            # What follows (install, log) in an idle part of a period.
+            ok, result = offpath.wait_for(pool.submit(_design_in_worker, beater, feedback))
             if not ok:
                 raise DesignRefused(result)
             return result
@@ -350,11 +356,12 @@ class BeatupControllerNode(LifecycleNode):
         if offpath is None or not offpath.in_thread():
             self._apply(old, new, cached)
             return
-        if (self.controller is not None and new['feedback'] != old['feedback']
-                and cached is not None):
-            self._log_report(cached[2].report, 're-designed')  # here, not on the path
         self._changes.append((old, new, cached))
         offpath.call_soon(self._apply_changes, unless_running=True)
+        if (self.controller is not None and new['feedback'] != old['feedback']
+                and cached is not None):
+            offpath.yield_to_path()  # the report's text in an idle part of its own
+            self._log_report(cached[2].report, 're-designed')  # here, not on the path
 
     def _apply_changes(self) -> None:
         changes = self._changes
@@ -574,7 +581,13 @@ class BeatupControllerNode(LifecycleNode):
         p: ControllerNodeParams = self._params['node']
         pub = self._ref_pub if p.publish_reference else None
         ref, stamp = self._ref, self._ref.header.stamp
-        for item in items:
+        # A backlog (the thread was serving a retune) in steps: 1.5-2 ms at once held the
+        # interpreter past a period. Not with sim time: there the loom waits for each
+        # command, no period has a deadline, and a lockstep loop outruns a stepped drain.
+        offpath = None if self.get_clock().ros_time_is_active else self.offpath
+        for i, item in enumerate(items):
+            if i and not i % _DRAIN_STEP and offpath is not None:
+                offpath.yield_to_path()
             if isinstance(item, str):
                 if item == _RESET_ALL:
                     self._compute = RingStats(p.timing_window)
@@ -720,9 +733,7 @@ class BeatupControllerNode(LifecycleNode):
             values['process noise [N*m]'] = ctl.process_noise
             values.update(ctl.report.summary())
             values.update({f'count_{k}': v for k, v in ctl.counters.items()})
-        m = self._log.completed()
-        if m is not None and len(m):
-            self.last_metrics = m
+        self._take_metrics()
         last = self.last_metrics
         if last is not None and len(last):
             values.update({
@@ -755,8 +766,24 @@ class BeatupControllerNode(LifecycleNode):
             values['last_rejection'] = str(self.rejections.last)
         return level, message, values
 
+    def _take_metrics(self) -> None:
+        """Compute the metrics of the picks completed since the last call: ``last_metrics``.
+
+        Off the path one pick at a time (about 0.2 ms each), with a yield to the control
+        path between two.
+        """
+        parts = []
+        offpath = self.offpath
+        while (m := self._log.completed(max_picks=1)) is not None:
+            if len(m):
+                parts.append(m)
+            if offpath is not None:
+                offpath.yield_to_path()
+        if parts:
+            self.last_metrics = concat(parts)
+
     def _on_diagnostics(self) -> None:
-        """Off the path: compose and publish the status, in three idle parts of periods."""
+        """Off the path: compose and publish the status, in idle parts of periods."""
         pub, offpath = self._diag_pub, self.offpath
         if self._timer is None or pub is None or offpath is None:
             return  # a tick queued before cleanup destroyed the timer
@@ -770,6 +797,7 @@ class BeatupControllerNode(LifecycleNode):
         offpath.yield_to_path()
         array = DiagnosticArray(status=[self._status(*composed)])
         array.header.stamp = self.get_clock().now().to_msg()
+        offpath.yield_to_path()  # the message's conversion in an idle part of its own
         try:
             pub.publish(array)
         except Exception:  # noqa: BLE001 - destroyed by a cleanup meanwhile

@@ -218,7 +218,8 @@ class LoomSimNode(Node):
         # Changes accepted off the path, applied by the control path (append / popleft:
         # atomic, so neither thread waits for the other).
         self._changes: deque[tuple[dict[str, Any], dict[str, Any]]] = deque()
-        self.offpath = OffPath(self)
+        self.offpath = OffPath(self, self._trace)
+        self._params.pause = self.offpath.yield_to_path  # a set in steps, off the path
         # The end of each period's work: the off-path thread's diagnostics and parameter
         # services run then, in the idle part of the period.
         self._period_done = self.offpath.gate.period_done
