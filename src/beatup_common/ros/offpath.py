@@ -70,10 +70,11 @@ from rclpy.node import Node
 from rclpy.parameter_service import ParameterService
 from rclpy.qos import qos_profile_parameters
 
+from beatup_common import pacing
 from beatup_common.ros.executors import make_executor
 from beatup_common.ros.trace import LoopTrace
 
-__all__ = ['OffPath', 'Handoff', 'PeriodGate', 'SWITCH_INTERVAL', 'GATE_TIMEOUT']
+__all__ = ['OffPath', 'Handoff', 'PeriodGate', 'SWITCH_INTERVAL', 'GATE_TIMEOUT', 'pace_until']
 
 #: GIL switch interval [s] a process with an off-path thread runs with (CPython's default is
 #: 5 ms, longer than the loom's 3 ms watchdog): a control callback that needs the GIL while
@@ -177,6 +178,20 @@ class _RemoteParameterService(ParameterService):
                  self._set_parameters_atomically_callback)):
             host.create_service(srv, f'{base}/{name}', _gated(gate, cb, spans, name),
                                 qos_profile=qos_profile_parameters)
+
+
+def pace_until(future: Any, gate: PeriodGate, pace: Callable[[bytes], None]) -> None:
+    """Pace a helper's job (:mod:`beatup_common.pacing`) until ``future`` is done.
+
+    ``pace(GO)`` at each idle instant of ``gate`` (``DELAY`` after it); ``pace(FREE)``, and
+    return, when no period ends within the gate's timeout (a loop that is not running).
+    """
+    while not future.done():
+        if not gate.wait():
+            pace(pacing.FREE)
+            return
+        time.sleep(pacing.DELAY)
+        pace(pacing.GO)
 
 
 def _gated(gate: PeriodGate, callback: Callable[..., Any], spans: _Spans,
@@ -307,16 +322,22 @@ class OffPath:
             self.gate.wait()
             spans.reopen(code)
 
-    def wait_for(self, future: Any) -> Any:
+    def wait_for(self, future: Any, pace: Callable[[bytes], None] | None = None) -> Any:
         """Return ``future.result()``, then wait for the next end of a period (off the path).
 
         What follows the wait (the result's use) runs in an idle part of a period, and the
-        wait itself is not counted as the thread's work in the trace.
+        wait itself is not counted as the thread's work in the trace. With ``pace`` (a
+        job paced by :mod:`beatup_common.pacing`), it is called with a token at each idle
+        instant (:data:`~beatup_common.pacing.DELAY` after it) until the future is done,
+        and with :data:`~beatup_common.pacing.FREE` when no period ends within the gate's
+        timeout (a loop that is not running waits for nothing).
         """
         if not self.in_thread():
             return future.result()
         code = self._spans.end()
         try:
+            if pace is not None:
+                pace_until(future, self.gate, pace)
             return future.result()
         finally:
             self.gate.wait()

@@ -69,6 +69,7 @@ from __future__ import annotations
 
 import atexit
 from collections import deque
+import contextlib
 import math
 import os
 import select
@@ -85,6 +86,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
 
+from beatup_common import pacing
 from beatup_common.interfaces import (
     CONTROL_STATE_QOS,
     DIAGNOSTICS,
@@ -138,6 +140,8 @@ _DRAIN_STEP = 5
 #: How long configuring waits for the design worker to start [s].
 _WORKER_START = 30.0
 _POOL: Any = None
+_PACE_LINE: Any = None  # the node's end of the pacing pipe
+_PACER: Any = None  # in the worker: its pacing.Pacer
 
 
 def _design_pool() -> Any:
@@ -156,18 +160,32 @@ def _design_pool() -> Any:
         # forkserver: the worker never inherits the DDS threads of this process; SCHED_IDLE
         # once started: on a machine with few cores its work only takes what the loop's
         # processes leave.
+        # The pacing pipe (beatup_common.pacing): the node's end non-blocking.
+        context = multiprocessing.get_context('forkserver')
+        reader, writer = context.Pipe(duplex=False)
+        os.set_blocking(writer.fileno(), False)
+        global _PACE_LINE
+        _PACE_LINE = writer
         _POOL = concurrent.futures.ProcessPoolExecutor(
-            max_workers=1, mp_context=multiprocessing.get_context('forkserver'),
-            initializer=_worker_start, initargs=(os.getpid(),))
+            max_workers=1, mp_context=context,
+            initializer=_worker_start, initargs=(os.getpid(), reader))
         atexit.register(_POOL.shutdown, wait=True, cancel_futures=True)
     return _POOL
 
 
-def _worker_start(node_pid: int) -> None:
-    """Start a design worker: at SCHED_IDLE, and gone when the node's process is.
+def _pace(token: bytes) -> None:
+    """Send ``token`` to the design worker's pacer (the node's side)."""
+    if _PACE_LINE is not None:
+        pacing.send(_PACE_LINE.fileno(), token)
+
+
+def _worker_start(node_pid: int, pace_line: Any = None) -> None:
+    """Start a design worker: at SCHED_IDLE, paced, and gone when the node's process is.
 
     Every thread of the worker is put at SCHED_IDLE, the math library's too: numpy, imported
-    to unpickle this initializer, has started OpenBLAS's threads at the normal policy.
+    to unpickle this initializer, has started OpenBLAS's threads at the normal policy. A
+    live re-design runs paced (:mod:`beatup_common.pacing`): only in the idle part of the
+    loop's periods, by the tokens of the node's off-path thread on ``pace_line``.
 
     A worker of ``ProcessPoolExecutor`` waits on its call queue, whose write end it holds
     itself, and it holds the fork server's liveness pipe: a node killed outright (SIGKILL,
@@ -175,6 +193,9 @@ def _worker_start(node_pid: int) -> None:
     the node's process and ends the worker with it; the fork server then sees its pipe close
     and exits too.
     """
+    global _PACER
+    if pace_line is not None:
+        _PACER = pacing.Pacer(pace_line.fileno())
     idle_process()
     try:
         fd = os.pidfd_open(node_pid)
@@ -190,12 +211,18 @@ def _worker_start(node_pid: int) -> None:
     threading.Thread(target=watch, name='node-watch', daemon=True).start()
 
 
-def _design_in_worker(beater: BeaterParams, feedback: FeedbackParams) -> tuple[bool, Any]:
-    """Run in the worker: ``(True, design)`` or ``(False, report)`` (a refusal, picklable)."""
-    try:
-        return True, design(beater, feedback)
-    except DesignRefused as err:
-        return False, err.report
+def _design_in_worker(beater: BeaterParams, feedback: FeedbackParams,
+                      paced: bool = False) -> tuple[bool, Any]:
+    """Run in the worker: ``(True, design)`` or ``(False, report)`` (a refusal, picklable).
+
+    With ``paced``, in the slices the node's tokens give (:func:`_pace`).
+    """
+    pacer = _PACER if paced else None
+    with pacer.paced() if pacer is not None else contextlib.nullcontext():
+        try:
+            return True, design(beater, feedback)
+        except DesignRefused as err:
+            return False, err.report
 
 
 def _groups() -> dict[str, Any]:
@@ -320,7 +347,8 @@ class BeatupControllerNode(LifecycleNode):
                 and self._params['node'].design_worker == 'process' else None)
         if pool is not None:
             # What follows (install, log) in an idle part of a period.
-            ok, result = offpath.wait_for(pool.submit(_design_in_worker, beater, feedback))
+            ok, result = offpath.wait_for(pool.submit(_design_in_worker, beater, feedback,
+                                                      True), pace=_pace)
             if not ok:
                 raise DesignRefused(result)
             return result

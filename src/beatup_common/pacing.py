@@ -1,0 +1,127 @@
+"""A helper process whose work runs only when the loop is idle: paced by tokens.
+
+On a machine with few cores any work on another core slows the control path, whatever its
+scheduling policy (docs/realtime.md): a feedback design at ``SCHED_IDLE`` beside the loop
+still took one period in ten. A paced job runs in slices instead, one slice per token,
+and the node sends a token at the idle instant of each period (just after its command is
+out), so the helper computes while the loop waits for its next message, not while it
+works.
+
+The helper side (:class:`Pacer`, started in the worker process) holds the job's interpreter
+lock while it waits for a token: a thread that waits in ``poll(2)`` through
+:class:`ctypes.PyDLL` (which keeps the GIL) stops every other Python thread of its process,
+the job's too, without a signal, and the process uses no CPU meanwhile. For each token it
+lets go for :data:`SLICE` seconds. It stops pacing, and the job runs free, on
+:data:`FREE`, when the node sends no token for :data:`PATIENCE` seconds (a loop that does
+not run) or when the node's end of the pipe closes: a stuck or vanished node never leaves
+the job waiting. A job not asked to be paced is never held.
+
+The node side is one non-blocking ``os.write`` of a byte a period (:func:`send`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import select
+import sys
+import threading
+import time
+from typing import Iterator
+
+__all__ = ['SLICE', 'DELAY', 'PATIENCE', 'SWITCH_INTERVAL', 'GO', 'FREE', 'Pacer', 'send']
+
+#: How long the job runs for one token [s].
+SLICE = 2e-4
+#: How long after the idle instant the node sends the token [s]: the command's way to the
+#: loom (about 0.15 ms here), during which the job does not run yet.
+DELAY = 1.5e-4
+#: A paced job runs free when no token came for this long [s].
+PATIENCE = 0.02
+#: The helper's GIL switch interval [s]: how soon the pacer takes the lock back after a
+#: slice (CPython's default, 5 ms, would let a slice run on that long).
+SWITCH_INTERVAL = 1e-4
+#: Tokens: one slice; run free until the job ends.
+GO, FREE = b'\x01', b'\x00'
+
+_POLLIN = 0x001
+
+
+class _PollFd(ctypes.Structure):
+    _fields_ = [('fd', ctypes.c_int), ('events', ctypes.c_short), ('revents', ctypes.c_short)]
+
+
+def send(fd: int, token: bytes = GO) -> None:
+    """Send ``token`` on the pacing pipe ``fd`` (non-blocking; a full pipe drops it)."""
+    with contextlib.suppress(BlockingIOError, BrokenPipeError):
+        os.write(fd, token)
+
+
+class Pacer:
+    """The helper's side: holds a paced job between tokens read from ``fd``.
+
+    Create it in the helper process (a worker's initializer); run each job to be paced in
+    :meth:`paced`. ``patience``: how long a paced job waits for a token before it runs
+    free [s].
+    """
+
+    def __init__(self, fd: int, patience: float = PATIENCE) -> None:
+        self._fd = fd
+        self._patience = max(1, round(patience * 1000))  # poll(2) takes milliseconds
+        libc = ctypes.PyDLL(None)  # PyDLL: the calls keep the GIL (the point of the pacer)
+        self._poll = libc.poll
+        self._poll.argtypes = [ctypes.POINTER(_PollFd), ctypes.c_ulong, ctypes.c_int]
+        self._read = libc.read
+        self._read.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_size_t]
+        self._read.restype = ctypes.c_ssize_t
+        self._pfd = _PollFd(fd, _POLLIN, 0)
+        self._buf = ctypes.create_string_buffer(1)
+        self._start = threading.Event()
+        self._idle = threading.Event()
+        self._idle.set()
+        self._done = True
+        self.slices = 0
+        """Slices run so far (all jobs)."""
+        self.freed = 0
+        """Jobs that ended up running free (FREE, no token for PATIENCE, or the node gone)."""
+        sys.setswitchinterval(SWITCH_INTERVAL)
+        threading.Thread(target=self._run, name='pacer', daemon=True).start()
+
+    @contextlib.contextmanager
+    def paced(self) -> Iterator[None]:
+        """Run the body of the ``with`` block paced by the tokens."""
+        self._drain()
+        self._done = False
+        self._idle.clear()
+        self._start.set()
+        try:
+            yield
+        finally:
+            self._done = True
+            self._idle.wait()  # the pacer has let go (a slice at most): its counts are final
+
+    def _drain(self) -> None:
+        # Tokens sent for an earlier job after it ended.
+        while select.select([self._fd], [], [], 0)[0]:
+            if not os.read(self._fd, 4096):
+                return  # the node's end is closed
+
+    def _run(self) -> None:
+        patience = self._patience
+        while True:
+            self._start.wait()
+            self._start.clear()
+            freed = False
+            while not self._done:
+                # Here the GIL is held: the job waits until a token comes.
+                if self._poll(ctypes.byref(self._pfd), 1, patience) <= 0:
+                    freed = True  # no token: the node is not pacing (its loop stopped)
+                    break
+                if self._read(self._fd, self._buf, 1) != 1 or self._buf.raw == FREE:
+                    freed = True  # the node's end closed, or run free
+                    break
+                self.slices += 1
+                time.sleep(SLICE)  # the job's slice (the GIL let go)
+            self.freed += freed
+            self._idle.set()
