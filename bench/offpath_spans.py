@@ -10,6 +10,9 @@ reports, for the retune periods and the others (3 s after the start on):
 - the off-path pieces of work (channel ``offpath`` of both traces: drain, diagnostics,
   parameter services) that overlapped each unserved period, against how often they
   overlap any period;
+- the controller's off-path pieces by kind: how soon after a state callback each began,
+  how long it ran, and how many were still running when the next state callback was
+  entered (the only way they can delay the control path in their own process);
 - the share of periods not served in each millisecond from a retune's request (the
   retune's profile).
 
@@ -97,7 +100,37 @@ def analyse(folder: Path, skip: float = 3.0, profile_ms: int = 40) -> dict:
                for b in range(profile_ms + 2) if counts[b]]
     durations = [(response - request) / 1e6 for request, response, _ in client['retunes']]
     return {'folder': str(folder), 'classes': classes, 'retune profile': profile,
-            'retune ms median': float(np.median(durations)) if durations else float('nan')}
+            'retune ms median': float(np.median(durations)) if durations else float('nan'),
+            'pieces': pieces(ctl)}
+
+
+def pieces(ctl: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
+    """Time the controller's off-path pieces against its control path, by kind.
+
+    How long after the end of the state callback before it each piece started, how long it
+    ran, and the share of pieces still running when the next state callback was entered
+    (the only way a piece can delay the control path in its own process).
+    """
+    rows, names = ctl.get('offpath'), _kinds(ctl, 'ctl')
+    if rows is None or not len(rows):
+        return {}
+    callbacks = ctl['state']
+    ends, entries = np.sort(callbacks[:, 2]), np.sort(callbacks[:, 1])
+    before = ends[np.clip(np.searchsorted(ends, rows[:, 1]) - 1, 0, None)]
+    following = entries[np.clip(np.searchsorted(entries, rows[:, 1]), 0, len(entries) - 1)]
+    lag, run = (rows[:, 1] - before) / 1e3, (rows[:, 2] - rows[:, 1]) / 1e3
+    out = {}
+    for code, name in sorted(names.items()):
+        m = rows[:, 0] == code
+        if m.any():
+            out[name] = {'pieces': int(m.sum()),
+                         'start after callback p50 µs': float(np.median(lag[m])),
+                         'start after callback p99 µs': float(np.percentile(lag[m], 99)),
+                         'run p50 µs': float(np.median(run[m])),
+                         'run p99 µs': float(np.percentile(run[m], 99)),
+                         'past next callback %': 100.0 * float(
+                             (rows[m, 2] > following[m]).mean())}
+    return out
 
 
 def markdown(result: dict) -> str:
@@ -116,6 +149,12 @@ def markdown(result: dict) -> str:
     for label, row in result['classes'].items():
         for kind, n in row['not served, overlapping'].items():
             lines.append(f'| {label} | {kind} | {n} | {row["all, overlapping"].get(kind, 0)} |')
+    lines += ['', '| piece | pieces | start after the callback p50 / p99 µs | runs p50 / p99 µs '
+              '| still running at the next callback % |', '|---|---|---|---|---|']
+    for name, p in result['pieces'].items():
+        lines.append(f'| {name} | {p["pieces"]} | {p["start after callback p50 µs"]:.0f} / '
+                     f'{p["start after callback p99 µs"]:.0f} | {p["run p50 µs"]:.0f} / '
+                     f'{p["run p99 µs"]:.0f} | {p["past next callback %"]:.1f} |')
     lines += ['', '| ms from the request | periods | not served % |', '|---|---|---|']
     lines += [f'| {p["ms from request"]} | {p["periods"]} | {p["not served %"]:.1f} |'
               for p in result['retune profile']]
