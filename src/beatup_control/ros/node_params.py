@@ -60,8 +60,9 @@ class ControllerNodeParams:
         'not planned yet is previewed)',
         low=0, high=100)
     design_worker: str = param(
-        'process', '', 'Where a live feedback re-design runs: process (a worker process, the '
-        'GIL stays free for the control path) or thread (the parameter-service thread)',
+        'process', '', 'Where a live feedback re-design runs: process (a worker process at '
+        'SCHED_IDLE, computing only in the idle part of each period; the GIL stays free for '
+        'the control path) or thread (the parameter-service thread)',
         choices=('process', 'thread'))
     timing_window: int = param(
         2000, 'periods', 'Number of recent control periods the latency percentiles cover',
