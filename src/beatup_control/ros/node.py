@@ -31,7 +31,8 @@ off-path thread (:class:`beatup_common.ros.offpath.OffPath`), handed values thro
 lock-free :class:`~beatup_common.ros.offpath.Handoff`: the reference publication, the
 per-pick log and metrics, the timing statistics, the diagnostics composition, the parameter
 services and their validation. A live feedback re-design (about 5 ms of python-control)
-runs in a worker process (``design_worker``) while the parameter service waits for it; the
+runs in a worker process (``design_worker``), paced to the idle part of each period
+(:mod:`beatup_common.pacing`), while the parameter service waits for it; the
 accepted change is then swapped in by the node's executor between two callbacks, at a period
 boundary (bumplessly, :meth:`ControlLaw.swap`), so ``ros2 param set`` never holds up a
 period. A change made from the thread that spins the node applies at once.
