@@ -157,3 +157,22 @@ def test_the_node_sends_a_token_at_each_idle_instant_then_free_when_the_loop_sto
     tokens.clear()
     pace_until(future, gate, tokens.append)
     assert tokens == []  # done: nothing to pace
+
+
+def test_a_token_carries_its_slice_a_fixed_share_of_the_period():
+    import concurrent.futures
+    import threading
+
+    from beatup_common.ros.offpath import PeriodGate, pace_until
+    assert pacing.GO == bytes([20])  # 0.2 ms at 1 kHz, in 10 µs
+    assert pacing.token(1e-6) == bytes([1]) and pacing.token(1.0) == bytes([255])
+    gate, future, tokens = PeriodGate(timeout=0.2), concurrent.futures.Future(), []
+
+    def loop() -> None:  # a 250 Hz loop: three periods, then it stops
+        for _ in range(3):
+            time.sleep(0.02)
+            gate.period_done()
+
+    threading.Thread(target=loop).start()
+    pace_until(future, gate, tokens.append, period=4e-3)
+    assert set(tokens[:-1]) == {bytes([80])} and tokens[-1] == pacing.FREE  # 0.8 ms slices

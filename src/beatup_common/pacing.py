@@ -11,7 +11,8 @@ The helper side (:class:`Pacer`, started in the worker process) holds the job's 
 lock while it waits for a token: a thread that waits in ``poll(2)`` through
 :class:`ctypes.PyDLL` (which keeps the GIL) stops every other Python thread of its process,
 the job's too, without a signal, and the process uses no CPU meanwhile. For each token it
-lets go for :data:`SLICE` seconds. It stops pacing, and the job runs free, on
+lets go for the token's slice (:func:`token`: :data:`SLICE` of the loop's period, sent
+:data:`DELAY` of a period after the idle instant). It stops pacing, and the job runs free, on
 :data:`FREE`, when the node sends no token for :data:`PATIENCE` seconds (a loop that does
 not run) or when the node's end of the pipe closes: a stuck or vanished node never leaves
 the job waiting. A job not asked to be paced is never held.
@@ -30,20 +31,32 @@ import threading
 import time
 from typing import Iterator
 
-__all__ = ['SLICE', 'DELAY', 'PATIENCE', 'SWITCH_INTERVAL', 'GO', 'FREE', 'Pacer', 'send']
+__all__ = ['SLICE', 'DELAY', 'PATIENCE', 'SWITCH_INTERVAL', 'UNIT', 'GO', 'FREE', 'Pacer',
+           'send', 'token']
 
-#: How long the job runs for one token [s].
-SLICE = 2e-4
-#: How long after the idle instant the node sends the token [s]: the command's way to the
-#: loom (about 0.15 ms here), during which the job does not run yet.
-DELAY = 1.5e-4
+#: How long the job runs for one token, as a share of the loop's period (0.2 ms at 1 kHz).
+SLICE = 0.2
+#: How long after the idle instant the node sends the token, as a share of the period: the
+#: command's way to the loom (about 0.15 ms at 1 kHz here), during which the job waits.
+DELAY = 0.15
+#: A token's byte is its slice in these units [s] (1 to 255: 10 µs to 2.55 ms).
+UNIT = 1e-5
 #: A paced job runs free when no token came for this long [s].
 PATIENCE = 0.02
 #: The helper's GIL switch interval [s]: how soon the pacer takes the lock back after a
 #: slice (CPython's default, 5 ms, would let a slice run on that long).
 SWITCH_INTERVAL = 1e-4
-#: Tokens: one slice; run free until the job ends.
-GO, FREE = b'\x01', b'\x00'
+#: Run free until the job ends (a token of no slice).
+FREE = b'\x00'
+
+
+def token(slice_s: float) -> bytes:
+    """Return the token for a slice of ``slice_s`` seconds (10 µs to 2.55 ms)."""
+    return bytes([min(255, max(1, round(slice_s / UNIT)))])
+
+
+#: The token of a 1 kHz loop: a slice of 0.2 ms.
+GO = token(SLICE * 1e-3)
 
 _POLLIN = 0x001
 
@@ -122,6 +135,6 @@ class Pacer:
                     freed = True  # the node's end closed, or run free
                     break
                 self.slices += 1
-                time.sleep(SLICE)  # the job's slice (the GIL let go)
+                time.sleep(self._buf.raw[0] * UNIT)  # the job's slice (the GIL let go)
             self.freed += freed
             self._idle.set()

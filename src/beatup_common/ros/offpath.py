@@ -180,18 +180,21 @@ class _RemoteParameterService(ParameterService):
                                 qos_profile=qos_profile_parameters)
 
 
-def pace_until(future: Any, gate: PeriodGate, pace: Callable[[bytes], None]) -> None:
+def pace_until(future: Any, gate: PeriodGate, pace: Callable[[bytes], None],
+               period: float = 1e-3) -> None:
     """Pace a helper's job (:mod:`beatup_common.pacing`) until ``future`` is done.
 
-    ``pace(GO)`` at each idle instant of ``gate`` (``DELAY`` after it); ``pace(FREE)``, and
-    return, when no period ends within the gate's timeout (a loop that is not running).
+    At each idle instant of ``gate``, ``DELAY`` of the loop's ``period`` [s] after it,
+    ``pace`` with the token of a slice of ``SLICE`` of the period; ``pace(FREE)``, and return,
+    when no period ends within the gate's timeout (a loop that is not running).
     """
+    delay, go = pacing.DELAY * period, pacing.token(pacing.SLICE * period)
     while not future.done():
         if not gate.wait():
             pace(pacing.FREE)
             return
-        time.sleep(pacing.DELAY)
-        pace(pacing.GO)
+        time.sleep(delay)
+        pace(go)
 
 
 def _gated(gate: PeriodGate, callback: Callable[..., Any], spans: _Spans,
@@ -322,22 +325,23 @@ class OffPath:
             self.gate.wait()
             spans.reopen(code)
 
-    def wait_for(self, future: Any, pace: Callable[[bytes], None] | None = None) -> Any:
+    def wait_for(self, future: Any, pace: Callable[[bytes], None] | None = None,
+                 period: float = 1e-3) -> Any:
         """Return ``future.result()``, then wait for the next end of a period (off the path).
 
         What follows the wait (the result's use) runs in an idle part of a period, and the
         wait itself is not counted as the thread's work in the trace. With ``pace`` (a
         job paced by :mod:`beatup_common.pacing`), it is called with a token at each idle
-        instant (:data:`~beatup_common.pacing.DELAY` after it) until the future is done,
-        and with :data:`~beatup_common.pacing.FREE` when no period ends within the gate's
-        timeout (a loop that is not running waits for nothing).
+        instant until the future is done, and with :data:`~beatup_common.pacing.FREE` when
+        no period ends within the gate's timeout (a loop that is not running waits for
+        nothing): :func:`pace_until`, for a loop of ``period`` [s].
         """
         if not self.in_thread():
             return future.result()
         code = self._spans.end()
         try:
             if pace is not None:
-                pace_until(future, self.gate, pace)
+                pace_until(future, self.gate, pace, period)
             return future.result()
         finally:
             self.gate.wait()

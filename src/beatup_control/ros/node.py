@@ -349,7 +349,8 @@ class BeatupControllerNode(LifecycleNode):
         if pool is not None:
             # What follows (install, log) in an idle part of a period.
             ok, result = offpath.wait_for(pool.submit(_design_in_worker, beater, feedback,
-                                                      True), pace=_pace)
+                                                      True), pace=_pace,
+                                          period=self._params['feedback'].period)
             if not ok:
                 raise DesignRefused(result)
             return result
