@@ -60,7 +60,8 @@ import numpy as np
 
 
 def _client(domain: int, seconds: float, retune_every: float, ready: threading.Event,
-            out: dict[str, list], listen: bool = False) -> None:
+            out: dict[str, list], listen: bool = False,
+            values: tuple[float, float] = (4e6, 2e6)) -> None:
     """Retune the controller (and with ``listen`` take /diagnostics), in this process."""
     os.environ['ROS_DOMAIN_ID'] = str(domain)
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
@@ -87,7 +88,7 @@ def _client(domain: int, seconds: float, retune_every: float, ready: threading.E
         ready.wait()
         end = time.monotonic() + seconds
         next_call = time.monotonic() + retune_every
-        value = 4e6
+        value = values[0]
         while time.monotonic() < end:
             ex.spin_once(timeout_sec=max(0.0, min(next_call, end) - time.monotonic()))
             if time.monotonic() >= next_call:
@@ -95,7 +96,7 @@ def _client(domain: int, seconds: float, retune_every: float, ready: threading.E
                 req = SetParameters.Request(parameters=[ParameterMsg(
                     name='weight_position', value=ParameterValue(
                         type=ParameterType.PARAMETER_DOUBLE, double_value=value))])
-                value = 2e6 if value == 4e6 else 4e6
+                value = values[1] if value == values[0] else values[0]
                 t0 = time.monotonic_ns()
                 future = client.call_async(req)
                 # Waits on the wait set, as `ros2 param set` does (a 1 ms polling loop here
@@ -112,7 +113,7 @@ def _client(domain: int, seconds: float, retune_every: float, ready: threading.E
 def measure(label: str, seconds: float, retune_every: float, params: dict[str, str],
             pythonpath: str | None = None, skip: float = 3.0,
             both: dict[str, str] | None = None, keep: Path | None = None,
-            listen: bool = False) -> dict[str, Any]:
+            listen: bool = False, values: tuple[float, float] = (4e6, 2e6)) -> dict[str, Any]:
     domain = random_domain()
     out: dict[str, list] = {'diagnostics': [], 'retunes': []}
     with tempfile.TemporaryDirectory(prefix='beatup-cp-') as tmp:
@@ -136,7 +137,8 @@ def measure(label: str, seconds: float, retune_every: float, params: dict[str, s
                 time.sleep(0.1)
             ready = threading.Event()
             thread = threading.Thread(target=_client, args=(domain, seconds + skip,
-                                                           retune_every, ready, out, listen))
+                                                           retune_every, ready, out, listen,
+                                                           values))
             thread.start()
             time.sleep(skip)
             ready.set()
@@ -240,9 +242,15 @@ def main(argv: list[str] | None = None) -> int:
                         help='also subscribe to /diagnostics in this process (a monitor)')
     parser.add_argument('--keep', type=Path, default=None, metavar='DIR',
                         help='keep each run\'s node traces and client times in DIR/<label>')
+    parser.add_argument('--retune-values', type=float, nargs=2, default=[4e6, 2e6],
+                        metavar=('A', 'B'),
+                        help='the weight_position values the retunes alternate between '
+                        '(a value out of its range, e.g. 1e13, is refused: the request and '
+                        'its response without a design)')
     parser.add_argument('--out', type=Path, default=REPO / 'bench' / 'results' /
                         'control_path')
     args = parser.parse_args(argv)
+    values = tuple(args.retune_values)
     both = dict(item.split('=', 1) for item in args.set)
     tag = ''.join(f' {k}={v}' for k, v in both.items())
     info = machine()
@@ -252,12 +260,12 @@ def main(argv: list[str] | None = None) -> int:
         log('baseline ...')
         rows.append(measure('baseline', args.seconds, args.retune_every, {},
                             pythonpath=str(args.baseline), keep=args.keep,
-                            listen=args.listen_diagnostics))  # its own parameters
+                            listen=args.listen_diagnostics, values=values))  # its own parameters
     for worker in args.variants:
         log(f'design_worker {worker} ...')
         rows.append(measure(f'design_worker {worker}{tag}', args.seconds, args.retune_every,
                             {'design_worker': worker}, both=both, keep=args.keep,
-                            listen=args.listen_diagnostics))
+                            listen=args.listen_diagnostics, values=values))
     for r in rows:
         log(f"{r['label']}: retunes {len(r['retunes'])} (ms: "
             f"{', '.join(f'{x:.0f}' for x in r['retune_ms'][:8])} ...), ticks "
@@ -268,7 +276,8 @@ def main(argv: list[str] | None = None) -> int:
             f'Command: `.venv/bin/python bench/control_path.py --seconds {args.seconds:g}'
             f'{" --baseline <previous src>" if args.baseline else ""}'
             f'{"".join(" --set " + x for x in args.set)}'
-            f'{" --listen-diagnostics" if args.listen_diagnostics else ""}`.\n\n')
+            f'{" --listen-diagnostics" if args.listen_diagnostics else ""}'
+            f'{" --retune-values %g %g" % values if values != (4e6, 2e6) else ""}`.\n\n')
     print(head + table)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix('.md').write_text(head + table)
