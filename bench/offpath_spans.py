@@ -13,8 +13,8 @@ reports, for the retune periods and the others (3 s after the start on):
 - the controller's off-path pieces by kind: how soon after a state callback each began,
   how long it ran, and how many were still running when the next state callback was
   entered (the only way they can delay the control path in their own process);
-- the share of periods not served in each millisecond from a retune's request (the
-  retune's profile).
+- the share of periods not served in each millisecond from a retune's request, and the
+  p90 of the two message legs there (the retune's profile).
 
     .venv/bin/python bench/offpath_spans.py DIR/<label> [--out bench/results/NAME]
 """
@@ -83,6 +83,7 @@ def analyse(folder: Path, skip: float = 3.0, profile_ms: int = 40) -> dict:
             bad = values[missed & cf & found]
             row['legs'][name] = {
                 'p50 all': float(np.median(ok)) if ok.size else float('nan'),
+                'p90 all': float(np.percentile(ok, 90)) if ok.size else float('nan'),
                 'p99 all': float(np.percentile(ok, 99)) if ok.size else float('nan'),
                 'p50 not served': float(np.median(bad)) if bad.size else float('nan'),
                 'max not served': float(bad.max()) if bad.size else float('nan')}
@@ -90,13 +91,23 @@ def analyse(folder: Path, skip: float = 3.0, profile_ms: int = 40) -> dict:
         row['all, overlapping'] = tally(np.flatnonzero(sel))
         classes[label] = row
     counts, misses = np.zeros(profile_ms + 2), np.zeros(profile_ms + 2)
+    where = np.full(len(states), -1)
     for request, response, _ in client['retunes']:
         sel = window & (sent >= request - 2_000_000) & (sent <= response + 8_000_000)
         bins = np.clip(((sent[sel] - request) // 1_000_000).astype(int) + 2, 0, profile_ms + 1)
         np.add.at(counts, bins, 1)
         np.add.at(misses, bins, ~served[sel])
+        where[np.flatnonzero(sel)] = bins
+    timed = cf & found
+
+    def p90(name: str, b: int) -> float:
+        values = legs[name][timed & (where == b)]
+        return float(np.percentile(values, 90)) if values.size else float('nan')
+
     profile = [{'ms from request': b - 2, 'periods': int(counts[b]),
-                'not served %': 100.0 * misses[b] / counts[b]}
+                'not served %': 100.0 * misses[b] / counts[b],
+                'state to callback p90 µs': p90('state to callback', b),
+                'callback to command arrival p90 µs': p90('callback to command arrival', b)}
                for b in range(profile_ms + 2) if counts[b]]
     durations = [(response - request) / 1e6 for request, response, _ in client['retunes']]
     return {'folder': str(folder), 'classes': classes, 'retune profile': profile,
@@ -136,13 +147,13 @@ def pieces(ctl: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
 def markdown(result: dict) -> str:
     lines = [f'Retune duration (request to response), median: '
              f'{result["retune ms median"]:.1f} ms.', '',
-             '| class | periods | not served % | leg | p50 / p99 all µs '
+             '| class | periods | not served % | leg | p50 / p90 / p99 all µs '
              '| p50 / max not served µs |',
              '|---|---|---|---|---|---|']
     for label, row in result['classes'].items():
         for name, leg in row['legs'].items():
             lines.append(f'| {label} | {row["periods"]} | {row["not served %"]:.2f} | {name} | '
-                         f'{leg["p50 all"]:.0f} / {leg["p99 all"]:.0f} | '
+                         f'{leg["p50 all"]:.0f} / {leg["p90 all"]:.0f} / {leg["p99 all"]:.0f} | '
                          f'{leg["p50 not served"]:.0f} / {leg["max not served"]:.0f} |')
     lines += ['', '| class | off-path work overlapping | periods not served | all periods |',
               '|---|---|---|---|']
@@ -155,8 +166,11 @@ def markdown(result: dict) -> str:
         lines.append(f'| {name} | {p["pieces"]} | {p["start after callback p50 µs"]:.0f} / '
                      f'{p["start after callback p99 µs"]:.0f} | {p["run p50 µs"]:.0f} / '
                      f'{p["run p99 µs"]:.0f} | {p["past next callback %"]:.1f} |')
-    lines += ['', '| ms from the request | periods | not served % |', '|---|---|---|']
-    lines += [f'| {p["ms from request"]} | {p["periods"]} | {p["not served %"]:.1f} |'
+    lines += ['', '| ms from the request | periods | not served % | state to callback p90 µs '
+              '| callback to command arrival p90 µs |', '|---|---|---|---|---|']
+    lines += [f'| {p["ms from request"]} | {p["periods"]} | {p["not served %"]:.1f} | '
+              f'{p["state to callback p90 µs"]:.0f} | '
+              f'{p["callback to command arrival p90 µs"]:.0f} |'
               for p in result['retune profile']]
     return '\n'.join(lines) + '\n'
 
