@@ -284,6 +284,10 @@ def test_realtime_loom_bridges_lost_commands_with_the_forecast(frozen_heap):
             Parameter('use_sim_time', value=False)]))
         sim = ros.add(LoomSimNode(context=ros.context, parameter_overrides=[
             Parameter('drop_commands', value=3), Parameter('drop_commands_every', value=97)]))
+        # Counted from the first impact on: a loss among the very first commands, before
+        # the loom held any command, is braked, not bridged (there is no forecast yet).
+        assert ros.spin_until(lambda: len(rec.impacts) >= 1, 180.0)
+        dropped0, bridged0 = sim.commands_dropped, sim.forecast_periods
         assert ros.spin_until(lambda: len(rec.impacts) >= 8, 180.0)
         dropped = sim.commands_dropped
         status = rosutil.values_of(sim.diagnostics())
@@ -294,7 +298,7 @@ def test_realtime_loom_bridges_lost_commands_with_the_forecast(frozen_heap):
         bridged = sim.forecast_periods
     # Every lost command was bridged by a forecast entry (late ones from ordinary jitter
     # too); the diagnostics count both.
-    assert dropped >= 3 * 10 and bridged >= dropped
+    assert dropped - dropped0 >= 3 * 10 and bridged - bridged0 >= dropped - dropped0
     assert status['commands_dropped'] == str(dropped)
     # The picks stay served. (A loaded machine delays commands past the whole forecast now
     # and then, and the brake spreads those picks, as tests/test_faults.py describes: the
