@@ -411,6 +411,49 @@ def test_parameter_services_run_off_the_path_and_swap_in_at_a_period_boundary(mo
         assert ctl.get_parameter('min_gain_margin').value == 6.0
 
 
+def test_a_live_redesign_runs_paced_while_the_loop_runs():
+    # While periods end (here a thread stands in for the loop: the gate's period_done every
+    # millisecond) the design computes in the worker one slice per token; with no loop
+    # running it is let run free at once.
+    with session() as ros:
+        ctl = ros.add(BeatupControllerNode(context=ros.context, parameter_overrides=[
+            Parameter('use_sim_time', value=False), Parameter('design_worker',
+                                                              value='process')]))
+        pool = node_module._design_pool()
+        client_node = ros.add(rclpy.create_node('client', context=ros.context))
+        client = client_node.create_client(SetParameters, '/beatup_controller/set_parameters')
+        assert client.wait_for_service(timeout_sec=10.0)
+
+        def call(value: float) -> None:
+            req = SetParameters.Request(parameters=[ParameterMsg(
+                name='weight_position', value=ParameterValue(
+                    type=ParameterType.PARAMETER_DOUBLE, double_value=value))])
+            future = client.call_async(req)
+            assert ros.spin_until(future.done, 60.0)
+            assert future.result().results[0].successful
+
+        stop = threading.Event()
+
+        def loop() -> None:
+            while not stop.wait(0.001):
+                ctl.offpath.gate.period_done()
+
+        ticker = threading.Thread(target=loop)
+        slices0, freed0 = pool.submit(node_module._pacer_counts).result()
+        ticker.start()
+        try:
+            call(4e6)
+        finally:
+            stop.set()
+            ticker.join()
+        slices1, freed1 = pool.submit(node_module._pacer_counts).result()
+        assert slices1 > slices0  # paced: at least a slice per token
+        call(2e6)  # no period ends: free after the gate's timeout, no slice
+        slices2, freed2 = pool.submit(node_module._pacer_counts).result()
+        assert (slices2, freed2) == (slices1, freed1 + 1)
+        assert ctl.controller.feedback.weight_position == 2e6
+
+
 def test_the_design_worker_starts_when_the_node_configures(monkeypatch):
     # Started at the first retune, the worker's start (a second of a core) ran beside the
     # running loop; the node pays it while it configures, before the loop runs.

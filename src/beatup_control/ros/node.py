@@ -226,6 +226,11 @@ def _design_in_worker(beater: BeaterParams, feedback: FeedbackParams,
             return False, err.report
 
 
+def _pacer_counts() -> tuple[int, int]:
+    """Run in the worker: its pacer's slices and jobs run free so far (tests, benchmarks)."""
+    return (0, 0) if _PACER is None else (_PACER.slices, _PACER.freed)
+
+
 def _groups() -> dict[str, Any]:
     return {'beater': BeaterParams(), 'shaft': ShaftParams(), 'profile': ProfileParams(),
             'feedback': FeedbackParams(), 'learning': LearningParams(),
