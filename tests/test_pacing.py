@@ -141,7 +141,7 @@ def test_the_node_sends_a_token_at_each_idle_instant_then_free_when_the_loop_sto
     import concurrent.futures
     import threading
 
-    from beatup_common.ros.offpath import PeriodGate, pace_until
+    from beatup_common.ros.offpath import PeriodGate
     gate, future, tokens = PeriodGate(timeout=0.2), concurrent.futures.Future(), []
 
     def loop() -> None:  # five periods, then the loop stops
@@ -150,12 +150,12 @@ def test_the_node_sends_a_token_at_each_idle_instant_then_free_when_the_loop_sto
             gate.period_done()
 
     threading.Thread(target=loop).start()
-    pace_until(future, gate, tokens.append)
+    pacing.pace_until(future, gate.wait, tokens.append)
     assert tokens[-1] == pacing.FREE and set(tokens[:-1]) == {pacing.GO}
     assert 3 <= len(tokens) - 1 <= 5  # one a period (a period ended mid-token may be missed)
     future.set_result(None)
     tokens.clear()
-    pace_until(future, gate, tokens.append)
+    pacing.pace_until(future, gate.wait, tokens.append)
     assert tokens == []  # done: nothing to pace
 
 
@@ -163,7 +163,7 @@ def test_a_token_carries_its_slice_a_fixed_share_of_the_period():
     import concurrent.futures
     import threading
 
-    from beatup_common.ros.offpath import PeriodGate, pace_until
+    from beatup_common.ros.offpath import PeriodGate
     assert pacing.GO == bytes([20])  # 0.2 ms at 1 kHz, in 10 µs
     assert pacing.token(1e-6) == bytes([1]) and pacing.token(1.0) == bytes([255])
     gate, future, tokens = PeriodGate(timeout=0.2), concurrent.futures.Future(), []
@@ -174,5 +174,5 @@ def test_a_token_carries_its_slice_a_fixed_share_of_the_period():
             gate.period_done()
 
     threading.Thread(target=loop).start()
-    pace_until(future, gate, tokens.append, period=4e-3)
+    pacing.pace_until(future, gate.wait, tokens.append, period=4e-3)
     assert set(tokens[:-1]) == {bytes([80])} and tokens[-1] == pacing.FREE  # 0.8 ms slices

@@ -17,7 +17,8 @@ lets go for the token's slice (:func:`token`: :data:`SLICE` of the loop's period
 not run) or when the node's end of the pipe closes: a stuck or vanished node never leaves
 the job waiting. A job not asked to be paced is never held.
 
-The node side is one non-blocking ``os.write`` of a byte a period (:func:`send`).
+The node side is one non-blocking ``os.write`` of a byte a period (:func:`send`), at the
+idle instants :func:`pace_until` waits for.
 """
 
 from __future__ import annotations
@@ -29,10 +30,10 @@ import select
 import sys
 import threading
 import time
-from typing import Iterator
+from typing import Any, Callable, Iterator
 
 __all__ = ['SLICE', 'DELAY', 'PATIENCE', 'SWITCH_INTERVAL', 'UNIT', 'GO', 'FREE', 'Pacer',
-           'send', 'token']
+           'send', 'token', 'pace_until']
 
 #: How long the job runs for one token, as a share of the loop's period (0.2 ms at 1 kHz).
 SLICE = 0.2
@@ -69,6 +70,24 @@ def send(fd: int, token: bytes = GO) -> None:
     """Send ``token`` on the pacing pipe ``fd`` (non-blocking; a full pipe drops it)."""
     with contextlib.suppress(BlockingIOError, BrokenPipeError):
         os.write(fd, token)
+
+
+def pace_until(future: Any, wait: Callable[[], bool], pace: Callable[[bytes], None],
+               period: float = 1e-3) -> None:
+    """Pace a helper's job until ``future`` is done (the node's side).
+
+    ``wait`` returns at the loop's next idle instant (True) or at its timeout (False: no
+    period ended, the loop is not running). After each idle instant, ``DELAY`` of the
+    loop's ``period`` [s] later, ``pace`` gets the token of a slice of ``SLICE`` of the
+    period; on a timeout it gets :data:`FREE`, and this returns.
+    """
+    delay, go = DELAY * period, token(SLICE * period)
+    while not future.done():
+        if not wait():
+            pace(FREE)
+            return
+        time.sleep(delay)
+        pace(go)
 
 
 class Pacer:

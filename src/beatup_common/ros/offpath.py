@@ -49,7 +49,8 @@ publishes). Items beyond ``capacity`` that were not drained yet are dropped olde
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+import contextlib
 import sys
 import threading
 import time
@@ -74,7 +75,7 @@ from beatup_common import pacing
 from beatup_common.ros.executors import make_executor
 from beatup_common.ros.trace import LoopTrace
 
-__all__ = ['OffPath', 'Handoff', 'PeriodGate', 'SWITCH_INTERVAL', 'GATE_TIMEOUT', 'pace_until']
+__all__ = ['OffPath', 'Handoff', 'PeriodGate', 'SWITCH_INTERVAL', 'GATE_TIMEOUT']
 
 #: GIL switch interval [s] a process with an off-path thread runs with (CPython's default is
 #: 5 ms, longer than the loom's 3 ms watchdog): a control callback that needs the GIL while
@@ -178,23 +179,6 @@ class _RemoteParameterService(ParameterService):
                  self._set_parameters_atomically_callback)):
             host.create_service(srv, f'{base}/{name}', _gated(gate, cb, spans, name),
                                 qos_profile=qos_profile_parameters)
-
-
-def pace_until(future: Any, gate: PeriodGate, pace: Callable[[bytes], None],
-               period: float = 1e-3) -> None:
-    """Pace a helper's job (:mod:`beatup_common.pacing`) until ``future`` is done.
-
-    At each idle instant of ``gate``, ``DELAY`` of the loop's ``period`` [s] after it,
-    ``pace`` with the token of a slice of ``SLICE`` of the period; ``pace(FREE)``, and return,
-    when no period ends within the gate's timeout (a loop that is not running).
-    """
-    delay, go = pacing.DELAY * period, pacing.token(pacing.SLICE * period)
-    while not future.done():
-        if not gate.wait():
-            pace(pacing.FREE)
-            return
-        time.sleep(delay)
-        pace(go)
 
 
 def _gated(gate: PeriodGate, callback: Callable[..., Any], spans: _Spans,
@@ -320,10 +304,8 @@ class OffPath:
         Work longer than a period's idle part calls this between its steps.
         """
         if self.in_thread():
-            spans = self._spans
-            code = spans.end()
-            self.gate.wait()
-            spans.reopen(code)
+            with self._waiting():
+                pass
 
     def wait_for(self, future: Any, pace: Callable[[bytes], None] | None = None,
                  period: float = 1e-3) -> Any:
@@ -334,15 +316,21 @@ class OffPath:
         job paced by :mod:`beatup_common.pacing`), it is called with a token at each idle
         instant until the future is done, and with :data:`~beatup_common.pacing.FREE` when
         no period ends within the gate's timeout (a loop that is not running waits for
-        nothing): :func:`pace_until`, for a loop of ``period`` [s].
+        nothing): :func:`~beatup_common.pacing.pace_until`, for a loop of ``period`` [s].
         """
         if not self.in_thread():
             return future.result()
+        with self._waiting():
+            if pace is not None:
+                pacing.pace_until(future, self.gate.wait, pace, period)
+            return future.result()
+
+    @contextlib.contextmanager
+    def _waiting(self) -> Iterator[None]:
+        """Close the open piece of work, run the body, wait for an idle instant, reopen it."""
         code = self._spans.end()
         try:
-            if pace is not None:
-                pace_until(future, self.gate, pace, period)
-            return future.result()
+            yield
         finally:
             self.gate.wait()
             self._spans.reopen(code)
