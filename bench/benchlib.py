@@ -138,6 +138,7 @@ class Sample:
     load1: float
     cpu_busy: float  # machine CPU seconds not idle, all cores
     procs: dict[int, tuple[float, int]]  # pid -> (cpu seconds, rss bytes)
+    cpu_steal: float = 0.0  # machine CPU seconds the hypervisor ran something else, all cores
 
 
 class Sampler:
@@ -166,7 +167,8 @@ class Sampler:
                     procs[pid] = (c.user + c.system, proc.memory_info().rss)
             except psutil.Error:
                 pass
-        s = Sample(time.monotonic(), os.getloadavg()[0], busy, procs)
+        s = Sample(time.monotonic(), os.getloadavg()[0], busy, procs,
+                   getattr(ct, 'steal', 0.0))
         self.samples.append(s)
         return s
 
@@ -189,7 +191,9 @@ class Sampler:
 
         Returns ``load1`` (mean of the 1-min load average over the window, and its max),
         ``cpu`` per pid (fraction of one core), ``ours`` (sum), ``machine`` (busy cores) and
-        ``others`` (busy cores not ours: the other users of the machine).
+        ``others`` (busy cores not ours: the other users of the machine, and the
+        hypervisor's), ``steal`` (the cores the hypervisor took from this virtual machine:
+        time a runnable thread of it waited for a physical CPU).
         """
         s = self.samples
         ts = np.array([x.t for x in s])
@@ -206,7 +210,8 @@ class Sampler:
         ours = float(sum(cpu.values()))
         return {'load1': float(np.mean(loads)), 'load1_max': float(max(loads)),
                 'cpu': cpu, 'ours': ours, 'machine': machine,
-                'others': max(0.0, machine - ours), 'seconds': dt}
+                'others': max(0.0, machine - ours),
+                'steal': (b.cpu_steal - a.cpu_steal) / dt, 'seconds': dt}
 
     def rss(self, pid: int, t: float | None = None) -> int:
         """Resident memory [bytes] of ``pid`` at the sample nearest ``t`` (default: last)."""

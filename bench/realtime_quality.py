@@ -18,7 +18,10 @@ periods: 1 is the answer to the state before; the watchdog trips past ``command_
 2), the longest gap between consecutive ``joint_states`` stamps and between their sends,
 periods served and commands lost (``BEATUP_TRACE`` of both nodes,
 :func:`benchlib.loop_stats`), and, in the same condition and just before, the bare rclpy
-echo's periods served (``bench/loop_latency.py --echo`` as responder, ``--echo-seconds``).
+echo's periods served (``bench/loop_latency.py --echo`` as responder, ``--echo-seconds``),
+the load, and the cores the hypervisor took from this virtual machine over the window
+(``stolen cores``, /proc/stat ``steal``: a runnable thread waited for a physical CPU; a run
+with a large value says more about the host than about the nodes).
 Impacts and diagnostics come from one listener node of this benchmark, on the domain
 before the loom starts (a participant that does not join mid-run).
 
@@ -222,6 +225,7 @@ def run_one(kind: str, ppm: float, condition: str, seconds: float,
         'longest_stamp_gap_ms': float(np.diff(st[:, 0]).max() * 1e-6) if len(st) > 1 else 0.0,
         'longest_send_gap_ms': float(np.diff(st[:, 1]).max() * 1e-6) if len(st) > 1 else 0.0,
         'joins': joins[0], 'load1': load['load1'], 'others': load['others'],
+        'steal': load['steal'],
         'watchdog_trips': _int(loom_diag.get('watchdog_trips')),
         'overruns': _int(loom_diag.get('overruns')),
         'skipped_periods': _int(loom_diag.get('skipped_periods')),
@@ -260,14 +264,19 @@ def _picks(impacts: list[Any], target: float, skip_picks: int = 3) -> dict[str, 
             'worst_pct': float(100 * dev.max())}
 
 
+def _steal(row: dict[str, Any]) -> str:
+    steal = row.get('steal')  # (not in results written before it was measured)
+    return '—' if steal is None else f'{steal:.2f}'
+
+
 def markdown(rows: list[dict[str, Any]]) -> str:
     """Return the results table, one line per speed and condition, the echo beside."""
     echo = {(r['ppm'], r['condition']): r for r in rows if r['kind'] == 'echo'}
     lines = [
         '| ppm | condition | picks | off > 1 % | off > 0.2 % | worst % | watchdog trips | '
         'oldest command held [periods] | longest state gap ms | periods served % | '
-        'commands lost | echo served % | joins | load |',
-        '|---|---|---|---|---|---|---|---|---|---|---|---|---|---|']
+        'commands lost | echo served % | joins | load | stolen cores |',
+        '|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|']
     for r in rows:
         if r['kind'] != 'controller':
             continue
@@ -280,7 +289,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
             f'{100 * r["served_rate"]:.3f} | '
             f'{r["commands_lost"]} | '
             f'{"—" if e is None else format(100 * e["served_rate"], ".3f")} | {r["joins"]} | '
-            f'{r["load1"]:.2f} |')
+            f'{r["load1"]:.2f} | {_steal(r)} |')
     return '\n'.join(lines) + '\n'
 
 

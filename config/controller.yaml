@@ -65,3 +65,4 @@ beatup_controller:
     thread_priority: 0              # - (SCHED_FIFO 1..99; 0: default scheduler)
     cpu_affinity: -1                # - (CPU to pin to; -1: every CPU)
     lock_memory: false              # - (mlockall)
+    scheduler_slice: 300            # us (fair-scheduler time slice; 0: the kernel's)

@@ -8,8 +8,10 @@ the system allows it (root or CAP_SYS_NICE / CAP_IPC_LOCK), and skips where it d
 from __future__ import annotations
 
 import errno
+import json
 import os
 from pathlib import Path
+import shutil
 import subprocess
 import sys
 import xml.etree.ElementTree as ET
@@ -18,6 +20,7 @@ import pytest
 
 from beatup_common import dds
 from beatup_common.realtime import (
+    DEFAULT_SLICE_US,
     MCL_CURRENT,
     MCL_FUTURE,
     Outcome,
@@ -26,6 +29,8 @@ from beatup_common.realtime import (
     apply,
     current,
     fifo_permitted,
+    set_thread_slice,
+    thread_slice_ns,
     threads,
 )
 from beatup_common.schema import ParameterError, replace, specs
@@ -39,8 +44,9 @@ NAMES = ('thread_priority', 'cpu_affinity', 'lock_memory')
 class FakeCalls:
     """Records the calls; raises ``errors[name]`` (an errno) for the named call."""
 
-    def __init__(self, **errors: int) -> None:
+    def __init__(self, slices: dict[int, int | None] | None = None, **errors: int) -> None:
         self.errors = errors
+        self.slices = slices or {}  # tid -> the slice the kernel reports after the call
         self.calls: list[tuple] = []
 
     def _call(self, name: str, *args) -> None:
@@ -49,10 +55,14 @@ class FakeCalls:
         if err is not None:
             raise OSError(err, os.strerror(err))
 
+    def _slice(self, tid: int, ns: int) -> int | None:
+        self._call('slice', tid, ns)
+        return self.slices.get(tid, ns)
+
     def syscalls(self) -> Syscalls:
         return Syscalls(lambda tid, prio: self._call('fifo', tid, prio),
                         lambda tid, cpus: self._call('affinity', tid, cpus),
-                        lambda flags: self._call('mlockall', flags))
+                        lambda flags: self._call('mlockall', flags), self._slice)
 
 
 # -- the parameters ------------------------------------------------------------------------
@@ -63,17 +73,32 @@ def test_both_nodes_declare_the_settings_off_by_default(cls):
     by_name = {s.name: s for s in specs(cls)}
     assert [by_name[n].default for n in NAMES] == [0, -1, False]
     assert not any(by_name[n].live for n in NAMES)  # read-only: applied once, at start
-    assert RealtimeRequest.of(cls()).empty
+    # The one setting that needs no privilege is on: a shorter slice than the kernel's.
+    assert by_name['scheduler_slice'].default == DEFAULT_SLICE_US == 300
+    assert not by_name['scheduler_slice'].live
+    assert RealtimeRequest.of(cls()) == RealtimeRequest(scheduler_slice=300)
+    assert RealtimeRequest.of(replace(cls(), scheduler_slice=0)).empty
     assert RealtimeRequest.of(replace(cls(), thread_priority=50, cpu_affinity=1,
-                                      lock_memory=True)) == RealtimeRequest(50, 1, True)
+                                      lock_memory=True)) == RealtimeRequest(50, 1, True, 300)
 
 
 @pytest.mark.parametrize('cls', [LoomNodeParams, ControllerNodeParams])
 @pytest.mark.parametrize('name, value', [('thread_priority', 100), ('thread_priority', -1),
-                                         ('cpu_affinity', -2), ('cpu_affinity', 1024)])
+                                         ('cpu_affinity', -2), ('cpu_affinity', 1024),
+                                         ('scheduler_slice', -1), ('scheduler_slice', 1),
+                                         ('scheduler_slice', 99),
+                                         ('scheduler_slice', 100_001)])
 def test_out_of_range_settings_are_refused(cls, name, value):
-    with pytest.raises(ParameterError, match=name):
+    with pytest.raises(ParameterError, match=name) as err:
         replace(cls(), **{name: value})
+    if name == 'scheduler_slice':
+        assert '100000' in str(err.value)  # the allowed range is named
+
+
+@pytest.mark.parametrize('cls', [LoomNodeParams, ControllerNodeParams])
+def test_the_slice_bounds_are_accepted(cls):
+    for value in (0, 100, 100_000):
+        assert replace(cls(), scheduler_slice=value).scheduler_slice == value
 
 
 # -- apply, with fake system calls ------------------------------------------------------------
@@ -108,6 +133,49 @@ def test_a_refusal_is_reported_with_its_errno_and_the_rest_still_applied():
     assert 'ENOMEM' in by['lock_memory'].message and 'memlock' in by['lock_memory'].message
     # The first refused thread ends the attempt: the others are not tried.
     assert [c for c in fake.calls if c[0] == 'fifo'] == [('fifo', 5, 50)]
+
+
+def test_the_slice_goes_to_every_thread_in_nanoseconds():
+    fake = FakeCalls()
+    out = apply(RealtimeRequest(scheduler_slice=300), tids=[7, 8], calls=fake.syscalls())
+    assert fake.calls == [('slice', 7, 300_000), ('slice', 8, 300_000)]
+    assert out == [Outcome('scheduler_slice', True,
+                           'scheduler_slice: 300 us on 2 thread(s)')]
+
+
+def test_a_thread_at_another_policy_keeps_its_own_and_is_counted_apart():
+    fake = FakeCalls(slices={8: None})  # e.g. a SCHED_IDLE helper thread
+    out = apply(RealtimeRequest(scheduler_slice=500), tids=[7, 8, 9], calls=fake.syscalls())
+    assert out[0].applied
+    assert out[0].message == ('scheduler_slice: 500 us on 2 thread(s) (1 thread(s) at '
+                              'another policy left as they are)')
+
+
+def test_a_kernel_that_ignores_the_slice_is_reported_not_applied():
+    fake = FakeCalls(slices={7: 2_800_000})  # before Linux 6.12: the default slice stays
+    out = apply(RealtimeRequest(scheduler_slice=300), tids=[7, 8], calls=fake.syscalls())
+    assert [(o.setting, o.applied) for o in out] == [('scheduler_slice', False)]
+    assert '2800 us' in out[0].message and '6.12' in out[0].message
+    assert fake.calls == [('slice', 7, 300_000)]  # the first thread shows it: no more tried
+
+
+def test_a_refused_slice_is_reported_and_the_rest_still_applied():
+    fake = FakeCalls(slice=errno.EINVAL)
+    out = apply(RealtimeRequest(cpu_affinity=0, scheduler_slice=300), tids=[7],
+                calls=fake.syscalls())
+    by = {o.setting: o for o in out}
+    assert by['cpu_affinity'].applied and not by['scheduler_slice'].applied
+    assert 'EINVAL' in by['scheduler_slice'].message
+
+
+def test_at_sched_fifo_the_slice_is_left_out():
+    # A SCHED_FIFO thread runs until it blocks: no slice to set, and no warning for the
+    # default slice when the user asks for a priority.
+    fake = FakeCalls()
+    out = apply(RealtimeRequest(thread_priority=50, scheduler_slice=300), tids=[7],
+                calls=fake.syscalls())
+    assert [c[0] for c in fake.calls] == ['fifo']
+    assert [(o.setting, o.applied) for o in out] == [('thread_priority', True)]
 
 
 def test_a_thread_that_ended_meanwhile_is_skipped():
@@ -181,6 +249,64 @@ def test_fifo_priority_is_set_on_every_thread_where_permitted():
     assert got['outcomes'][0][:2] == ['thread_priority', True]
     assert [(t['policy'], t['priority']) for t in got['threads']] == [('SCHED_FIFO', 50)] * 2
     assert current()['policy'] == 'SCHED_OTHER'  # this process is untouched
+
+
+def _slices_supported() -> bool:
+    """Whether this kernel takes a custom fair slice (Linux 6.12 and later), on a thread."""
+    import threading
+    got: list[int | None] = []
+
+    def probe() -> None:
+        try:
+            got.append(set_thread_slice(0, 250_000))
+        except OSError:
+            got.append(None)
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    return got == [250_000]
+
+
+@pytest.mark.skipif(not _slices_supported(), reason='this kernel takes no custom slice')
+def test_the_slice_is_set_on_every_thread_and_inherited_and_no_privilege_is_needed():
+    child = CHILD.replace('print(json.dumps({', """
+from beatup_common.realtime import fifo_permitted, thread_slice_ns
+late = []
+t2 = threading.Thread(target=lambda: late.append(thread_slice_ns(0))); t2.start(); t2.join()
+print(json.dumps({'slices': [thread_slice_ns(tid) for tid in threads()], 'late': late,
+                  'fifo': fifo_permitted(),
+                  """)
+    env = {**os.environ, 'PYTHONPATH': str(ROOT / 'src')}
+    cmd = [sys.executable, '-c', child, '[0, -1, false, 300]']
+    if shutil.which('setpriv'):  # every capability dropped, as an unprivileged user has
+        cmd = ['setpriv', '--bounding-set=-all', '--inh-caps=-all', *cmd]
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=60,
+                          check=True)
+    got = json.loads(done.stdout)
+    assert got['outcomes'] == [['scheduler_slice', True,
+                                'scheduler_slice: 300 us on 2 thread(s)']]
+    assert got['slices'] == [300_000, 300_000]
+    assert got['late'] == [300_000]  # a thread started afterwards inherits it
+    if shutil.which('setpriv'):
+        assert not got['fifo']  # no privilege: SCHED_FIFO refused, the slice granted
+    assert thread_slice_ns() != 300_000  # this process is untouched
+
+
+@pytest.mark.skipif(not _slices_supported(), reason='this kernel takes no custom slice')
+def test_an_idle_thread_keeps_its_policy_when_the_slice_is_set():
+    import threading
+    got = []
+
+    def body() -> None:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        got.append(set_thread_slice(0, 300_000))
+        got.append(os.sched_getscheduler(0))
+
+    t = threading.Thread(target=body)
+    t.start()
+    t.join()
+    assert got == [None, os.SCHED_IDLE]
 
 
 def test_memory_locking_locks_the_resident_pages_or_says_why_not():

@@ -1,14 +1,19 @@
-"""Real-time settings of a node's process: SCHED_FIFO priority, CPU affinity, memory locking.
+"""Real-time settings of a node's process: priority, CPU affinity, memory locking, time slice.
 
 The settings a ros2_control user expects from ``controller_manager`` (``thread_priority`` 50,
-``cpu_affinity``, ``lock_memory``), as parameters of ``loom_sim`` and ``beatup_controller``.
+``cpu_affinity``, ``lock_memory``), as parameters of ``loom_sim`` and ``beatup_controller``,
+and one that needs no privileges: ``scheduler_slice``, the time slice the kernel's fair
+scheduler (EEVDF, Linux 6.12 and later) gives each thread (``sched_setattr`` with
+``sched_runtime``). A thread that asks for a slice shorter than the other threads' gets an
+earlier virtual deadline and pre-empts them when it wakes, within its fair share of the CPU.
 :func:`apply` applies a :class:`RealtimeRequest` to every thread the process has at that
 moment (the executor's thread and the DDS threads that receive and send its messages: all of
 them are on the path of one control period); threads started later inherit the scheduling
 policy and the affinity of the thread that starts them, and ``mlockall(MCL_CURRENT |
 MCL_FUTURE)`` covers the whole process. Each setting the system refuses (EPERM without
 ``CAP_SYS_NICE``/``CAP_IPC_LOCK`` or an rtprio/memlock limit) is reported with what to
-change, and the process goes on without it. Everything is off by default.
+change, and the process goes on without it. Everything that needs a privilege is off by
+default.
 
 The system calls are passed in (:class:`Syscalls`), so the logic is tested without
 privileges. This module imports nothing from ROS.
@@ -20,15 +25,17 @@ import ctypes
 import dataclasses
 import errno
 import os
+import struct
 import threading
 from typing import Any, Callable
 
-from beatup_common.schema import param
+from beatup_common.schema import ParameterError, param
 
 __all__ = ['MCL_CURRENT', 'MCL_FUTURE', 'MAX_PRIORITY', 'MAX_CPU', 'RealtimeRequest', 'Outcome',
            'Syscalls', 'thread_priority_param', 'cpu_affinity_param', 'lock_memory_param',
            'threads', 'apply', 'fifo_permitted', 'current', 'TOOL_NICE', 'add_nice_argument',
-           'yield_cpu', 'idle_thread', 'idle_process']
+           'yield_cpu', 'idle_thread', 'idle_process', 'MIN_SLICE_US', 'MAX_SLICE_US',
+           'scheduler_slice_param', 'check_slice', 'thread_slice_ns']
 
 MCL_CURRENT, MCL_FUTURE = 1, 2  # <sys/mman.h> on Linux
 
@@ -36,6 +43,17 @@ MCL_CURRENT, MCL_FUTURE = 1, 2  # <sys/mman.h> on Linux
 MAX_PRIORITY = 99
 #: Highest CPU number accepted for ``cpu_affinity`` (glibc's default cpu_set_t holds 1024).
 MAX_CPU = 1023
+#: The slices the kernel grants a fair thread [µs] (it clamps ``sched_runtime`` to them).
+MIN_SLICE_US, MAX_SLICE_US = 100, 100_000
+#: ``scheduler_slice`` of both nodes [µs]: about the longest run of a node's thread in one
+#: period (the controller's callback is 0.2 ms at the median), well below the kernel's
+#: default (0.7 ms times 1 + log2(CPUs)), so that a node's thread pre-empts a busy process
+#: when its period's work arrives and is not cut off in the middle of it (docs/realtime.md).
+DEFAULT_SLICE_US = 300
+
+_SYS_SCHED_SETATTR = {'x86_64': 314, 'aarch64': 274}
+_SYS_SCHED_GETATTR = {'x86_64': 315, 'aarch64': 275}
+_SCHED_ATTR = 'IIQiIQQQII'  # struct sched_attr of <linux/sched/types.h>, 56 bytes
 
 _PRIORITY_HINT = ('needs root, CAP_SYS_NICE (setcap cap_sys_nice+ep on the interpreter) or '
                   'an rtprio limit (limits.conf: @realtime - rtprio 99)')
@@ -66,6 +84,25 @@ def lock_memory_param() -> Any:
         'limit; refused: logged, the node runs on')
 
 
+def scheduler_slice_param() -> Any:
+    """Return the dataclass field ``scheduler_slice`` (declare it in a node's parameters)."""
+    return param(
+        DEFAULT_SLICE_US, 'us', f'Time slice of every thread of the process under the fair '
+        f'scheduler (sched_setattr sched_runtime, Linux 6.12 and later, no privileges '
+        f'needed): a shorter slice than the other processes\' lets the node\'s threads '
+        f'pre-empt them when they wake; {MIN_SLICE_US}..{MAX_SLICE_US}, 0 keeps the '
+        f'kernel\'s default. Not applied at SCHED_FIFO (thread_priority > 0); an older kernel '
+        f'ignores it (logged)', low=0, high=MAX_SLICE_US)
+
+
+def check_slice(value: int) -> None:
+    """Refuse a ``scheduler_slice`` the kernel would not grant as asked (call from ``_check``)."""
+    if 0 < value < MIN_SLICE_US:
+        raise ParameterError('scheduler_slice', f'{value!r} us is below the kernel\'s least '
+                             f'slice; allowed 0 (the default slice) or [{MIN_SLICE_US}, '
+                             f'{MAX_SLICE_US}] us')
+
+
 @dataclasses.dataclass(frozen=True)
 class RealtimeRequest:
     """What a node asks of its process; the defaults change nothing."""
@@ -73,11 +110,13 @@ class RealtimeRequest:
     thread_priority: int = 0
     cpu_affinity: int = -1
     lock_memory: bool = False
+    scheduler_slice: int = 0
 
     @classmethod
     def of(cls, params: Any) -> RealtimeRequest:
-        """Return the request held by an object with the three fields (a parameter set)."""
-        return cls(params.thread_priority, params.cpu_affinity, params.lock_memory)
+        """Return the request held by an object with the four fields (a parameter set)."""
+        return cls(params.thread_priority, params.cpu_affinity, params.lock_memory,
+                   params.scheduler_slice)
 
     @property
     def empty(self) -> bool:
@@ -101,10 +140,13 @@ class Syscalls:
     set_fifo: Callable[[int, int], None]
     set_affinity: Callable[[int, tuple[int, ...]], None]
     mlockall: Callable[[int], None]
+    set_slice: Callable[[int, int], int | None] = lambda tid, ns: None
+    """Give a thread a slice [ns]; return the slice it then has, None for a thread left as
+    it is (not SCHED_OTHER or SCHED_BATCH)."""
 
     @classmethod
     def linux(cls) -> Syscalls:
-        """Return the real calls: os.sched_setscheduler, os.sched_setaffinity, mlockall."""
+        """Return the real calls (os.sched_setscheduler, mlockall, sched_setattr, ...)."""
         def set_fifo(tid: int, priority: int) -> None:
             os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
 
@@ -117,7 +159,48 @@ class Syscalls:
                 err = ctypes.get_errno()
                 raise OSError(err, os.strerror(err))
 
-        return cls(set_fifo, set_affinity, mlockall)
+        return cls(set_fifo, set_affinity, mlockall, set_thread_slice)
+
+
+def _sched_attr_call(table: dict[str, int]) -> tuple[Any, int]:
+    number = table.get(os.uname().machine)
+    if number is None:
+        raise OSError(errno.ENOSYS, f'sched_setattr: no system call number for '
+                      f'{os.uname().machine}')
+    return ctypes.CDLL(None, use_errno=True), number
+
+
+def thread_slice_ns(tid: int = 0) -> int:
+    """Return the time slice of thread ``tid`` [ns] (``sched_getattr``'s ``sched_runtime``).
+
+    0 on a kernel that does not report one (before Linux 6.12 for a fair thread).
+    """
+    libc, number = _sched_attr_call(_SYS_SCHED_GETATTR)
+    buf = ctypes.create_string_buffer(struct.calcsize(_SCHED_ATTR))
+    if libc.syscall(number, tid, buf, len(buf), 0) != 0:
+        err = ctypes.get_errno()
+        raise OSError(err, os.strerror(err))
+    return struct.unpack(_SCHED_ATTR, buf.raw)[5]
+
+
+def set_thread_slice(tid: int, ns: int) -> int | None:
+    """Give thread ``tid`` a fair time slice of ``ns``; return the slice it then has [ns].
+
+    The thread keeps its policy and niceness; a thread that is not SCHED_OTHER or
+    SCHED_BATCH (a SCHED_IDLE helper, a SCHED_FIFO thread) is left as it is (None).
+    """
+    policy = os.sched_getscheduler(tid)
+    if policy not in (os.SCHED_OTHER, os.SCHED_BATCH):
+        return None
+    nice = os.getpriority(os.PRIO_PROCESS, tid)
+    libc, number = _sched_attr_call(_SYS_SCHED_SETATTR)
+    attr = struct.pack(_SCHED_ATTR, struct.calcsize(_SCHED_ATTR), policy, 0, nice, 0, ns,
+                       0, 0, 0, 0)
+    buf = ctypes.create_string_buffer(attr, len(attr))
+    if libc.syscall(number, tid, buf, 0) != 0:
+        err = ctypes.get_errno()
+        raise OSError(err, os.strerror(err))
+    return thread_slice_ns(tid)
 
 
 def threads(pid: int | str = 'self') -> list[int]:
@@ -167,6 +250,9 @@ def apply(request: RealtimeRequest, tids: list[int] | None = None,
         prio = request.thread_priority
         each_thread('thread_priority', lambda tid: calls.set_fifo(tid, prio),
                     f'SCHED_FIFO priority {prio}', _PRIORITY_HINT)
+    if request.scheduler_slice and not request.thread_priority:
+        # (At SCHED_FIFO a thread runs until it blocks: there is no slice to set.)
+        _apply_slice(request.scheduler_slice, tids, calls, outcomes)
     if request.lock_memory:
         try:
             calls.mlockall(MCL_CURRENT | MCL_FUTURE)
@@ -176,6 +262,33 @@ def apply(request: RealtimeRequest, tids: list[int] | None = None,
             outcomes.append(Outcome('lock_memory', False, f'lock_memory: refused, '
                                     f'{_refused(err)}; {_LOCK_HINT}'))
     return outcomes
+
+
+def _apply_slice(us: int, tids: list[int], calls: Syscalls, outcomes: list[Outcome]) -> None:
+    ns = us * 1000
+    applied = left = 0
+    for tid in tids:
+        try:
+            got = calls.set_slice(tid, ns)
+        except OSError as err:
+            if err.errno == errno.ESRCH:
+                continue
+            outcomes.append(Outcome('scheduler_slice', False, f'scheduler_slice: refused, '
+                                    f'{_refused(err)}; custom slices need Linux 6.12 or later'))
+            return
+        if got is None:
+            left += 1
+        elif got != ns:
+            # An older kernel takes sched_runtime of a fair thread and ignores it.
+            outcomes.append(Outcome('scheduler_slice', False, f'scheduler_slice: not taken '
+                                    f'by this kernel (the thread\'s slice is {got / 1000:g} '
+                                    f'us; custom slices need Linux 6.12 or later)'))
+            return
+        else:
+            applied += 1
+    also = f' ({left} thread(s) at another policy left as they are)' if left else ''
+    outcomes.append(Outcome('scheduler_slice', True, f'scheduler_slice: {us} us on '
+                            f'{applied} thread(s){also}'))
 
 
 def _cpus_text(cpus: Any) -> str:

@@ -80,16 +80,16 @@ def spin(executor: Executor, context: Context | None = None, *,
 def apply_realtime(node: Node) -> list[realtime.Outcome]:
     """Apply the node's real-time parameters to its process; log each outcome.
 
-    A node without the parameters (``thread_priority``, ``cpu_affinity``, ``lock_memory``)
-    changes nothing. Applied settings are logged at info level, refused ones as warnings
-    (the node runs on without them).
+    A node without the parameters (``thread_priority``, ``cpu_affinity``, ``lock_memory``,
+    ``scheduler_slice``) changes nothing. Applied settings are logged at info level, refused
+    ones as warnings (the node runs on without them).
     """
-    names = ('thread_priority', 'cpu_affinity', 'lock_memory')
+    names = ('thread_priority', 'cpu_affinity', 'lock_memory', 'scheduler_slice')
     if not all(node.has_parameter(n) for n in names):
         return []
     values = {n: node.get_parameter(n).value for n in names}
     request = realtime.RealtimeRequest(values['thread_priority'], values['cpu_affinity'],
-                                       values['lock_memory'])
+                                       values['lock_memory'], values['scheduler_slice'])
     outcomes = realtime.apply(request)
     logger = node.get_logger()
     for outcome in outcomes:

@@ -14,8 +14,10 @@ from __future__ import annotations
 import dataclasses
 
 from beatup_common.realtime import (
+    check_slice,
     cpu_affinity_param,
     lock_memory_param,
+    scheduler_slice_param,
     thread_priority_param,
 )
 from beatup_common.schema import param, validate
@@ -70,6 +72,10 @@ class ControllerNodeParams:
     thread_priority: int = thread_priority_param()
     cpu_affinity: int = cpu_affinity_param()
     lock_memory: bool = lock_memory_param()
+    scheduler_slice: int = scheduler_slice_param()
 
     def __post_init__(self) -> None:  # noqa: D105
         validate(self)
+
+    def _check(self) -> None:
+        check_slice(self.scheduler_slice)

@@ -16,8 +16,10 @@ from fractions import Fraction
 from typing import Any
 
 from beatup_common.realtime import (
+    check_slice,
     cpu_affinity_param,
     lock_memory_param,
+    scheduler_slice_param,
     thread_priority_param,
 )
 from beatup_common.schema import ParameterError, markdown_table, param, validate
@@ -107,11 +109,13 @@ class LoomNodeParams:
     thread_priority: int = thread_priority_param()
     cpu_affinity: int = cpu_affinity_param()
     lock_memory: bool = lock_memory_param()
+    scheduler_slice: int = scheduler_slice_param()
 
     def __post_init__(self) -> None:  # noqa: D105
         validate(self)
 
     def _check(self) -> None:
+        check_slice(self.scheduler_slice)
         if self.drop_commands >= self.drop_commands_every:
             raise ParameterError(
                 'drop_commands', f'{self.drop_commands!r} periods is not below '
