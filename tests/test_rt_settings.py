@@ -23,6 +23,7 @@ from beatup_common.realtime import (
     DEFAULT_SLICE_US,
     MCL_CURRENT,
     MCL_FUTURE,
+    RELIST_ROUNDS,
     Outcome,
     RealtimeRequest,
     Syscalls,
@@ -176,6 +177,31 @@ def test_at_sched_fifo_the_slice_is_left_out():
                 calls=fake.syscalls())
     assert [c[0] for c in fake.calls] == ['fifo']
     assert [(o.setting, o.applied) for o in out] == [('thread_priority', True)]
+
+
+def test_threads_started_while_the_settings_are_applied_get_them_too():
+    # A thread started by one that has no setting yet inherits the old one: listed again.
+    listings = []
+
+    def listing():
+        listings.append(None)
+        return [1, 2] if len(listings) == 1 else [1, 2, 3]
+
+    fake = FakeCalls()
+    out = apply(RealtimeRequest(cpu_affinity=0, scheduler_slice=300), calls=fake.syscalls(),
+                list_threads=listing)
+    assert [c[1] for c in fake.calls if c[0] == 'affinity'] == [1, 2, 3]
+    assert [c[1] for c in fake.calls if c[0] == 'slice'] == [1, 2, 3]
+    assert [o.message for o in out] == ['cpu_affinity: pinned to CPU 0 on 3 thread(s)',
+                                        'scheduler_slice: 300 us on 3 thread(s)']
+
+
+def test_a_process_that_keeps_starting_threads_is_listed_a_bounded_number_of_times():
+    count = iter(range(100))
+    fake = FakeCalls()
+    apply(RealtimeRequest(scheduler_slice=300), calls=fake.syscalls(),
+          list_threads=lambda: [next(count)])
+    assert len(fake.calls) == RELIST_ROUNDS == 3
 
 
 def test_a_thread_that_ended_meanwhile_is_skipped():

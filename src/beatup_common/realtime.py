@@ -27,7 +27,7 @@ import errno
 import os
 import struct
 import threading
-from typing import Any, Callable
+from typing import Any, Callable, Iterable, Iterator
 
 from beatup_common.schema import ParameterError, param
 
@@ -47,7 +47,7 @@ MAX_CPU = 1023
 MIN_SLICE_US, MAX_SLICE_US = 100, 100_000
 #: ``scheduler_slice`` of both nodes [µs]: about the longest run of a node's thread in one
 #: period (the controller's callback is 0.2 ms at the median), well below the kernel's
-#: default (0.7 ms times 1 + log2(CPUs)), so that a node's thread pre-empts a busy process
+#: default (1.4 ms on 2 CPUs, more on more), so that a node's thread pre-empts a busy process
 #: when its period's work arrives and is not cut off in the middle of it (docs/realtime.md).
 DEFAULT_SLICE_US = 300
 
@@ -212,24 +212,52 @@ def _refused(err: OSError) -> str:
     return errno.errorcode.get(err.errno or 0, str(err.errno)) + f' ({err.strerror})'
 
 
+#: Listings of the process's threads :func:`apply` makes at most, for threads started while
+#: it applies the settings.
+RELIST_ROUNDS = 3
+
+
+def _every_thread(first: list[int], relist: Callable[[], list[int]] | None) -> Iterator[int]:
+    """Yield ``first``, then (with ``relist``) the threads started meanwhile, until none is new.
+
+    A thread started by one that does not have the setting yet inherits the old one; it shows
+    up in the next listing.
+    """
+    seen: set[int] = set()
+    batch = list(first)
+    for _ in range(RELIST_ROUNDS):
+        for tid in batch:
+            seen.add(tid)
+            yield tid
+        if relist is None:
+            return
+        batch = [tid for tid in relist() if tid not in seen]
+        if not batch:
+            return
+
+
 def apply(request: RealtimeRequest, tids: list[int] | None = None,
-          calls: Syscalls | None = None) -> list[Outcome]:
+          calls: Syscalls | None = None,
+          list_threads: Callable[[], list[int]] = threads) -> list[Outcome]:
     """Apply ``request`` to the threads ``tids`` (default: every thread of this process).
 
     Returns one :class:`Outcome` per setting asked for (none for a default request). A refusal
     never raises: its outcome says which errno and what would allow it. A thread that ends
-    while the settings are applied (ESRCH) is skipped.
+    while the settings are applied (ESRCH) is skipped. Without ``tids`` the threads are
+    listed with ``list_threads`` and listed again after each pass, so that a thread started
+    meanwhile gets the setting too (up to :data:`RELIST_ROUNDS` listings).
     """
     calls = calls or Syscalls.linux()
     outcomes: list[Outcome] = []
     if request.empty:
         return outcomes
-    tids = threads() if tids is None else tids
+    relist = list_threads if tids is None else None
+    first = list_threads() if tids is None else tids
 
     def each_thread(setting: str, call: Callable[[int], None], done: str,
                     hint: str) -> None:
         applied = 0
-        for tid in tids:
+        for tid in _every_thread(first, relist):
             try:
                 call(tid)
                 applied += 1
@@ -252,7 +280,7 @@ def apply(request: RealtimeRequest, tids: list[int] | None = None,
                     f'SCHED_FIFO priority {prio}', _PRIORITY_HINT)
     if request.scheduler_slice and not request.thread_priority:
         # (At SCHED_FIFO a thread runs until it blocks: there is no slice to set.)
-        _apply_slice(request.scheduler_slice, tids, calls, outcomes)
+        _apply_slice(request.scheduler_slice, _every_thread(first, relist), calls, outcomes)
     if request.lock_memory:
         try:
             calls.mlockall(MCL_CURRENT | MCL_FUTURE)
@@ -264,7 +292,8 @@ def apply(request: RealtimeRequest, tids: list[int] | None = None,
     return outcomes
 
 
-def _apply_slice(us: int, tids: list[int], calls: Syscalls, outcomes: list[Outcome]) -> None:
+def _apply_slice(us: int, tids: Iterable[int], calls: Syscalls,
+                 outcomes: list[Outcome]) -> None:
     ns = us * 1000
     applied = left = 0
     for tid in tids:
