@@ -35,7 +35,8 @@ __all__ = ['MCL_CURRENT', 'MCL_FUTURE', 'MAX_PRIORITY', 'MAX_CPU', 'RealtimeRequ
            'Syscalls', 'thread_priority_param', 'cpu_affinity_param', 'lock_memory_param',
            'threads', 'apply', 'fifo_permitted', 'current', 'TOOL_NICE', 'add_nice_argument',
            'yield_cpu', 'idle_thread', 'idle_process', 'MIN_SLICE_US', 'MAX_SLICE_US',
-           'scheduler_slice_param', 'check_slice', 'thread_slice_ns']
+           'DEFAULT_SLICE_US', 'RELIST_ROUNDS', 'scheduler_slice_param', 'check_slice',
+           'thread_slice_ns', 'set_thread_slice']
 
 MCL_CURRENT, MCL_FUTURE = 1, 2  # <sys/mman.h> on Linux
 
