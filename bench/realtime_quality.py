@@ -21,7 +21,10 @@ periods served and commands lost (``BEATUP_TRACE`` of both nodes,
 echo's periods served (``bench/loop_latency.py --echo`` as responder, ``--echo-seconds``),
 the load, and the cores the hypervisor took from this virtual machine over the window
 (``stolen cores``, /proc/stat ``steal``: a runnable thread waited for a physical CPU; a run
-with a large value says more about the host than about the nodes).
+with a large value says more about the host than about the nodes), and the machine probe
+(:data:`PROBE`, ``--no-probe`` to leave it out): the state gaps over 5 ms, how many of them
+the machine itself stalled through (the probe at SCHED_FIFO 60 woke 3 ms or more late within
+the gap), and the probe's worst wake-up.
 Impacts and diagnostics come from one listener node of this benchmark, on the domain
 before the loom starts (a participant that does not join mid-run).
 
@@ -144,6 +147,69 @@ class Listener:
         self._rclpy.try_shutdown(context=self.context)
 
 
+# The machine's own stalls: a process of its own (no interpreter lock shared with anything) at
+# SCHED_FIFO 60 where this process may (else at the default policy, and said so) sleeps 1 ms
+# at a time and notes every wake-up more than 1 ms late (monotonic ns at the wake-up, ns
+# late). At SCHED_FIFO 60, above the nodes and every normal process, nothing inside this
+# virtual machine but the kernel delays it: a late wake-up is the host not running the VM.
+PROBE = r'''
+import os, signal, sys, time
+try:
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(60))
+    policy = 'SCHED_FIFO 60'
+except OSError:
+    policy = 'default'
+stop = []
+for sig in (signal.SIGINT, signal.SIGTERM):
+    signal.signal(sig, lambda *_: stop.append(1))
+rows = []
+while not stop:
+    t = time.monotonic_ns()
+    time.sleep(0.001)
+    now = time.monotonic_ns()
+    if now - t > 2_000_000:
+        rows.append(f'{now} {now - t - 1_000_000}')
+with open(sys.argv[1], 'w') as out:
+    out.write(policy + '\n' + ''.join(r + '\n' for r in rows))
+'''
+MACHINE_STALL_NS = 3_000_000  # a probe wake-up this late within a state gap: the machine's
+
+
+def _probe_rows(path: Path) -> tuple[str, np.ndarray]:
+    """Return the probe's policy and its late wake-ups, ``(n, 2)`` int64: wake-up, late [ns]."""
+    lines = path.read_text().splitlines() if path.exists() else []
+    if not lines:
+        return 'not run', np.zeros((0, 2), np.int64)
+    rows = [tuple(map(int, line.split())) for line in lines[1:] if line.strip()]
+    return lines[0], np.array(rows, np.int64).reshape(-1, 2)
+
+
+def machine_gaps(states: np.ndarray, probe: np.ndarray, limit_ms: float = 5.0
+                 ) -> dict[str, Any]:
+    """State gaps over ``limit_ms`` and how many of them the machine itself stalled through.
+
+    ``states``: the loom's ``state`` trace rows in the window (stamp, send start, send end
+    [ns]); ``probe``: :func:`_probe_rows`. A gap between two consecutive stamps counts as the
+    machine's when a probe wake-up at least :data:`MACHINE_STALL_NS` late overlaps the
+    interval between the two sends.
+    """
+    if len(states) < 2:
+        return {'state_gaps_over_limit': 0, 'state_gaps_machine': 0, 'probe_worst_ms': 0.0}
+    gaps = np.diff(states[:, 0])
+    big = np.nonzero(gaps > limit_ms * 1e6)[0]
+    t0, t1 = states[0, 1], states[-1, 2]
+    in_win = probe[(probe[:, 0] >= t0) & (probe[:, 0] - probe[:, 1] <= t1)]
+    late = in_win[in_win[:, 1] >= MACHINE_STALL_NS]
+    machine = 0
+    for i in big:
+        a, b = states[i, 1], states[i + 1, 1]
+        if np.any((late[:, 0] - late[:, 1] < b) & (late[:, 0] > a)):
+            machine += 1
+    worst = float(in_win[:, 1].max() * 1e-6) if len(in_win) else 0.0
+    return {'state_gaps_over_limit': int(big.size), 'state_gaps_machine': machine,
+            'probe_worst_ms': worst}
+
+
 def _churn(env: dict[str, str], every: float, stop: threading.Event, count: list[int]) -> None:
     while not stop.wait(every):
         subprocess.run([sys.executable, '-c', JOINER], env=env, stdout=subprocess.DEVNULL,
@@ -160,8 +226,11 @@ def run_one(kind: str, ppm: float, condition: str, seconds: float,
         env = ros_env(domain, BEATUP_TRACE=str(trace), **dict(args.env))
         listener = Listener(domain)
         stop, joins, codes = threading.Event(), [0], []
+        probe_file = Path(tmp) / 'probe.txt'
         try:
             with Processes() as procs:
+                if args.probe:
+                    procs.start([sys.executable, '-c', PROBE, str(probe_file)], env)
                 speed = {'picks_per_minute': ppm}  # (the controller's own `mode` differs)
                 sim = procs.start(node_command(SIM_MODULE, {'mode': 'realtime', **speed,
                                                             **dict(args.loom_set)}), env)
@@ -197,6 +266,7 @@ def run_one(kind: str, ppm: float, condition: str, seconds: float,
                     loom_diag = dict(listener.loom)
                     codes = procs.stop()
             traces = load_traces(trace)
+            probe_policy, probe = _probe_rows(probe_file)
             if args.keep is not None:
                 import shutil
                 dest = args.keep / f'{kind}-{ppm:g}-{condition}'
@@ -226,6 +296,8 @@ def run_one(kind: str, ppm: float, condition: str, seconds: float,
         'longest_send_gap_ms': float(np.diff(st[:, 1]).max() * 1e-6) if len(st) > 1 else 0.0,
         'joins': joins[0], 'load1': load['load1'], 'others': load['others'],
         'steal': load['steal'],
+        'probe': probe_policy if args.probe else 'off',
+        **machine_gaps(st, probe),
         'watchdog_trips': _int(loom_diag.get('watchdog_trips')),
         'overruns': _int(loom_diag.get('overruns')),
         'skipped_periods': _int(loom_diag.get('skipped_periods')),
@@ -269,14 +341,22 @@ def _steal(row: dict[str, Any]) -> str:
     return '—' if steal is None else f'{steal:.2f}'
 
 
+def _machine(row: dict[str, Any]) -> str:
+    if 'state_gaps_over_limit' not in row:  # (results written before the probe)
+        return '— | —'
+    probe = '—' if row.get('probe') in ('off', 'not run') else f'{row["probe_worst_ms"]:.1f}'
+    return f'{row["state_gaps_over_limit"]} ({row["state_gaps_machine"]}) | {probe}'
+
+
 def markdown(rows: list[dict[str, Any]]) -> str:
     """Return the results table, one line per speed and condition, the echo beside."""
     echo = {(r['ppm'], r['condition']): r for r in rows if r['kind'] == 'echo'}
     lines = [
         '| ppm | condition | picks | off > 1 % | off > 0.2 % | worst % | watchdog trips | '
         'oldest command held [periods] | longest state gap ms | periods served % | '
-        'commands lost | echo served % | joins | load | stolen cores |',
-        '|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|']
+        'commands lost | echo served % | joins | load | stolen cores | '
+        'state gaps > 5 ms (the machine stalled) | machine probe worst ms |',
+        '|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|']
     for r in rows:
         if r['kind'] != 'controller':
             continue
@@ -289,7 +369,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
             f'{100 * r["served_rate"]:.3f} | '
             f'{r["commands_lost"]} | '
             f'{"—" if e is None else format(100 * e["served_rate"], ".3f")} | {r["joins"]} | '
-            f'{r["load1"]:.2f} | {_steal(r)} |')
+            f'{r["load1"]:.2f} | {_steal(r)} | {_machine(r)} |')
     return '\n'.join(lines) + '\n'
 
 
@@ -312,6 +392,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--loom-set', action='append', default=[],
                         type=lambda s: s.split('=', 1), metavar='NAME=VALUE',
                         help='a loom_sim parameter (as the node\'s -p)')
+    parser.add_argument('--no-probe', dest='probe', action='store_false',
+                        help='run without the machine probe (a SCHED_FIFO 60 process that '
+                             'times its own 1 ms sleeps, to tell the machine\'s stalls)')
     parser.add_argument('--keep', type=Path, default=None, metavar='DIR',
                         help='keep each run\'s traces and impacts under DIR (for analysis)')
     args = parser.parse_args(argv)

@@ -467,3 +467,58 @@ def test_record_and_monitor_default_to_yielding_the_cpu():
     with pytest.raises(SystemExit) as exit_:
         monitor.main(['--nice', '25'])  # refused before any ROS work
     assert exit_.value.code == 2
+
+
+# -- the parameter, end to end: a node's executable ----------------------------------------
+
+
+def _start_loom(*args: str, until: str, timeout: float) -> tuple[subprocess.Popen, str]:
+    """Start ``loom_sim`` (lockstep: it waits for a controller); its log until ``until``."""
+    from rosutil import read_until
+    params = ['--ros-args', '--params-file', str(ROOT / 'config' / 'loom.yaml'),
+              '-p', 'mode:=lockstep', *args]
+    proc = subprocess.Popen([str(Path(sys.executable).parent / 'loom_sim'), *params],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED='1'))
+    log = read_until(proc, 'lockstep: state', 60.0)
+    return proc, log + read_until(proc, until, timeout)
+
+
+def _slices_of(pid: int) -> dict[int, int]:
+    """Slice [ns] of each thread of ``pid`` at SCHED_OTHER."""
+    out = {}
+    for tid in threads(pid):
+        try:
+            if os.sched_getscheduler(tid) == os.SCHED_OTHER:
+                out[tid] = thread_slice_ns(tid)
+        except ProcessLookupError:
+            continue
+    return out
+
+
+@pytest.mark.skipif(not _slices_supported(), reason='this kernel takes no custom slice')
+@pytest.mark.parametrize('value', [None, 0, 1000])
+def test_the_node_executable_applies_its_slice_to_every_thread(value):
+    args = () if value is None else ('-p', f'scheduler_slice:={value}')
+    # The settings are applied once the node is built: logged after its start-up line (with
+    # none to apply, nothing is logged: 3 s of waiting for a line that must not come).
+    proc, log = (_start_loom(*args, until='real time: scheduler_slice', timeout=30.0)
+                 if value != 0 else _start_loom(*args, until='real time:', timeout=3.0))
+    try:
+        slices = _slices_of(proc.pid)
+    finally:
+        proc.send_signal(__import__('signal').SIGINT)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    us = DEFAULT_SLICE_US if value is None else value
+    assert len(slices) > 5, log  # the executor's and the DDS threads
+    if us:
+        assert f'real time: scheduler_slice: {us} us on ' in log, log
+        assert set(slices.values()) == {us * 1000}, slices
+    else:
+        assert 'scheduler_slice' not in log, log
+        assert us * 1000 not in slices.values()
+        assert len(set(slices.values())) == 1  # the kernel's own, alike on every thread
