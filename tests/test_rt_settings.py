@@ -12,6 +12,7 @@ import json
 import os
 from pathlib import Path
 import shutil
+import signal
 import subprocess
 import sys
 import xml.etree.ElementTree as ET
@@ -507,7 +508,7 @@ def test_the_node_executable_applies_its_slice_to_every_thread(value):
     try:
         slices = _slices_of(proc.pid)
     finally:
-        proc.send_signal(__import__('signal').SIGINT)
+        proc.send_signal(signal.SIGINT)
         try:
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
