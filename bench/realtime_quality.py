@@ -272,6 +272,8 @@ def run_one(kind: str, ppm: float, condition: str, seconds: float,
                 dest = args.keep / f'{kind}-{ppm:g}-{condition}'
                 shutil.rmtree(dest, ignore_errors=True)
                 shutil.copytree(trace, dest)
+                if probe_file.exists():
+                    shutil.copy(probe_file, dest / 'probe.txt')
                 (dest / 'impacts.json').write_text(json.dumps(
                     [r._asdict() for r in listener.impacts]))
         finally:

@@ -1,0 +1,159 @@
+"""Which picks the machine spoiled: each realtime pick against the stalls within it.
+
+Reads the runs ``bench/realtime_quality.py --keep DIR`` kept (``DIR/controller-<ppm>-<condition>``:
+the nodes' traces, the impacts, the machine probe's late wake-ups) and, for every pick
+counted there (from the third after the first impact), takes over the pick (from the impact
+before to its own): the probe's longest late wake-up (a process of its own at SCHED_FIFO 60:
+late only when the host did not run this virtual machine, or the kernel held the core), the
+oldest command the loom held (in periods; the watchdog brakes past ``command_horizon`` + 2)
+and the longest gap between ``joint_states`` stamps. Per run it reports how many of all picks
+and of the picks more than 1 % off had a machine stall of 3 ms or more, and of 10 ms or more,
+and a command older than the forecast covers: a pick off with no such stall is the nodes'
+(or the forecast's) doing, not the machine's.
+
+    .venv/bin/python bench/pick_stalls.py /tmp/keep --out bench/results/pick_stalls
+
+Output: a table on stdout, ``<out>.md``, ``<out>.json`` and ``<out>.png`` (each pick's
+deviation against the longest machine stall within it, one panel a run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+import sys
+from typing import Any
+
+from benchlib import PERIOD_NS, load_traces
+import numpy as np
+from realtime_quality import _probe_rows
+
+WATCHDOG_AGE = 22  # command_horizon (20, the default) + 2 periods
+STALLS_MS = (3.0, 10.0)
+
+
+def command_age(states: np.ndarray, commands: np.ndarray) -> np.ndarray:
+    """When each state was sent, the periods since the state the newest command answers."""
+    order = np.argsort(commands[:, 1], kind='stable')
+    newest = np.maximum.accumulate(commands[order, 0])
+    held = np.searchsorted(commands[order, 1], states[:, 1]) - 1
+    return np.where(held >= 0, (states[:, 0] - newest[np.maximum(held, 0)]) // PERIOD_NS, -1)
+
+
+def per_pick(run: Path, target: float, skip_picks: int = 3) -> dict[str, np.ndarray]:
+    """Return one row a pick of the run.
+
+    The rows: deviation [%], longest probe stall [ms], oldest command held [periods],
+    longest state gap [ms]. Picks without an impact are left out (and counted).
+    """
+    sim = load_traces(run)['loom_sim']
+    states, commands = sim['state'], sim['command']
+    _, probe = _probe_rows(run / 'probe.txt')
+    impacts = json.loads((run / 'impacts.json').read_text())
+    first: dict[int, dict[str, Any]] = {}
+    for imp in impacts:
+        first.setdefault(imp['pick'], imp)
+    start = min(first) + skip_picks if first else 0
+    picks = sorted(p for p in first if p >= start)
+    # Impact instants (stamp clock) on the monotonic clock, through the loom's own states.
+    stamp_ns = np.array([round(first[p]['time'] * 1e9) for p in picks], np.int64)
+    mono = np.interp(stamp_ns, states[:, 0], states[:, 1]).astype(np.int64)
+    age = command_age(states, commands)
+    gap = np.diff(states[:, 0], prepend=states[0, 0])
+    rows = []
+    for i in range(1, len(picks)):
+        a, b = mono[i - 1], mono[i]
+        sel = slice(*np.searchsorted(states[:, 1], (a, b)))
+        late = probe[(probe[:, 0] > a) & (probe[:, 0] - probe[:, 1] < b)]
+        dev = abs(abs(first[picks[i]]['velocity_before']) - target) / target
+        rows.append((100 * dev, late[:, 1].max() * 1e-6 if len(late) else 0.0,
+                     age[sel].max() if age[sel].size else 0,
+                     gap[sel].max() * 1e-6 if gap[sel].size else 0.0))
+    out = np.array(rows, float).reshape(-1, 4)
+    missing = (max(picks) - min(picks) + 1 - len(picks)) if picks else 0
+    return {'dev_pct': out[:, 0], 'stall_ms': out[:, 1], 'age': out[:, 2],
+            'gap_ms': out[:, 3], 'without_impact': missing}
+
+
+def summary(name: str, p: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Return the counts over all picks and over the picks more than 1 % off."""
+    off = p['dev_pct'] > 1.0
+    row: dict[str, Any] = {'run': name, 'picks': int(p['dev_pct'].size),
+                           'without_impact': int(p['without_impact']), 'off_1pct': int(off.sum())}
+    for sel, tag in ((np.ones_like(off), 'all'), (off, 'off')):
+        for ms in STALLS_MS:
+            row[f'{tag}_stall_{ms:g}ms'] = int((p['stall_ms'][sel] >= ms).sum())
+        row[f'{tag}_age_over_watchdog'] = int((p['age'][sel] > WATCHDOG_AGE).sum())
+    row['off_without_stall'] = int((off & (p['stall_ms'] < STALLS_MS[0])).sum())
+    return row
+
+
+def markdown(rows: list[dict[str, Any]]) -> str:
+    """Return the table, one line a run."""
+    lines = ['| run | picks | off > 1 % | picks with a machine stall ≥ 3 ms / ≥ 10 ms | '
+             'of the picks off | picks with a command older than the forecast covers | '
+             'of the picks off | picks off without a machine stall ≥ 3 ms |',
+             '|---|---|---|---|---|---|---|---|']
+    for r in rows:
+        lines.append(
+            f'| {r["run"]} | {r["picks"]} | {r["off_1pct"]} | {r["all_stall_3ms"]} / '
+            f'{r["all_stall_10ms"]} | {r["off_stall_3ms"]} / {r["off_stall_10ms"]} | '
+            f'{r["all_age_over_watchdog"]} | {r["off_age_over_watchdog"]} | '
+            f'{r["off_without_stall"]} |')
+    return '\n'.join(lines) + '\n'
+
+
+def plot(picks: dict[str, dict[str, np.ndarray]], path: Path) -> None:
+    """Scatter each pick's deviation against the longest machine stall in it, a panel a run."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    n = len(picks)
+    cols = min(n, 3)
+    fig, axes = plt.subplots((n + cols - 1) // cols, cols, figsize=(4.2 * cols, 3.4 *
+                             ((n + cols - 1) // cols)), squeeze=False, sharey=True)
+    for ax, (name, p) in zip(axes.flat, picks.items()):
+        off = p['dev_pct'] > 1.0
+        dev = np.maximum(p['dev_pct'], 1e-3)
+        ax.scatter(p['stall_ms'][~off], dev[~off], s=4, alpha=0.4, label='within 1 %')
+        ax.scatter(p['stall_ms'][off], dev[off], s=12, color='tab:red', label='more than 1 % off')
+        ax.axhline(1.0, color='k', lw=0.6, ls='--')
+        ax.set_yscale('log')
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel('longest machine stall in the pick [ms]', fontsize=8)
+    for ax in axes[:, 0]:
+        ax.set_ylabel('impact velocity off the set point [%]', fontsize=8)
+    for ax in list(axes.flat)[n:]:
+        ax.set_visible(False)
+    axes.flat[0].legend(fontsize=7, loc='upper right')
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Read the kept runs; print and write the table, the JSON and the plot."""
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    parser.add_argument('keep', type=Path, help='the --keep folder of realtime_quality.py')
+    parser.add_argument('--set-velocity', type=float, default=3.0)
+    parser.add_argument('--out', type=Path, default=None)
+    args = parser.parse_args(argv)
+    runs = sorted(d for d in args.keep.glob('controller-*') if (d / 'probe.txt').exists())
+    if not runs:
+        print(f'no kept controller run with a probe under {args.keep}', file=sys.stderr)
+        return 1
+    picks = {d.name.removeprefix('controller-'): per_pick(d, args.set_velocity) for d in runs}
+    rows = [summary(name, p) for name, p in picks.items()]
+    table = markdown(rows)
+    print(table)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        cmd = f'`.venv/bin/python bench/pick_stalls.py {" ".join(argv or sys.argv[1:])}`\n\n'
+        args.out.with_suffix('.md').write_text(cmd + table)
+        args.out.with_suffix('.json').write_text(json.dumps(rows, indent=1))
+        plot(picks, args.out.with_suffix('.png'))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
