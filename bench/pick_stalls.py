@@ -45,7 +45,7 @@ def per_pick(run: Path, target: float, skip_picks: int = 3) -> dict[str, np.ndar
     """Return one row a pick of the run.
 
     The rows: deviation [%], longest probe stall [ms], oldest command held [periods],
-    longest state gap [ms]. Picks without an impact are left out (and counted).
+    longest state gap [ms]; a pick without an impact has an infinite deviation.
     """
     sim = load_traces(run)['loom_sim']
     states, commands = sim['state'], sim['command']
@@ -61,26 +61,31 @@ def per_pick(run: Path, target: float, skip_picks: int = 3) -> dict[str, np.ndar
     mono = np.interp(stamp_ns, states[:, 0], states[:, 1]).astype(np.int64)
     age = command_age(states, commands)
     gap = np.diff(states[:, 0], prepend=states[0, 0])
+    at = dict(zip(picks, mono))
     rows = []
-    for i in range(1, len(picks)):
-        a, b = mono[i - 1], mono[i]
+    for n in range(picks[0] + 1, picks[-1] + 1) if picks else ():
+        # Over the pick: from the impact before to its own; a pick without an impact (its
+        # deviation infinite: off) from the impact before to the next one.
+        a = at[max(p for p in at if p < n)]
+        b = at[n] if n in at else at[min(p for p in at if p > n)]
         sel = slice(*np.searchsorted(states[:, 1], (a, b)))
         late = probe[(probe[:, 0] > a) & (probe[:, 0] - probe[:, 1] < b)]
-        dev = abs(abs(first[picks[i]]['velocity_before']) - target) / target
+        dev = (abs(abs(first[n]['velocity_before']) - target) / target if n in first
+               else np.inf)
         rows.append((100 * dev, late[:, 1].max() * 1e-6 if len(late) else 0.0,
                      age[sel].max() if age[sel].size else 0,
                      gap[sel].max() * 1e-6 if gap[sel].size else 0.0))
     out = np.array(rows, float).reshape(-1, 4)
-    missing = (max(picks) - min(picks) + 1 - len(picks)) if picks else 0
     return {'dev_pct': out[:, 0], 'stall_ms': out[:, 1], 'age': out[:, 2],
-            'gap_ms': out[:, 3], 'without_impact': missing}
+            'gap_ms': out[:, 3]}
 
 
 def summary(name: str, p: dict[str, np.ndarray]) -> dict[str, Any]:
     """Return the counts over all picks and over the picks more than 1 % off."""
     off = p['dev_pct'] > 1.0
     row: dict[str, Any] = {'run': name, 'picks': int(p['dev_pct'].size),
-                           'without_impact': int(p['without_impact']), 'off_1pct': int(off.sum())}
+                           'without_impact': int(np.isinf(p['dev_pct']).sum()),
+                           'off_1pct': int(off.sum())}
     for sel, tag in ((np.ones_like(off), 'all'), (off, 'off')):
         for ms in STALLS_MS:
             row[f'{tag}_stall_{ms:g}ms'] = int((p['stall_ms'][sel] >= ms).sum())
@@ -93,14 +98,15 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     """Return the table, one line a run."""
     lines = ['| run | picks | off > 1 % | picks with a machine stall ≥ 3 ms / ≥ 10 ms | '
              'of the picks off | picks with a command older than the forecast covers | '
-             'of the picks off | picks off without a machine stall ≥ 3 ms |',
-             '|---|---|---|---|---|---|---|---|']
+             'of the picks off | picks off without a machine stall ≥ 3 ms | '
+             'picks without an impact |',
+             '|---|---|---|---|---|---|---|---|---|']
     for r in rows:
         lines.append(
             f'| {r["run"]} | {r["picks"]} | {r["off_1pct"]} | {r["all_stall_3ms"]} / '
             f'{r["all_stall_10ms"]} | {r["off_stall_3ms"]} / {r["off_stall_10ms"]} | '
             f'{r["all_age_over_watchdog"]} | {r["off_age_over_watchdog"]} | '
-            f'{r["off_without_stall"]} |')
+            f'{r["off_without_stall"]} | {r["without_impact"]} |')
     return '\n'.join(lines) + '\n'
 
 
@@ -115,7 +121,9 @@ def plot(picks: dict[str, dict[str, np.ndarray]], path: Path) -> None:
                              ((n + cols - 1) // cols)), squeeze=False, sharey=True)
     for ax, (name, p) in zip(axes.flat, picks.items()):
         off = p['dev_pct'] > 1.0
-        dev = np.maximum(p['dev_pct'], 1e-3)
+        finite = p['dev_pct'][np.isfinite(p['dev_pct'])]
+        top = max(1000.0, 2 * finite.max()) if finite.size else 1000.0
+        dev = np.clip(p['dev_pct'], 1e-3, top)  # no impact: drawn at the top
         ax.scatter(p['stall_ms'][~off], dev[~off], s=4, alpha=0.4, label='within 1 %')
         ax.scatter(p['stall_ms'][off], dev[off], s=12, color='tab:red', label='more than 1 % off')
         ax.axhline(1.0, color='k', lw=0.6, ls='--')
