@@ -8,13 +8,15 @@ late only when the host did not run this virtual machine, or the kernel held the
 oldest command the loom held (in periods; the watchdog brakes past ``command_horizon`` + 2)
 and the longest gap between ``joint_states`` stamps. Per run it reports how many of all picks
 and of the picks more than 1 % off had a machine stall of 3 ms or more, and of 10 ms or more,
-and a command older than the forecast covers: a pick off with no such stall is the nodes'
-(or the forecast's) doing, not the machine's.
+and a command so old that the forecast was used up (the loom then holds the last entry and
+the watchdog brakes), and the worst pick of those that did not use it up: a pick off with no
+machine stall is the nodes' (or the forecast's) doing, not the machine's.
 
     .venv/bin/python bench/pick_stalls.py /tmp/keep --out bench/results/pick_stalls
 
 Output: a table on stdout, ``<out>.md``, ``<out>.json`` and ``<out>.png`` (each pick's
-deviation against the longest machine stall within it, one panel a run).
+deviation against the oldest command held in it, coloured by the longest machine stall in
+it, one panel a run).
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from benchlib import PERIOD_NS, load_traces
 import numpy as np
 from realtime_quality import _probe_rows
 
-WATCHDOG_AGE = 22  # command_horizon (20, the default) + 2 periods
+WATCHDOG_AGE = 22  # command_horizon (20, the default) + 2: the forecast used up, then the brake
 STALLS_MS = (3.0, 10.0)
 
 
@@ -89,53 +91,73 @@ def summary(name: str, p: dict[str, np.ndarray]) -> dict[str, Any]:
     for sel, tag in ((np.ones_like(off), 'all'), (off, 'off')):
         for ms in STALLS_MS:
             row[f'{tag}_stall_{ms:g}ms'] = int((p['stall_ms'][sel] >= ms).sum())
-        row[f'{tag}_age_over_watchdog'] = int((p['age'][sel] > WATCHDOG_AGE).sum())
+        row[f'{tag}_age_over_watchdog'] = int((p['age'][sel] >= WATCHDOG_AGE).sum())
     row['off_without_stall'] = int((off & (p['stall_ms'] < STALLS_MS[0])).sum())
+    within = p['age'] < WATCHDOG_AGE
+    row['worst_pct_within_forecast'] = (float(p['dev_pct'][within].max()) if within.any()
+                                        else None)
     return row
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
     """Return the table, one line a run."""
     lines = ['| run | picks | off > 1 % | picks with a machine stall ≥ 3 ms / ≥ 10 ms | '
-             'of the picks off | picks with a command older than the forecast covers | '
-             'of the picks off | picks off without a machine stall ≥ 3 ms | '
-             'picks without an impact |',
-             '|---|---|---|---|---|---|---|---|---|']
+             'of the picks off | picks that used the forecast up (a command held '
+             f'{WATCHDOG_AGE} periods old or older) | of the picks off | '
+             'picks off without a machine stall ≥ 3 ms | picks without an impact | '
+             'worst % of the picks that did not use the forecast up |',
+             '|---|---|---|---|---|---|---|---|---|---|']
     for r in rows:
         lines.append(
             f'| {r["run"]} | {r["picks"]} | {r["off_1pct"]} | {r["all_stall_3ms"]} / '
             f'{r["all_stall_10ms"]} | {r["off_stall_3ms"]} / {r["off_stall_10ms"]} | '
             f'{r["all_age_over_watchdog"]} | {r["off_age_over_watchdog"]} | '
-            f'{r["off_without_stall"]} | {r["without_impact"]} |')
+            f'{r["off_without_stall"]} | {r["without_impact"]} | '
+            f'{r["worst_pct_within_forecast"]:.2f} |')
     return '\n'.join(lines) + '\n'
 
 
 def plot(picks: dict[str, dict[str, np.ndarray]], path: Path) -> None:
-    """Scatter each pick's deviation against the longest machine stall in it, a panel a run."""
+    """Plot each pick's deviation against the oldest command held in it, a panel a run.
+
+    The colour: the longest machine stall in the pick.
+    """
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
     n = len(picks)
     cols = min(n, 3)
-    fig, axes = plt.subplots((n + cols - 1) // cols, cols, figsize=(4.2 * cols, 3.4 *
-                             ((n + cols - 1) // cols)), squeeze=False, sharey=True)
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(4.4 * cols, 3.5 * rows), squeeze=False,
+                             sharey=True, sharex=True)
+    dots = None
     for ax, (name, p) in zip(axes.flat, picks.items()):
         off = p['dev_pct'] > 1.0
         finite = p['dev_pct'][np.isfinite(p['dev_pct'])]
         top = max(1000.0, 2 * finite.max()) if finite.size else 1000.0
         dev = np.clip(p['dev_pct'], 1e-3, top)  # no impact: drawn at the top
-        ax.scatter(p['stall_ms'][~off], dev[~off], s=4, alpha=0.4, label='within 1 %')
-        ax.scatter(p['stall_ms'][off], dev[off], s=12, color='tab:red', label='more than 1 % off')
+        order = np.argsort(p['stall_ms'])  # the stalled picks drawn last, on top
+        dots = ax.scatter(p['age'][order], dev[order], c=p['stall_ms'][order], s=6,
+                          cmap='viridis', vmin=0.0, vmax=15.0)
+        ax.scatter(p['age'][off], dev[off], s=40, facecolors='none', edgecolors='tab:red',
+                   label='more than 1 % off')
         ax.axhline(1.0, color='k', lw=0.6, ls='--')
+        ax.axvline(WATCHDOG_AGE + 0.5, color='tab:red', lw=0.6, ls=':')
         ax.set_yscale('log')
-        ax.set_title(name, fontsize=9)
-        ax.set_xlabel('longest machine stall in the pick [ms]', fontsize=8)
+        ax.set_title(f'{name} ppm', fontsize=9)
+    for ax in axes[-1, :]:
+        ax.set_xlabel('oldest command the loom held in the pick [periods]', fontsize=8)
     for ax in axes[:, 0]:
         ax.set_ylabel('impact velocity off the set point [%]', fontsize=8)
     for ax in list(axes.flat)[n:]:
         ax.set_visible(False)
-    axes.flat[0].legend(fontsize=7, loc='upper right')
+    axes.flat[0].legend(fontsize=7, loc='upper left')
+    fig.suptitle('each pick: dotted, the forecast used up (the watchdog brakes past it); '
+                 'a pick without an impact at the top', fontsize=9)
     fig.tight_layout()
+    if dots is not None:
+        fig.colorbar(dots, ax=axes, shrink=0.8,
+                     label='longest machine stall in the pick [ms] (the probe)')
     fig.savefig(path, dpi=110)
 
 
