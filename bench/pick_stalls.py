@@ -10,7 +10,8 @@ and the longest gap between ``joint_states`` stamps. Per run it reports how many
 and of the picks more than 1 % off had a machine stall of 3 ms or more, and of 10 ms or more,
 and a command so old that the forecast was used up (the loom then holds the last entry and
 the watchdog brakes), and the worst pick of those that did not use it up: a pick off with no
-machine stall is the nodes' (or the forecast's) doing, not the machine's.
+machine stall is the nodes' (or the forecast's) doing, not the machine's. Then each gap over
+5 ms between ``joint_states`` stamps, with the probe's late wake-ups in it.
 
     .venv/bin/python bench/pick_stalls.py /tmp/keep --out bench/results/pick_stalls
 
@@ -80,6 +81,39 @@ def per_pick(run: Path, target: float, skip_picks: int = 3) -> dict[str, np.ndar
     out = np.array(rows, float).reshape(-1, 4)
     return {'dev_pct': out[:, 0], 'stall_ms': out[:, 1], 'age': out[:, 2],
             'gap_ms': out[:, 3]}
+
+
+def state_gaps(run: Path, limit_ms: float = 5.0, skip_s: float = 3.0) -> list[dict[str, Any]]:
+    """Each gap over ``limit_ms`` between ``joint_states`` stamps, the probe's wake-ups in it.
+
+    From ``skip_s`` after the loom's first command on (the start-up left out). In a gap: from
+    the send before it to the send after it, the probe's wake-ups more than 1 ms late (how
+    many, the worst); none late means the machine ran and the nodes' own threads waited.
+    """
+    sim = load_traces(run)['loom_sim']
+    states = sim['state']
+    _, probe = _probe_rows(run / 'probe.txt')
+    t0 = sim['command'][0, 1] + round(skip_s * 1e9) if sim['command'].size else states[0, 1]
+    gaps = np.diff(states[:, 0])
+    out = []
+    for i in np.nonzero((gaps > limit_ms * 1e6) & (states[:-1, 1] >= t0))[0]:
+        a, b = states[i, 1], states[i + 1, 1]
+        late = probe[(probe[:, 0] > a) & (probe[:, 0] - probe[:, 1] < b)]
+        out.append({'at_s': float((a - states[0, 1]) * 1e-9), 'gap_ms': float(gaps[i] * 1e-6),
+                    'probe_late': int(len(late)),
+                    'probe_worst_ms': float(late[:, 1].max() * 1e-6) if len(late) else 0.0})
+    return out
+
+
+def gaps_markdown(gaps: dict[str, list[dict[str, Any]]]) -> str:
+    """Return the table of the state gaps, one line a gap."""
+    lines = ['| run (ppm-condition) | at [s into the run] | state gap ms | probe wake-ups more '
+             'than 1 ms late in it | the worst of them ms |', '|---|---|---|---|---|']
+    for name, rows in gaps.items():
+        for g in rows:
+            lines.append(f'| {name} | {g["at_s"]:.1f} | {g["gap_ms"]:.0f} | {g["probe_late"]} | '
+                         f'{g["probe_worst_ms"]:.1f} |')
+    return '\n'.join(lines) + '\n'
 
 
 def summary(name: str, p: dict[str, np.ndarray]) -> dict[str, Any]:
@@ -174,13 +208,15 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     picks = {d.name.removeprefix('controller-'): per_pick(d, args.set_velocity) for d in runs}
     rows = [summary(name, p) for name, p in picks.items()]
-    table = markdown(rows)
+    gaps = {d.name.removeprefix('controller-'): state_gaps(d) for d in runs}
+    table = markdown(rows) + '\nThe state gaps over 5 ms:\n\n' + gaps_markdown(gaps)
     print(table)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         cmd = f'`.venv/bin/python bench/pick_stalls.py {" ".join(argv or sys.argv[1:])}`\n\n'
         args.out.with_suffix('.md').write_text(cmd + table)
-        args.out.with_suffix('.json').write_text(json.dumps(rows, indent=1))
+        args.out.with_suffix('.json').write_text(json.dumps({'picks': rows, 'state_gaps': gaps},
+                                                            indent=1))
         plot(picks, args.out.with_suffix('.png'))
     return 0
 
