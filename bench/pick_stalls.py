@@ -30,7 +30,7 @@ from typing import Any
 
 from benchlib import PERIOD_NS, load_traces
 import numpy as np
-from realtime_quality import _probe_rows
+from realtime_quality import _probe_rows, gap_interval
 
 WATCHDOG_AGE = 22  # command_horizon (20, the default) + 2: the forecast used up, then the brake
 STALLS_MS = (3.0, 10.0)
@@ -86,8 +86,9 @@ def per_pick(run: Path, target: float, skip_picks: int = 3) -> dict[str, np.ndar
 def state_gaps(run: Path, limit_ms: float = 5.0, skip_s: float = 3.0) -> list[dict[str, Any]]:
     """Each gap over ``limit_ms`` between ``joint_states`` stamps, the probe's wake-ups in it.
 
-    From ``skip_s`` after the loom's first command on (the start-up left out). In a gap: from
-    the send before it to the send after it, the probe's wake-ups more than 1 ms late (how
+    From ``skip_s`` after the loom's first command on (the start-up left out). In a gap (from
+    the instant the state before it was due to the send after it,
+    :func:`realtime_quality.gap_interval`), the probe's wake-ups more than 1 ms late (how
     many, the worst); none late means the machine ran and the nodes' own threads waited.
     """
     sim = load_traces(run)['loom_sim']
@@ -97,9 +98,10 @@ def state_gaps(run: Path, limit_ms: float = 5.0, skip_s: float = 3.0) -> list[di
     gaps = np.diff(states[:, 0])
     out = []
     for i in np.nonzero((gaps > limit_ms * 1e6) & (states[:-1, 1] >= t0))[0]:
-        a, b = states[i, 1], states[i + 1, 1]
+        a, b = gap_interval(states, int(i))
         late = probe[(probe[:, 0] > a) & (probe[:, 0] - probe[:, 1] < b)]
         out.append({'at_s': float((a - states[0, 1]) * 1e-9), 'gap_ms': float(gaps[i] * 1e-6),
+                    'stalled_ms': float((b - a) * 1e-6),
                     'probe_late': int(len(late)),
                     'probe_worst_ms': float(late[:, 1].max() * 1e-6) if len(late) else 0.0})
     return out
@@ -107,11 +109,13 @@ def state_gaps(run: Path, limit_ms: float = 5.0, skip_s: float = 3.0) -> list[di
 
 def gaps_markdown(gaps: dict[str, list[dict[str, Any]]]) -> str:
     """Return the table of the state gaps, one line a gap."""
-    lines = ['| run (ppm-condition) | at [s into the run] | state gap ms | probe wake-ups more '
-             'than 1 ms late in it | the worst of them ms |', '|---|---|---|---|---|']
+    lines = ['| run (ppm-condition) | at [s into the run] | state gap ms | from due to sent ms | '
+             'probe wake-ups more than 1 ms late in it | the worst of them ms |',
+             '|---|---|---|---|---|---|']
     for name, rows in gaps.items():
         for g in rows:
-            lines.append(f'| {name} | {g["at_s"]:.1f} | {g["gap_ms"]:.0f} | {g["probe_late"]} | '
+            lines.append(f'| {name} | {g["at_s"]:.1f} | {g["gap_ms"]:.0f} | '
+                         f'{g["stalled_ms"]:.1f} | {g["probe_late"]} | '
                          f'{g["probe_worst_ms"]:.1f} |')
     return '\n'.join(lines) + '\n'
 

@@ -23,8 +23,9 @@ the load, and the cores the hypervisor took from this virtual machine over the w
 (``stolen cores``, /proc/stat ``steal``: a runnable thread waited for a physical CPU; a run
 with a large value says more about the host than about the nodes), and the machine probe
 (:data:`PROBE`, ``--no-probe`` to leave it out): the state gaps over 5 ms, how many of them
-the machine itself stalled through (the probe at SCHED_FIFO 60 woke 3 ms or more late within
-the gap), and the probe's worst wake-up.
+the machine itself stalled through (the probe at SCHED_FIFO 60 woke 3 ms or more late between
+the instant the state before the gap was due and the send after it), and the probe's worst
+wake-up.
 Impacts and diagnostics come from one listener node of this benchmark, on the domain
 before the loom starts (a participant that does not join mid-run).
 
@@ -184,14 +185,28 @@ def _probe_rows(path: Path) -> tuple[str, np.ndarray]:
     return lines[0], np.array(rows, np.int64).reshape(-1, 2)
 
 
+def gap_interval(states: np.ndarray, i: int, lookback: int = 200) -> tuple[int, int]:
+    """Return the steady-clock interval [ns] of the stamp gap after state ``i``.
+
+    A stalled loom catches up in a burst: the states it owed are sent at once, late, and the
+    gap in the stamps comes after the last of them, when the stall is long over. So the
+    interval starts when state ``i`` was due (its stamp on the steady clock, through the
+    earliest send of the ``lookback`` states before it: the on-time ones) and ends with the
+    send of state ``i + 1``.
+    """
+    j = max(0, i - lookback)
+    offset = int(np.min(states[j:i + 1, 1] - states[j:i + 1, 0]))
+    return int(states[i, 0]) + offset, int(states[i + 1, 1])
+
+
 def machine_gaps(states: np.ndarray, probe: np.ndarray, limit_ms: float = 5.0
                  ) -> dict[str, Any]:
     """State gaps over ``limit_ms`` and how many of them the machine itself stalled through.
 
     ``states``: the loom's ``state`` trace rows in the window (stamp, send start, send end
     [ns]); ``probe``: :func:`_probe_rows`. A gap between two consecutive stamps counts as the
-    machine's when a probe wake-up at least :data:`MACHINE_STALL_NS` late overlaps the
-    interval between the two sends.
+    machine's when a probe wake-up at least :data:`MACHINE_STALL_NS` late overlaps its
+    :func:`gap_interval`.
     """
     if len(states) < 2:
         return {'state_gaps_over_limit': 0, 'state_gaps_machine': 0, 'probe_worst_ms': 0.0}
@@ -202,7 +217,7 @@ def machine_gaps(states: np.ndarray, probe: np.ndarray, limit_ms: float = 5.0
     late = in_win[in_win[:, 1] >= MACHINE_STALL_NS]
     machine = 0
     for i in big:
-        a, b = states[i, 1], states[i + 1, 1]
+        a, b = gap_interval(states, int(i))
         if np.any((late[:, 0] - late[:, 1] < b) & (late[:, 0] > a)):
             machine += 1
     worst = float(in_win[:, 1].max() * 1e-6) if len(in_win) else 0.0
