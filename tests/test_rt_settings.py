@@ -245,12 +245,21 @@ def test_threads_lists_this_process_including_a_new_thread():
 
 
 CHILD = """
-import json, sys, threading
+import errno, json, sys, threading
 from beatup_common.realtime import RealtimeRequest, apply, current, threads
+def listed(read):  # each thread's value; one that ended after the listing is left out
+    out = []
+    for tid in threads():
+        try:
+            out.append(read(tid))
+        except OSError as err:
+            if err.errno != errno.ESRCH:
+                raise
+    return out
 t = threading.Thread(target=threading.Event().wait, args=(5,), daemon=True); t.start()
 out = apply(RealtimeRequest(*json.loads(sys.argv[1])))
 print(json.dumps({'outcomes': [[o.setting, o.applied, o.message] for o in out],
-                  'threads': [current(tid) for tid in threads()], 'main': current()}))
+                  'threads': listed(current), 'main': current()}))
 """
 
 
@@ -301,7 +310,7 @@ def test_the_slice_is_set_on_every_thread_and_inherited_and_no_privilege_is_need
 from beatup_common.realtime import fifo_permitted, thread_slice_ns
 late = []
 t2 = threading.Thread(target=lambda: late.append(thread_slice_ns(0))); t2.start(); t2.join()
-print(json.dumps({'slices': [thread_slice_ns(tid) for tid in threads()], 'late': late,
+print(json.dumps({'slices': listed(thread_slice_ns), 'late': late,
                   'fifo': fifo_permitted(),
                   """)
     env = {**os.environ, 'PYTHONPATH': str(ROOT / 'src')}
