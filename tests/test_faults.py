@@ -13,7 +13,6 @@ import gc
 import math
 import os
 from pathlib import Path
-import signal
 import subprocess
 import sys
 import time
@@ -311,16 +310,6 @@ def start(exe: str, *args: str) -> subprocess.Popen:
                             env=dict(os.environ, PYTHONUNBUFFERED='1'))
 
 
-def stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 def session():
     return rosutil.ros_session(PARAMS_FILES, executor='events')
 
@@ -415,7 +404,7 @@ def test_killed_controller_the_loom_brakes_and_a_new_controller_takes_over(froze
             assert ros.spin_until(lambda: rec.pick_of(rec.states[-1][0]) >= pick0 + 5, 30.0)
             ros.spin_for(0.05)
         finally:
-            stop(ctl2)
+            rosutil.stop(ctl2)
         picks: dict[int, list[float]] = {}
         for t, v, _ in rec.impacts[n_impacts:]:
             picks.setdefault(rec.pick_of(round(t * 1e9)), []).append(v)
@@ -457,7 +446,7 @@ def test_killed_and_restarted_loom_the_controller_holds_safe_then_resyncs(frozen
             assert ros.spin_until(lambda: ctl.resyncs >= 1 and len(rec.impacts) >= n_imp + 5,
                                   60.0)
         finally:
-            stop(loom)
+            rosutil.stop(loom)
         # No spike at the resume: the restarted controller holds the resting beater until the
         # next rise (torque ~ K theta ~ 0). (Later, a loaded machine delays commands past the
         # loom's 3 ms watchdog, whose brake the feedback then fights up to the limit: the
@@ -490,7 +479,7 @@ def test_restarted_lockstep_loom_sim_time_jumps_back_and_the_controller_resyncs(
             loom = start('loom_sim', *args)
             assert ros.spin_until(lambda: ctl.resyncs == 1 and len(rec.impacts) >= 6, 60.0)
         finally:
-            stop(loom)
+            rosutil.stop(loom)
         # The second loom's time line starts at 0 again and is answered from its start.
         restarted = [s for s, _, _ in rec.commands if s < before]
         assert restarted and min(restarted) <= 1_000_000

@@ -232,7 +232,7 @@ def run_scenario(args: argparse.Namespace, control_mode: str, bag: Path,
                                f'{args.timeout:g} s')
         progress(args.picks)
         for proc in procs:  # the loom first: the controller then falls quiet
-            _stop(proc)
+            stop_node(proc)
         if nodes:
             nodes[0].hold()  # the loom stops stepping: the graph falls quiet
         recorder.drain(executor)
@@ -240,7 +240,7 @@ def run_scenario(args: argparse.Namespace, control_mode: str, bag: Path,
         return {'counts': recorder.close(), 'impacts': impacts}
     finally:
         for proc in procs:
-            _stop(proc)
+            stop_node(proc)
         executor.shutdown()
         for node in nodes:
             node.destroy_node()
@@ -283,13 +283,15 @@ def _spawn(executable: str, params: dict[str, Any], run: str, verbose: bool,
                                 stderr=err)
 
 
-def _stop(proc: subprocess.Popen) -> None:
+def stop_node(proc: subprocess.Popen) -> None:
+    """Stop a node process as Ctrl-C does; kill it if it has not ended within 10 s."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
         try:
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
+            proc.wait()
 
 
 def _spin_until(executor: Any, condition: Any, timeout: float, what: str) -> None:
