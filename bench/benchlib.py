@@ -278,13 +278,7 @@ def loop_stats(sim: dict[str, np.ndarray], responder: dict[str, np.ndarray] | No
     ok[:] = False
     ok[slot[served]] = True
     runs = _longest_false_run(ok)
-    # What the watchdog sees: when state k is sent, how old (in periods) the newest command
-    # the loom holds is. 1 = the answer to state k-1 (served); more = a late answer, covered
-    # by the previous command's forecast until the age passes command_horizon + 2.
-    order = np.argsort(commands[:, 1], kind='stable')
-    newest = np.maximum.accumulate(commands[order, 0])
-    held = np.searchsorted(commands[order, 1], st[:, 1]) - 1
-    age = np.where(held >= 0, (st[:, 0] - newest[np.maximum(held, 0)]) // PERIOD_NS, -1)
+    age = command_age(st, commands)
     due = base_wall + (st[:, 0] - base_stamp)
     rt_stamp = (arrival - due)[found] * 1e-3
     rt_send = (arrival - st[:, 1])[found] * 1e-3
@@ -309,6 +303,20 @@ def loop_stats(sim: dict[str, np.ndarray], responder: dict[str, np.ndarray] | No
         cpos, cfound = match(rs[:, 0], rc[:, 0])
         out['in_to_command_us'] = (rc[cpos, 2] - rs[:, 1])[cfound] * 1e-3
     return out
+
+
+def command_age(states: np.ndarray, commands: np.ndarray) -> np.ndarray:
+    """Return, as the watchdog sees it, the age of the newest command held at each state's send.
+
+    In periods since the state that command answers: 1 = the answer to the state before
+    (served); more = a late answer, covered by the previous command's forecast until the age
+    passes ``command_horizon`` + 2; -1 before the first command. ``states`` and ``commands``:
+    the loom's trace rows (stamp, start, end [ns]).
+    """
+    order = np.argsort(commands[:, 1], kind='stable')
+    newest = np.maximum.accumulate(commands[order, 0])
+    held = np.searchsorted(commands[order, 1], states[:, 1]) - 1
+    return np.where(held >= 0, (states[:, 0] - newest[np.maximum(held, 0)]) // PERIOD_NS, -1)
 
 
 def _longest_false_run(ok: np.ndarray) -> int:

@@ -23,37 +23,35 @@ it, one panel a run).
 from __future__ import annotations
 
 import argparse
+from bisect import bisect_left
 import json
 from pathlib import Path
 import sys
 from typing import Any
 
-from benchlib import PERIOD_NS, load_traces
+from benchlib import command_age, load_traces
 import numpy as np
-from realtime_quality import _probe_rows, gap_interval
+from realtime_quality import gap_interval, late_within, probe_rows
 
 WATCHDOG_AGE = 22  # command_horizon (20, the default) + 2: the forecast used up, then the brake
 STALLS_MS = (3.0, 10.0)
 
 
-def command_age(states: np.ndarray, commands: np.ndarray) -> np.ndarray:
-    """When each state was sent, the periods since the state the newest command answers."""
-    order = np.argsort(commands[:, 1], kind='stable')
-    newest = np.maximum.accumulate(commands[order, 0])
-    held = np.searchsorted(commands[order, 1], states[:, 1]) - 1
-    return np.where(held >= 0, (states[:, 0] - newest[np.maximum(held, 0)]) // PERIOD_NS, -1)
+def load_run(run: Path) -> tuple[dict[str, np.ndarray], np.ndarray, list[dict[str, Any]]]:
+    """Return a kept run's loom traces, the probe's late wake-ups and the impacts."""
+    _, probe = probe_rows(run / 'probe.txt')
+    return (load_traces(run)['loom_sim'], probe,
+            json.loads((run / 'impacts.json').read_text()))
 
 
-def per_pick(run: Path, target: float, skip_picks: int = 3) -> dict[str, np.ndarray]:
-    """Return one row a pick of the run.
+def per_pick(sim: dict[str, np.ndarray], probe: np.ndarray, impacts: list[dict[str, Any]],
+             target: float, skip_picks: int = 3) -> dict[str, np.ndarray]:
+    """Return one row a pick of the run (:func:`load_run`).
 
     The rows: deviation [%], longest probe stall [ms], oldest command held [periods],
     longest state gap [ms]; a pick without an impact has an infinite deviation.
     """
-    sim = load_traces(run)['loom_sim']
-    states, commands = sim['state'], sim['command']
-    _, probe = _probe_rows(run / 'probe.txt')
-    impacts = json.loads((run / 'impacts.json').read_text())
+    states = sim['state']
     first: dict[int, dict[str, Any]] = {}
     for imp in impacts:
         first.setdefault(imp['pick'], imp)
@@ -62,17 +60,16 @@ def per_pick(run: Path, target: float, skip_picks: int = 3) -> dict[str, np.ndar
     # Impact instants (stamp clock) on the monotonic clock, through the loom's own states.
     stamp_ns = np.array([round(first[p]['time'] * 1e9) for p in picks], np.int64)
     mono = np.interp(stamp_ns, states[:, 0], states[:, 1]).astype(np.int64)
-    age = command_age(states, commands)
+    age = command_age(states, sim['command'])
     gap = np.diff(states[:, 0], prepend=states[0, 0])
-    at = dict(zip(picks, mono))
     rows = []
     for n in range(picks[0] + 1, picks[-1] + 1) if picks else ():
         # Over the pick: from the impact before to its own; a pick without an impact (its
         # deviation infinite: off) from the impact before to the next one.
-        a = at[max(p for p in at if p < n)]
-        b = at[n] if n in at else at[min(p for p in at if p > n)]
+        k = bisect_left(picks, n)
+        a, b = mono[k - 1], mono[k]
         sel = slice(*np.searchsorted(states[:, 1], (a, b)))
-        late = probe[(probe[:, 0] > a) & (probe[:, 0] - probe[:, 1] < b)]
+        late = late_within(probe, a, b)
         dev = (abs(abs(first[n]['velocity_before']) - target) / target if n in first
                else np.inf)
         rows.append((100 * dev, late[:, 1].max() * 1e-6 if len(late) else 0.0,
@@ -83,7 +80,8 @@ def per_pick(run: Path, target: float, skip_picks: int = 3) -> dict[str, np.ndar
             'gap_ms': out[:, 3]}
 
 
-def state_gaps(run: Path, limit_ms: float = 5.0, skip_s: float = 3.0) -> list[dict[str, Any]]:
+def state_gaps(sim: dict[str, np.ndarray], probe: np.ndarray, limit_ms: float = 5.0,
+               skip_s: float = 3.0) -> list[dict[str, Any]]:
     """Each gap over ``limit_ms`` between ``joint_states`` stamps, the probe's wake-ups in it.
 
     From ``skip_s`` after the loom's first command on (the start-up left out). In a gap (from
@@ -91,15 +89,13 @@ def state_gaps(run: Path, limit_ms: float = 5.0, skip_s: float = 3.0) -> list[di
     :func:`realtime_quality.gap_interval`), the probe's wake-ups more than 1 ms late (how
     many, the worst); none late means the machine ran and the nodes' own threads waited.
     """
-    sim = load_traces(run)['loom_sim']
     states = sim['state']
-    _, probe = _probe_rows(run / 'probe.txt')
     t0 = sim['command'][0, 1] + round(skip_s * 1e9) if sim['command'].size else states[0, 1]
     gaps = np.diff(states[:, 0])
     out = []
     for i in np.nonzero((gaps > limit_ms * 1e6) & (states[:-1, 1] >= t0))[0]:
         a, b = gap_interval(states, int(i))
-        late = probe[(probe[:, 0] > a) & (probe[:, 0] - probe[:, 1] < b)]
+        late = late_within(probe, a, b)
         out.append({'at_s': float((a - states[0, 1]) * 1e-9), 'gap_ms': float(gaps[i] * 1e-6),
                     'stalled_ms': float((b - a) * 1e-6),
                     'probe_late': int(len(late)),
@@ -210,9 +206,13 @@ def main(argv: list[str] | None = None) -> int:
     if not runs:
         print(f'no kept controller run with a probe under {args.keep}', file=sys.stderr)
         return 1
-    picks = {d.name.removeprefix('controller-'): per_pick(d, args.set_velocity) for d in runs}
+    picks, gaps = {}, {}
+    for d in runs:
+        name = d.name.removeprefix('controller-')
+        sim, probe, impacts = load_run(d)
+        picks[name] = per_pick(sim, probe, impacts, args.set_velocity)
+        gaps[name] = state_gaps(sim, probe)
     rows = [summary(name, p) for name, p in picks.items()]
-    gaps = {d.name.removeprefix('controller-'): state_gaps(d) for d in runs}
     table = markdown(rows) + '\nThe state gaps over 5 ms:\n\n' + gaps_markdown(gaps)
     print(table)
     if args.out is not None:

@@ -176,13 +176,18 @@ with open(sys.argv[1], 'w') as out:
 MACHINE_STALL_NS = 3_000_000  # a probe wake-up this late within a state gap: the machine's
 
 
-def _probe_rows(path: Path) -> tuple[str, np.ndarray]:
+def probe_rows(path: Path) -> tuple[str, np.ndarray]:
     """Return the probe's policy and its late wake-ups, ``(n, 2)`` int64: wake-up, late [ns]."""
     lines = path.read_text().splitlines() if path.exists() else []
     if not lines:
         return 'not run', np.zeros((0, 2), np.int64)
     rows = [tuple(map(int, line.split())) for line in lines[1:] if line.strip()]
     return lines[0], np.array(rows, np.int64).reshape(-1, 2)
+
+
+def late_within(probe: np.ndarray, start: int, end: int) -> np.ndarray:
+    """Return the probe's late wake-ups (:func:`probe_rows`) overlapping [start, end] [ns]."""
+    return probe[(probe[:, 0] > start) & (probe[:, 0] - probe[:, 1] < end)]
 
 
 def gap_interval(states: np.ndarray, i: int, lookback: int = 200) -> tuple[int, int]:
@@ -204,7 +209,7 @@ def machine_gaps(states: np.ndarray, probe: np.ndarray, limit_ms: float = 5.0
     """State gaps over ``limit_ms`` and how many of them the machine itself stalled through.
 
     ``states``: the loom's ``state`` trace rows in the window (stamp, send start, send end
-    [ns]); ``probe``: :func:`_probe_rows`. A gap between two consecutive stamps counts as the
+    [ns]); ``probe``: :func:`probe_rows`. A gap between two consecutive stamps counts as the
     machine's when a probe wake-up at least :data:`MACHINE_STALL_NS` late overlaps its
     :func:`gap_interval`.
     """
@@ -217,8 +222,7 @@ def machine_gaps(states: np.ndarray, probe: np.ndarray, limit_ms: float = 5.0
     late = in_win[in_win[:, 1] >= MACHINE_STALL_NS]
     machine = 0
     for i in big:
-        a, b = gap_interval(states, int(i))
-        if np.any((late[:, 0] - late[:, 1] < b) & (late[:, 0] > a)):
+        if len(late_within(late, *gap_interval(states, int(i)))):
             machine += 1
     worst = float(in_win[:, 1].max() * 1e-6) if len(in_win) else 0.0
     return {'state_gaps_over_limit': int(big.size), 'state_gaps_machine': machine,
@@ -281,7 +285,7 @@ def run_one(kind: str, ppm: float, condition: str, seconds: float,
                     loom_diag = dict(listener.loom)
                     codes = procs.stop()
             traces = load_traces(trace)
-            probe_policy, probe = _probe_rows(probe_file)
+            probe_policy, probe = probe_rows(probe_file)
             if args.keep is not None:
                 import shutil
                 dest = args.keep / f'{kind}-{ppm:g}-{condition}'
