@@ -17,7 +17,6 @@ from rclpy.context import Context
 from rclpy.parameter import Parameter
 
 from beatup_common.ros.executors import make_executor
-from beatup_control.tools.demo import stop_node as stop  # noqa: F401 - for the tests
 from beatup_sim.ros.node import LoomSimNode
 
 

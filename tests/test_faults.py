@@ -48,6 +48,7 @@ from beatup_control.offline import run as offline_run
 from beatup_control.params import FeedbackParams, ProfileParams
 from beatup_control.ros.node import BeatupControllerNode
 from beatup_control.ros.node_params import ControllerNodeParams
+from beatup_control.tools.demo import stop_node
 from beatup_sim.faults import DropInjector, brake_torque
 from beatup_sim.model import TWO_PI, BeaterParams, ShaftParams
 from beatup_sim.ros.node import LoomSimNode
@@ -404,7 +405,7 @@ def test_killed_controller_the_loom_brakes_and_a_new_controller_takes_over(froze
             assert ros.spin_until(lambda: rec.pick_of(rec.states[-1][0]) >= pick0 + 5, 30.0)
             ros.spin_for(0.05)
         finally:
-            rosutil.stop(ctl2)
+            stop_node(ctl2)
         picks: dict[int, list[float]] = {}
         for t, v, _ in rec.impacts[n_impacts:]:
             picks.setdefault(rec.pick_of(round(t * 1e9)), []).append(v)
@@ -446,7 +447,7 @@ def test_killed_and_restarted_loom_the_controller_holds_safe_then_resyncs(frozen
             assert ros.spin_until(lambda: ctl.resyncs >= 1 and len(rec.impacts) >= n_imp + 5,
                                   60.0)
         finally:
-            rosutil.stop(loom)
+            stop_node(loom)
         # No spike at the resume: the restarted controller holds the resting beater until the
         # next rise (torque ~ K theta ~ 0). (Later, a loaded machine delays commands past the
         # loom's 3 ms watchdog, whose brake the feedback then fights up to the limit: the
@@ -479,7 +480,7 @@ def test_restarted_lockstep_loom_sim_time_jumps_back_and_the_controller_resyncs(
             loom = start('loom_sim', *args)
             assert ros.spin_until(lambda: ctl.resyncs == 1 and len(rec.impacts) >= 6, 60.0)
         finally:
-            rosutil.stop(loom)
+            stop_node(loom)
         # The second loom's time line starts at 0 again and is answered from its start.
         restarted = [s for s, _, _ in rec.commands if s < before]
         assert restarted and min(restarted) <= 1_000_000

@@ -511,13 +511,13 @@ def test_the_node_executable_applies_its_slice_to_every_thread(value):
     args = () if value is None else ('-p', f'scheduler_slice:={value}')
     # The settings are applied once the node is built: logged after its start-up line (with
     # none to apply, nothing is logged: 3 s of waiting for a line that must not come).
-    from rosutil import stop
+    from beatup_control.tools.demo import stop_node
     proc, log = (_start_loom(*args, until='real time: scheduler_slice', timeout=30.0)
                  if value != 0 else _start_loom(*args, until='real time:', timeout=3.0))
     try:
         slices = _slices_of(proc.pid)
     finally:
-        stop(proc)
+        stop_node(proc)
     us = DEFAULT_SLICE_US if value is None else value
     assert len(slices) > 5, log  # the executor's and the DDS threads
     if us:
