@@ -31,7 +31,7 @@ from typing import Any
 
 from benchlib import command_age, load_traces
 import numpy as np
-from realtime_quality import gap_interval, late_within, probe_rows
+from realtime_quality import gap_interval, late_within, lost_within, probe_rows
 
 WATCHDOG_AGE = 22  # command_horizon (20, the default) + 2: the forecast used up, then the brake
 STALLS_MS = (3.0, 10.0)
@@ -87,7 +87,9 @@ def state_gaps(sim: dict[str, np.ndarray], probe: np.ndarray, limit_ms: float = 
     From ``skip_s`` after the loom's first command on (the start-up left out). In a gap (from
     the instant the state before it was due to the send after it,
     :func:`realtime_quality.gap_interval`), the probe's wake-ups more than 1 ms late (how
-    many, the worst); none late means the machine ran and the nodes' own threads waited.
+    many, the worst) and the time they add up to in it (:func:`realtime_quality.lost_within`:
+    a brown-out of many short stalls shows there); none late means the machine ran and the
+    nodes' own threads waited.
     """
     states = sim['state']
     t0 = sim['command'][0, 1] + round(skip_s * 1e9) if sim['command'].size else states[0, 1]
@@ -99,6 +101,7 @@ def state_gaps(sim: dict[str, np.ndarray], probe: np.ndarray, limit_ms: float = 
         out.append({'at_s': float((a - states[0, 1]) * 1e-9), 'gap_ms': float(gaps[i] * 1e-6),
                     'stalled_ms': float((b - a) * 1e-6),
                     'probe_late': int(len(late)),
+                    'probe_lost_ms': lost_within(probe, a, b) * 1e-6,
                     'probe_worst_ms': float(late[:, 1].max() * 1e-6) if len(late) else 0.0})
     return out
 
@@ -106,13 +109,14 @@ def state_gaps(sim: dict[str, np.ndarray], probe: np.ndarray, limit_ms: float = 
 def gaps_markdown(gaps: dict[str, list[dict[str, Any]]]) -> str:
     """Return the table of the state gaps, one line a gap."""
     lines = ['| run (ppm-condition) | at [s into the run] | state gap ms | from due to sent ms | '
-             'probe wake-ups more than 1 ms late in it | the worst of them ms |',
-             '|---|---|---|---|---|---|']
+             'probe wake-ups more than 1 ms late in it | the worst of them ms | '
+             "the probe's time without a core in it ms |",
+             '|---|---|---|---|---|---|---|']
     for name, rows in gaps.items():
         for g in rows:
             lines.append(f'| {name} | {g["at_s"]:.1f} | {g["gap_ms"]:.0f} | '
                          f'{g["stalled_ms"]:.1f} | {g["probe_late"]} | '
-                         f'{g["probe_worst_ms"]:.1f} |')
+                         f'{g["probe_worst_ms"]:.1f} | {g["probe_lost_ms"]:.1f} |')
     return '\n'.join(lines) + '\n'
 
 

@@ -190,6 +190,22 @@ def late_within(probe: np.ndarray, start: int, end: int) -> np.ndarray:
     return probe[(probe[:, 0] > start) & (probe[:, 0] - probe[:, 1] < end)]
 
 
+def lost_within(probe: np.ndarray, start: int, end: int) -> int:
+    """Return the time [ns] within [start, end] the probe was due to run and had no core.
+
+    The sum over its late wake-ups (:func:`probe_rows`) of the part of each lateness (from
+    the instant it was due to the wake-up) inside the interval. A stall of the machine is
+    often a brown-out, not one pause: many wake-ups a few milliseconds late in a row, each
+    far shorter than the whole; this is what they add up to (lateness under the probe's
+    1 ms threshold is not recorded and not counted).
+    """
+    late = late_within(probe, start, end)
+    if not len(late):
+        return 0
+    due = np.maximum(late[:, 0] - late[:, 1], start)
+    return int(np.sum(np.maximum(np.minimum(late[:, 0], end) - due, 0)))
+
+
 def gap_interval(states: np.ndarray, i: int, lookback: int = 200) -> tuple[int, int]:
     """Return the steady-clock interval [ns] of the stamp gap after state ``i``.
 

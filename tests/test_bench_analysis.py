@@ -71,3 +71,14 @@ def test_a_probe_late_by_less_than_the_machine_stall_does_not_count():
     woke = 5_000 * MS + 256 * MS
     probe = np.array([[woke, realtime_quality.MACHINE_STALL_NS - 1]], np.int64)
     assert realtime_quality.machine_gaps(states, probe)['state_gaps_machine'] == 0
+
+
+def test_the_probe_s_lost_time_adds_up_a_brown_out_inside_the_interval():
+    # Four wake-ups late by 3, 4, 2 and 5 ms across [100, 120] ms: the first began 1 ms
+    # before the interval and the last ends 2 ms after it, so only their parts inside count.
+    probe = np.array([[102 * MS, 3 * MS], [108 * MS, 4 * MS], [113 * MS, 2 * MS],
+                      [122 * MS, 5 * MS], [140 * MS, 9 * MS]], np.int64)
+    lost = realtime_quality.lost_within(probe, 100 * MS, 120 * MS)
+    assert lost == (2 + 4 + 2 + 3) * MS
+    assert realtime_quality.lost_within(probe, 50 * MS, 90 * MS) == 0
+    assert realtime_quality.lost_within(probe, 0, 200 * MS) == 23 * MS
