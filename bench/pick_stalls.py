@@ -14,6 +14,10 @@ machine stall is the nodes' (or the forecast's) doing, not the machine's. Then e
 5 ms between ``joint_states`` stamps, with the probe's late wake-ups in it.
 
     .venv/bin/python bench/pick_stalls.py /tmp/keep --out bench/results/pick_stalls
+    .venv/bin/python bench/pick_stalls.py /tmp/keep40 --horizon 40 --beyond 20 --out ...
+
+(``--horizon``: the ``command_horizon`` the runs used; ``--beyond 20`` also counts the picks
+whose commands outlasted a 20-period forecast but not the runs' longer one, and their worst.)
 
 Output: a table on stdout, ``<out>.md``, ``<out>.json`` and ``<out>.png`` (each pick's
 deviation against the oldest command held in it, coloured by the longest machine stall in
@@ -33,7 +37,7 @@ from benchlib import command_age, load_traces
 import numpy as np
 from realtime_quality import gap_interval, late_within, lost_within, probe_rows
 
-WATCHDOG_AGE = 22  # command_horizon (20, the default) + 2: the forecast used up, then the brake
+HORIZON = 20  # the command_horizon of the kept runs unless told (--horizon)
 STALLS_MS = (3.0, 10.0)
 
 
@@ -120,8 +124,16 @@ def gaps_markdown(gaps: dict[str, list[dict[str, Any]]]) -> str:
     return '\n'.join(lines) + '\n'
 
 
-def summary(name: str, p: dict[str, np.ndarray]) -> dict[str, Any]:
-    """Return the counts over all picks and over the picks more than 1 % off."""
+def summary(name: str, p: dict[str, np.ndarray], horizon: int = HORIZON,
+            beyond: int | None = None) -> dict[str, Any]:
+    """Return the counts over all picks and over the picks more than 1 % off.
+
+    ``horizon``: the runs' ``command_horizon`` (the forecast is used up, and the watchdog
+    brakes, at a command ``horizon + 2`` periods old). ``beyond``: a shorter horizon; the
+    picks that held a command older than it covers but within ``horizon`` are counted, with
+    their worst deviation (what the longer forecast bridged).
+    """
+    watchdog_age = horizon + 2
     off = p['dev_pct'] > 1.0
     row: dict[str, Any] = {'run': name, 'picks': int(p['dev_pct'].size),
                            'without_impact': int(np.isinf(p['dev_pct']).sum()),
@@ -129,33 +141,49 @@ def summary(name: str, p: dict[str, np.ndarray]) -> dict[str, Any]:
     for sel, tag in ((np.ones_like(off), 'all'), (off, 'off')):
         for ms in STALLS_MS:
             row[f'{tag}_stall_{ms:g}ms'] = int((p['stall_ms'][sel] >= ms).sum())
-        row[f'{tag}_age_over_watchdog'] = int((p['age'][sel] >= WATCHDOG_AGE).sum())
+        row[f'{tag}_age_over_watchdog'] = int((p['age'][sel] >= watchdog_age).sum())
     row['off_without_stall'] = int((off & (p['stall_ms'] < STALLS_MS[0])).sum())
-    within = p['age'] < WATCHDOG_AGE
+    within = p['age'] < watchdog_age
     row['worst_pct_within_forecast'] = (float(p['dev_pct'][within].max()) if within.any()
                                         else None)
+    row['horizon'] = horizon
+    if beyond is not None:
+        band = within & (p['age'] >= beyond + 2)
+        row['beyond'] = beyond
+        row['bridged'] = int(band.sum())
+        row['worst_pct_bridged'] = float(p['dev_pct'][band].max()) if band.any() else None
     return row
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
-    """Return the table, one line a run."""
+    """Return the table, one line a run (:func:`summary`'s rows, one horizon)."""
+    age = rows[0]['horizon'] + 2 if rows else HORIZON + 2
+    beyond = rows[0].get('beyond') if rows else None
+    extra = ('' if beyond is None else
+             f' picks that held a command {beyond + 2} to {age - 1} periods old (past a '
+             f'{beyond}-period forecast, within this one) | the worst % of them |')
     lines = ['| run | picks | off > 1 % | picks with a machine stall ≥ 3 ms / ≥ 10 ms | '
              'of the picks off | picks that used the forecast up (a command held '
-             f'{WATCHDOG_AGE} periods old or older) | of the picks off | '
+             f'{age} periods old or older) | of the picks off | '
              'picks off without a machine stall ≥ 3 ms | picks without an impact | '
-             'worst % of the picks that did not use the forecast up |',
-             '|---|---|---|---|---|---|---|---|---|---|']
+             'worst % of the picks that did not use the forecast up |' + extra,
+             '|---|---|---|---|---|---|---|---|---|---|' + ('' if beyond is None else '---|---|')]
     for r in rows:
+        tail = ''
+        if beyond is not None:
+            worst = r['worst_pct_bridged']
+            tail = f' {r["bridged"]} | {"-" if worst is None else f"{worst:.2f}"} |'
         lines.append(
             f'| {r["run"]} | {r["picks"]} | {r["off_1pct"]} | {r["all_stall_3ms"]} / '
             f'{r["all_stall_10ms"]} | {r["off_stall_3ms"]} / {r["off_stall_10ms"]} | '
             f'{r["all_age_over_watchdog"]} | {r["off_age_over_watchdog"]} | '
             f'{r["off_without_stall"]} | {r["without_impact"]} | '
-            f'{r["worst_pct_within_forecast"]:.2f} |')
+            f'{r["worst_pct_within_forecast"]:.2f} |' + tail)
     return '\n'.join(lines) + '\n'
 
 
-def plot(picks: dict[str, dict[str, np.ndarray]], path: Path) -> None:
+def plot(picks: dict[str, dict[str, np.ndarray]], path: Path, horizon: int = HORIZON
+         ) -> None:
     """Plot each pick's deviation against the oldest command held in it, a panel a run.
 
     The colour: the longest machine stall in the pick.
@@ -180,7 +208,7 @@ def plot(picks: dict[str, dict[str, np.ndarray]], path: Path) -> None:
         ax.scatter(p['age'][off], dev[off], s=40, facecolors='none', edgecolors='tab:red',
                    label='more than 1 % off')
         ax.axhline(1.0, color='k', lw=0.6, ls='--')
-        ax.axvline(WATCHDOG_AGE + 0.5, color='tab:red', lw=0.6, ls=':')
+        ax.axvline(horizon + 2.5, color='tab:red', lw=0.6, ls=':')
         ax.set_yscale('log')
         ax.set_title(f'{name} ppm', fontsize=9)
     for ax in axes[-1, :]:
@@ -205,6 +233,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('keep', type=Path, help='the --keep folder of realtime_quality.py')
     parser.add_argument('--set-velocity', type=float, default=3.0)
     parser.add_argument('--out', type=Path, default=None)
+    parser.add_argument('--horizon', type=int, default=HORIZON,
+                        help="the runs' command_horizon (default %(default)s)")
+    parser.add_argument('--beyond', type=int, default=None, metavar='H',
+                        help='count the picks whose commands outlasted a forecast of H '
+                        'periods but not that of the runs')
     args = parser.parse_args(argv)
     runs = sorted(d for d in args.keep.glob('controller-*') if (d / 'probe.txt').exists())
     if not runs:
@@ -216,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
         sim, probe, impacts = load_run(d)
         picks[name] = per_pick(sim, probe, impacts, args.set_velocity)
         gaps[name] = state_gaps(sim, probe)
-    rows = [summary(name, p) for name, p in picks.items()]
+    rows = [summary(name, p, args.horizon, args.beyond) for name, p in picks.items()]
     table = markdown(rows) + '\nThe state gaps over 5 ms:\n\n' + gaps_markdown(gaps)
     print(table)
     if args.out is not None:
@@ -225,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
         args.out.with_suffix('.md').write_text(cmd + table)
         args.out.with_suffix('.json').write_text(json.dumps({'picks': rows, 'state_gaps': gaps},
                                                             indent=1))
-        plot(picks, args.out.with_suffix('.png'))
+        plot(picks, args.out.with_suffix('.png'), args.horizon)
     return 0
 
 
