@@ -82,3 +82,21 @@ def test_the_probe_s_lost_time_adds_up_a_brown_out_inside_the_interval():
     assert lost == (2 + 4 + 2 + 3) * MS
     assert realtime_quality.lost_within(probe, 50 * MS, 90 * MS) == 0
     assert realtime_quality.lost_within(probe, 0, 200 * MS) == 23 * MS
+
+
+def test_the_picks_a_longer_forecast_bridged_are_counted_with_their_worst():
+    import pick_stalls  # noqa: PLC0415 - from bench/, on the path above
+    # Ages 5, 25, 30, 41 and 42 periods: with a 40-period forecast the watchdog brakes at
+    # 42, so 25, 30 and 41 outlasted a 20-period forecast (22) and were bridged.
+    p = {'dev_pct': np.array([0.05, 0.10, 0.30, 0.20, 7.0]),
+         'stall_ms': np.array([0.0, 12.0, 15.0, 20.0, 30.0]),
+         'age': np.array([5, 25, 30, 41, 42]),
+         'gap_ms': np.zeros(5)}
+    row = pick_stalls.summary('600-quiet', p, horizon=40, beyond=20)
+    assert row['all_age_over_watchdog'] == 1
+    assert row['off_age_over_watchdog'] == 1
+    assert row['bridged'] == 3
+    assert row['worst_pct_bridged'] == pytest.approx(0.30)
+    assert row['worst_pct_within_forecast'] == pytest.approx(0.30)
+    # Judged against the 20-period forecast, four picks used it up.
+    assert pick_stalls.summary('600-quiet', p)['all_age_over_watchdog'] == 4
