@@ -87,6 +87,7 @@ Hot path: plain floats and NamedTuples, no numpy.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable
 import enum
 import math
@@ -149,6 +150,8 @@ _IMPACT_STAGES = (STAGES.index('rise'), STAGES.index('return'))
 #: Forecasts up to this many entries never reach a rise that is not planned yet (a rise
 #: is planned RISE_LEAD periods before it starts, entry i is held over period k + 2 + i).
 _PLANNED_AHEAD = RISE_LEAD - 2
+#: Commands kept for the torques the drive holds while a late one is on its way (forecast).
+_SENT_KEPT = 128
 #: Above this |θ'| [rad/s] a start finds the beater moving and brings it to rest first.
 _MOVING = 1e-2
 
@@ -247,6 +250,11 @@ class BeatupController:
         self._redesigned = False
         self._stamp = math.nan  # stamp of the last update [s]
         self._forecast: tuple[float, ...] = ()  # the last forecast (what the drive goes on with)
+        self._torque = 0.0  # the last update's command
+        # The commands sent with their forecasts, newest last: (stamp, the stamp of the
+        # first period the drive takes it for, (torque, *entries)), for the torques the drive
+        # holds while a late command is on its way (forecast).
+        self._sent: deque[tuple[float, float, tuple[float, ...]]] = deque(maxlen=_SENT_KEPT)
         # The last forecast's references and feedforwards, before any impact foreseen:
         # (key, stamp, refs, ffs, r1, r2), reused shifted by the periods the stamp moved on.
         self._fc_base: tuple | None = None
@@ -476,6 +484,7 @@ class BeatupController:
         self._new_learner()
         self._generator = DrrdGenerator(self._profile, self._beater, self._period)
         self._fc_base = None
+        self._sent.clear()
         self._impacts.clear()
         self._last_replan = -math.inf
         self._cache = (-1, math.nan, RefPoint(0.0, 0.0, 0.0), math.nan,
@@ -688,9 +697,37 @@ class BeatupController:
             counters['saturated'] += 1
         if law.clamped:
             flags |= _CLAMPED
+        self._torque = torque
         return torque, rp, rv, ra, ff, np_, nv, na, flags, law.demand
 
-    def forecast(self, periods: int, impacts: bool = True) -> tuple[float, ...]:
+    def _held(self, late: int) -> tuple[float, ...]:
+        """Return the torques the drive applies over the ``late`` periods after this command's.
+
+        The command answering the state at the last update reaches the drive ``late``
+        periods late; meanwhile the drive takes, each period, the newest of the earlier
+        commands that has reached it (each as late as it was when sent) and applies its
+        entry for the period, its last past them. Empty when no earlier command is known
+        (none sent since the last restart).
+        """
+        sent = self._sent
+        if not sent:
+            return ()
+        T = self._period
+        stamp = self._stamp
+        out = []
+        for j in range(late):
+            period = stamp + (j + 1.5) * T  # (half a period: the stamps' rounding)
+            for s, due, e in reversed(sent):
+                if due < period:
+                    i = round((stamp - s) / T) + j
+                    out.append(e[i] if i < len(e) else e[-1])
+                    break
+            else:
+                return ()
+        return tuple(out)
+
+    def forecast(self, periods: int, impacts: bool = True, late: int = 0
+                 ) -> tuple[float, ...]:
         """Return the commands predicted for the ``periods`` states after the last update.
 
         Entry ``i`` (from 0) is the command for state ``k + 1 + i`` (applied over the period
@@ -713,6 +750,15 @@ class BeatupController:
         to the shaft, stops, re-designs and the model learned at the next pick are not
         foreseen. Cost: one more comparison an entry, and when the horizon holds an impact
         one re-plan preview (one Ruckig call in steady running, from the join hint).
+
+        **A late command** (``late`` > 0: the command of the last update reaches the drive
+        ``late`` periods after the period it was for, which the drive then starts from its
+        entry ``late``): the periods before it are driven by the earlier commands already
+        sent (:meth:`_held`), so the entries for them are those torques, the prediction is
+        propagated under them, and the law's commands begin where this one can take effect.
+        A controller that answers every state some periods late so keeps its feedback on the
+        state the beater will be in when it acts, not on one the drive has left behind (a
+        loop delayed by 3 periods or more is unstable without; docs/realtime.md).
         """
         if periods <= 0:
             return ()
@@ -788,7 +834,11 @@ class BeatupController:
                     r1 = end
 
             impact = (self._fell, jump, replan)
-        self._forecast = tuple(self._law.forecast(refs, ffs, impact))
+        held = self._held(min(late, periods)) if late > 0 else ()
+        self._forecast = tuple(self._law.forecast(refs, ffs, impact, held))
+        sent = self._sent
+        if not sent or sent[-1][0] != stamp:
+            sent.append((stamp, stamp + (1 + late) * T, (self._torque, *self._forecast)))
         return self._forecast
 
     @property

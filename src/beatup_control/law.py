@@ -398,7 +398,7 @@ class ControlLaw:
         self.omega_hat = pw + self._m21 * rt + self._m22 * rw
         return self.theta_hat, self.omega_hat
 
-    def forecast(self, references, feedforwards, impact=None):  # noqa: ANN001, ANN201
+    def forecast(self, references, feedforwards, impact=None, held=()):  # noqa: ANN001, ANN201
         """Return the commands the law would give over the next periods, if nothing surprised it.
 
         Called after :meth:`command` of state k: entry ``i`` (from 0) is the command the law
@@ -423,6 +423,13 @@ class ControlLaw:
         and the torque applied over that period, and may replace the entries from ``i`` on
         of ``references`` and ``feedforwards`` (lists) in place with those of the reference
         re-planned there (the reference at ``i`` itself is the estimate).
+
+        ``held``: the torques the drive applies over the first periods whatever this command
+        says, because it will reach the drive late (:meth:`BeatupController.forecast` with
+        ``late``): ``held[0]`` over the period after the command's own (instead of
+        :attr:`applied`), ``held[j]`` as entry ``j - 1``. The estimate is propagated under
+        them, the integral integrates on, the delay state is their feedback part, and the
+        law's own commands begin after them, where this command can take effect.
         """
         limit = self._limit
         mode = self._mode
@@ -438,9 +445,10 @@ class ControlLaw:
         kt, kw, ku, kq = self._kt, self._kw, self._ku, self._kq
         step_t, bound = self._period, self._int_limit
         th, om = self.prior_theta, self.prior_omega  # x̂[k+1|k]: under the torque applied now
-        applied = self.applied  # u[k], applied over the next period
+        applied = held[0] if held else self.applied  # u[k], applied over the next period
         fb_prev, integral = self.feedback_prev, self.integral
         fell = impact[0] if impact is not None else 0.0
+        n_held = len(held)
         for i in range(len(feedforwards)):
             rp, rv = references[i]
             if impact is not None and th >= fell and om > 0.0:
@@ -458,6 +466,18 @@ class ControlLaw:
             ff = feedforwards[i]
             et = th - rp
             ew = om - rv
+            if i + 1 < n_held:
+                # A period the drive applies what it holds: the law integrates on.
+                u = held[i + 1]
+                new = integral - kq * step_t * et
+                if (new > bound or new < -bound) and abs(new) > abs(integral):
+                    new = integral if abs(integral) > bound else (bound if new > 0.0 else -bound)
+                integral = new
+                fb_prev = u - ff
+                th, om = p11 * th + p12 * om + g1 * applied, p21 * th + p22 * om + g2 * applied
+                applied = u
+                out.append(u)
+                continue
             raw = ff - (kt * et + kw * ew + ku * fb_prev) + integral
             u = limit if raw > limit else -limit if raw < -limit else raw
             step = -kq * step_t * et

@@ -23,6 +23,7 @@ from __future__ import annotations
 from array import array
 from collections.abc import Callable, Sequence
 import dataclasses
+from heapq import heappop, heappush
 import math
 import time
 from typing import Any, Protocol
@@ -133,7 +134,8 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
         update_clock: Callable[[], float] = time.perf_counter,
         progress: Callable[[int, int], None] | None = None,
         drop: Callable[[], bool] | None = None, horizon: int = 0,
-        lose: Callable[[int], bool] | None = None, command_timeout: float = 0.003,
+        lose: Callable[[int], bool] | None = None, late: Callable[[int], int] | None = None,
+        tell_late: bool = False, command_timeout: float = 0.003,
         safe_torque: float = 0.0, safe_damping: float = 5.0,
         controller_beater: BeaterParams | None = None, learning: LearningParams | None = None,
         hook: Callable[[int, BeatupController, LoomModel], None] | None = None,
@@ -195,6 +197,17 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
         last entry while ``command_timeout`` allows, then the brake at every model step; a
         lockstep loom with ``drop_commands`` runs the same. The ``torque`` row of a braked
         period holds its first step's torque.
+    late : callable, optional
+        Late commands: called with ``k`` for every command; returns the periods ``d >= 0``
+        the command answering state k reaches the drive late (0: in time for the period
+        after the state). The drive takes, each period, the newest command that has reached
+        it and applies its entry for the period, as the realtime loom node does: a command
+        ``d`` periods late is applied from its entry ``d`` (the ones before it held the
+        older commands' entries). The controller sees every state.
+    tell_late : bool
+        With ``late``: the controller is told how late each command will be
+        (:meth:`BeatupController.forecast` with ``late``, as the controller node estimates it
+        from its clock); else it is not.
     command_timeout : float
         The loom's watchdog [s] (``LoomNodeParams.command_timeout``).
     safe_torque, safe_damping : float
@@ -239,8 +252,10 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
     steps = range(substeps)
     rate = feedback.control_rate
     clock = update_clock
+    arrived: list[tuple[int, int, tuple[float, ...]]] = []  # late: (due, k, entries)
+    newest = -1  # late: the newest command k that has reached the drive
     if (hook is None and sensor is None and drop is None and lose is None and not horizon
-            and not time_updates):
+            and not time_updates and late is None):
         # The plain loop (no hook, sensor, lost state or command, forecast or timing): the
         # general loop below with those branches taken out; the same calls in the same order.
         while True:
@@ -335,7 +350,22 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
                 if records:
                     pending.extend(records)
                     impacts.extend(records)
-            if lose is None and not horizon:
+            if late is not None and not dropped:
+                # Command k reaches the drive in time for period k + 1 + d; the drive takes
+                # the newest one there by period k + 1 and the entry for the period.
+                d = late(k)
+                entries_k = ((torque, *forecast(horizon, late=d if tell_late else 0)) if horizon
+                             else (torque,))
+                heappush(arrived, (k + 1 + d, k, entries_k))
+                while arrived and arrived[0][0] <= k + 1:
+                    _, m, e = heappop(arrived)
+                    if m > newest:
+                        newest, entries = m, e
+                offset = k - newest
+                held = 0.0 if entries is None else drive_torque(entries, offset, hold)
+            elif late is not None:  # a lost state: no command; what reached the drive goes on
+                held = 0.0 if entries is None else drive_torque(entries, k - newest, hold)
+            elif lose is None and not horizon:
                 held = torque
             else:
                 if dropped or (lose is not None and lose(k)):
