@@ -60,6 +60,7 @@ beatup_controller:
     publish_reference: true         # - (live)
     diagnostics_rate: 1.0           # Hz
     command_horizon: 20             # periods
+    late_compensation: true         # - (live)
     design_worker: process          # process | thread
     timing_window: 2000             # periods
     thread_priority: 0              # - (SCHED_FIFO 1..99; 0: default scheduler)

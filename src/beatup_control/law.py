@@ -336,6 +336,17 @@ class ControlLaw:
         self.prior_torque = used
         self.applied = a
 
+    def drive_holds(self, torque: float) -> None:
+        """Take it that the drive applies ``torque`` over the next period, not the last command.
+
+        The last command reaches the drive late, after the period it was for, which the
+        drive spends on what it held (:meth:`forecast` with ``held``). The next prediction
+        is made under ``torque`` and the delay state is its feedback part (``torque`` minus
+        the command's feedforward), as if the law had commanded it.
+        """
+        self.feedback_prev += torque - self.applied
+        self.applied = torque
+
     def predict(self) -> tuple[float, float]:
         """Return the state predicted at the next period from the estimate and applied torque."""
         return zoh_predict(self._p11, self._p12, self._p21, self._p22, self._g1, self._g2,
@@ -445,8 +456,11 @@ class ControlLaw:
         kt, kw, ku, kq = self._kt, self._kw, self._ku, self._kq
         step_t, bound = self._period, self._int_limit
         th, om = self.prior_theta, self.prior_omega  # x̂[k+1|k]: under the torque applied now
-        applied = held[0] if held else self.applied  # u[k], applied over the next period
+        applied = self.applied  # u[k], applied over the next period
         fb_prev, integral = self.feedback_prev, self.integral
+        if held:  # the drive holds held[0] instead: its feedback part is the delay state
+            fb_prev += held[0] - applied
+            applied = held[0]
         fell = impact[0] if impact is not None else 0.0
         n_held = len(held)
         for i in range(len(feedforwards)):

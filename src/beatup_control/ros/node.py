@@ -259,6 +259,8 @@ class BeatupControllerNode(LifecycleNode):
         self.impacts_received = 0
         self.stale_states = 0
         self.resent_states = 0
+        self.late_answers = 0
+        """States answered a period or more after their stamp (late_compensation)."""
         self.missed_periods = 0
         self.resyncs = 0
         self.stale_events = 0
@@ -599,7 +601,12 @@ class BeatupControllerNode(LifecycleNode):
         t = (stamp_ns - self._t0_ns) / 1e9
         cmd = ctl.update(t, state.beater_position, state.beater_velocity,
                          state.shaft_position, state.shaft_velocity, state.beater_effort)
-        horizon = ctl.forecast(self._horizon) if self._horizon else ()
+        late = 0
+        if self._horizon and p.late_compensation and not clock.ros_time_is_active:
+            # Periods past the one this command is for: the loom starts it from that entry.
+            late = int((clock.now().nanoseconds - stamp_ns) * 1e-9 * ctl.feedback.control_rate)
+        horizon = ctl.forecast(self._horizon, late=late) if self._horizon else ()
+        self.late_answers += late > 0
         self._last_torque = cmd.torque
         self._last_horizon = horizon
         # Everything else off the path: reference, per-pick log, timing (RealtimePublisher).
@@ -788,6 +795,7 @@ class BeatupControllerNode(LifecycleNode):
             'impacts_received': self.impacts_received,
             'stale_states': self.stale_states,
             'resent_states': self.resent_states,
+            'late_answers': self.late_answers,
             'missed_periods': self.missed_periods,
             'resyncs': self.resyncs,
             'stale_events': self.stale_events,

@@ -61,6 +61,12 @@ class ControllerNodeParams:
         'applies in turn when the next commands are late or lost (0: a plain command; a rise '
         'not planned yet is previewed)',
         low=0, high=100)
+    late_compensation: bool = param(
+        True, '', 'Realtime, with a forecast: a state answered one period or more after its '
+        'stamp gets a command whose entries for the periods it misses are the torques the '
+        'loom holds meanwhile, the feedback starting where the command takes effect (a '
+        'controller that answers late does not act on a state the beater has left)',
+        live=True)
     design_worker: str = param(
         'process', '', 'Where a live feedback re-design runs: process (a worker process at '
         'SCHED_IDLE, computing only in the idle part of each period; the GIL stays free for '
