@@ -276,7 +276,7 @@ def run_one(kind: str, ppm: float, condition: str, seconds: float,
                 with open(errlog, 'w') as err:
                     resp = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=err)
                 procs.procs.append(resp)
-                if condition == 'watched':
+                if condition == 'watched' or args.record:
                     procs.start([sys.executable, '-m', 'beatup_control.tools.record', '-o',
                                  str(Path(tmp) / 'bag')], env)
                     procs.start([sys.executable, '-m', 'beatup_control.tools.monitor'], env)
@@ -311,6 +311,8 @@ def run_one(kind: str, ppm: float, condition: str, seconds: float,
                     shutil.copy(probe_file, dest / 'probe.txt')
                 (dest / 'impacts.json').write_text(json.dumps(
                     [r._asdict() for r in listener.impacts]))
+                if (Path(tmp) / 'bag').exists():
+                    shutil.copytree(Path(tmp) / 'bag', dest / 'bag')
         finally:
             stop.set()
             listener.close()
@@ -433,7 +435,11 @@ def main(argv: list[str] | None = None) -> int:
                         help='run without the machine probe (a SCHED_FIFO 60 process that '
                              'times its own 1 ms sleeps, to tell the machine\'s stalls)')
     parser.add_argument('--keep', type=Path, default=None, metavar='DIR',
-                        help='keep each run\'s traces and impacts under DIR (for analysis)')
+                        help='keep each run\'s traces and impacts under DIR (for analysis), '
+                        'and the bag the recorder wrote')
+    parser.add_argument('--record', action='store_true',
+                        help='run beatup_record in every condition (with --keep: every '
+                        'message of a pick gone wrong kept; it adds the recorder\'s load)')
     args = parser.parse_args(argv)
     rows = []
     for ppm in args.ppm:

@@ -96,6 +96,7 @@ class Recorder:
         self.node = rclpy.create_node(name, context=context)
         self.states: list[tuple] = []  # (stamp, θ, θ', effort, shaft angle, shaft speed)
         self.commands: list[tuple[int, float]] = []
+        self.entries: dict[int, tuple[float, ...]] = {}  # stamp: the command and its forecast
         self.references: list[tuple] = []  # (stamp, tracked p v a ff, nominal p v a ff)
         self.impacts = []
         self.mirror: list[list[float]] = []
@@ -127,6 +128,7 @@ class Recorder:
         assert list(m.name) == [BEATER_JOINT, *horizon] and not m.position and not m.velocity
         assert len(m.effort) == len(m.name)
         self.commands.append((ros_io.stamp_to_ns(m.header.stamp), m.effort[0]))
+        self.entries[self.commands[-1][0]] = tuple(m.effort)
 
     def _on_reference(self, m: JointTrajectory) -> None:
         assert list(m.joint_names) == [BEATER_JOINT] and len(m.points) == 2
@@ -660,6 +662,59 @@ def test_a_controller_that_falls_behind_answers_the_newest_state():
         assert ctl.controller.counters['updates'] == 2
         assert ctl.missed_periods == 7 and ctl.controller.counters['skipped'] == 7
         assert ctl.resyncs == 0
+
+
+def _answered_late(compensate: bool, late: int):
+    """A state, then one 3 periods on answered ``late`` periods after its stamp.
+
+    Returns both commands (torque and forecast entries), the periods the controller took the
+    second for late (0 when it does not compensate), what it added to ``late_answers``, and
+    the periods the first was late for.
+    """
+    with session() as ros:
+        rec = ros.recorder()
+        ctl = ros.controller(use_sim_time=False, state_timeout=1.0,
+                             late_compensation=compensate)
+        feeder = Feeder(ros)
+        wait_matched((feeder.states, 2), (ctl._cmd_pub, 1))
+        rate = ctl.controller.feedback.control_rate
+        period_ns = round(1e9 / rate)
+        warm = feeder.send(position=(0.02, 1.0), velocity=(0.5, 31.4))  # (a cold start)
+        assert ros.spin_until(lambda: warm in rec.entries)
+        first = feeder.send(position=(0.02, 1.0), velocity=(0.5, 31.4))
+        assert ros.spin_until(lambda: first in rec.entries)
+        stamp, due, _ = ctl.controller._sent[-1]
+        first_late = round((due - stamp) * rate) - 1
+        before = ctl.late_answers
+        second_ns = first + 3 * period_ns
+        while feeder.now() < second_ns + late * period_ns:
+            time.sleep(0.0005)
+        second = feeder.send(second_ns, position=(0.0215, 1.0942), velocity=(0.5, 31.4))
+        assert ros.spin_until(lambda: second in rec.entries)
+        stamp, due, _ = ctl.controller._sent[-1]
+        taken = round((due - stamp) * rate) - 1
+        return (rec.entries[first], rec.entries[second], taken, ctl.late_answers - before,
+                first_late)
+
+
+@pytest.mark.parametrize('compensate', [True, False])
+def test_a_state_answered_late_gets_the_held_torques_for_the_periods_it_misses(compensate):
+    """A state answered 4 periods or more after its stamp: the loom takes its entry 4 on.
+
+    Its entries +1 ... +(d-1) are the torques the loom holds over those periods anyway:
+    those of the command before (which answered the state 3 periods earlier, in time for
+    the loom by then), its entries +4 ... +(d+2); the feedback of this one starts at +d.
+    With ``late_compensation`` off they are the command's own prediction.
+    """
+    a, b, taken, count, first_late = _answered_late(compensate, 4)
+    assert first_late <= 3  # the first command reached the loom in time for those periods
+    if compensate:
+        assert taken >= 4 and count == 1
+        assert list(b[1:taken]) == [a[3 + j] for j in range(1, taken)]
+        assert b[taken] != a[3 + taken]  # this command's own feedback from there on
+    else:
+        assert taken == 0 and count == 0
+        assert list(b[1:4]) != [a[3 + j] for j in range(1, 4)]
 
 # -- 6. parameters ----------------------------------------------------------------------
 
