@@ -480,23 +480,14 @@ class ControlLaw:
             ff = feedforwards[i]
             et = th - rp
             ew = om - rv
-            if i + 1 < n_held:
-                # A period the drive applies what it holds: the law integrates on.
-                u = held[i + 1]
-                new = integral - kq * step_t * et
-                if (new > bound or new < -bound) and abs(new) > abs(integral):
-                    new = integral if abs(integral) > bound else (bound if new > 0.0 else -bound)
-                integral = new
-                fb_prev = u - ff
-                th, om = p11 * th + p12 * om + g1 * applied, p21 * th + p22 * om + g2 * applied
-                applied = u
-                out.append(u)
-                continue
-            raw = ff - (kt * et + kw * ew + ku * fb_prev) + integral
-            u = limit if raw > limit else -limit if raw < -limit else raw
             step = -kq * step_t * et
-            if (raw > limit and step > 0.0) or (raw < -limit and step < 0.0):
-                step = 0.0
+            if i + 1 < n_held:
+                u = held[i + 1]  # a period the drive applies what it holds: integrate on
+            else:
+                raw = ff - (kt * et + kw * ew + ku * fb_prev) + integral
+                u = limit if raw > limit else -limit if raw < -limit else raw
+                if (raw > limit and step > 0.0) or (raw < -limit and step < 0.0):
+                    step = 0.0
             new = integral + step
             if (new > bound or new < -bound) and abs(new) > abs(integral):
                 new = integral if abs(integral) > bound else (bound if new > 0.0 else -bound)
