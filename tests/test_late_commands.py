@@ -77,3 +77,8 @@ def test_the_held_entries_are_what_the_drive_applies_meanwhile():
         assert sent[k][j] == sent[m][4]
     assert sent[k][0] != sent[k - 4][4]
     assert sent[k][4] != sent[k - 4 + 4 - 1][5]  # from entry 4 on: this command's feedback
+
+
+def test_late_and_lost_commands_are_not_combined():
+    with pytest.raises(ValueError, match='late and lose'):
+        run(picks=1, horizon=H, late=lambda k: 0, lose=lambda k: False)

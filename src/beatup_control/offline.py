@@ -203,7 +203,7 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
         after the state). The drive takes, each period, the newest command that has reached
         it and applies its entry for the period, as the realtime loom node does: a command
         ``d`` periods late is applied from its entry ``d`` (the ones before it held the
-        older commands' entries). The controller sees every state.
+        older commands' entries). The controller sees every state. Not with ``lose``.
     tell_late : bool
         With ``late``: the controller is told how late each command will be
         (:meth:`BeatupController.forecast` with ``late``, as the controller node estimates it
@@ -214,6 +214,8 @@ def run(beater: BeaterParams | None = None, shaft: ShaftParams | None = None,
         The drive's brake [N·m, N·m·s/rad] (``LoomNodeParams``).
 
     """
+    if late is not None and lose is not None:
+        raise ValueError('late and lose are not combined: a lost command is one never late')
     beater = beater or BeaterParams()
     shaft = shaft or ShaftParams()
     profile = profile or ProfileParams()
