@@ -603,8 +603,10 @@ class BeatupControllerNode(LifecycleNode):
                          state.shaft_position, state.shaft_velocity, state.beater_effort)
         late = 0
         if self._horizon and p.late_compensation and not clock.ros_time_is_active:
-            # Periods past the one this command is for: the loom starts it from that entry.
-            late = int((clock.now().nanoseconds - stamp_ns) * 1e-9 * ctl.feedback.control_rate)
+            # Periods past the one this command is for: the loom starts it from that entry
+            # (the clock read at the callback's start, moved on by the time spent since).
+            now = now_ns + (time.perf_counter() - t_in) * 1e9
+            late = int((now - stamp_ns) * 1e-9 * ctl.feedback.control_rate)
         horizon = ctl.forecast(self._horizon, late=late) if self._horizon else ()
         self.late_answers += late > 0
         self._last_torque = cmd.torque
