@@ -835,9 +835,9 @@ class BeatupController:
 
             impact = (self._fell, jump, replan)
         held = self._held(min(late, periods)) if late > 0 else ()
-        self._forecast = tuple(self._law.forecast(refs, ffs, impact, held))
-        if held:
+        if held:  # over the period after this command's the drive holds held[0]
             self._law.drive_holds(held[0])
+        self._forecast = tuple(self._law.forecast(refs, ffs, impact, held[1:]))
         sent = self._sent
         if not sent or sent[-1][0] != stamp:
             sent.append((stamp, stamp + (1 + late) * T, (self._torque, *self._forecast)))

@@ -435,12 +435,12 @@ class ControlLaw:
         of ``references`` and ``feedforwards`` (lists) in place with those of the reference
         re-planned there (the reference at ``i`` itself is the estimate).
 
-        ``held``: the torques the drive applies over the first periods whatever this command
+        ``held``: the torques the drive applies as the first entries whatever this command
         says, because it will reach the drive late (:meth:`BeatupController.forecast` with
-        ``late``): ``held[0]`` over the period after the command's own (instead of
-        :attr:`applied`), ``held[j]`` as entry ``j - 1``. The estimate is propagated under
-        them, the integral integrates on, the delay state is their feedback part, and the
-        law's own commands begin after them, where this command can take effect.
+        ``late``, after :meth:`drive_holds` took the one over the period after the command's
+        own). The estimate is propagated under them, the integral integrates on, the delay
+        state is their feedback part, and the law's own commands begin after them, where
+        this command can take effect.
         """
         limit = self._limit
         mode = self._mode
@@ -458,9 +458,6 @@ class ControlLaw:
         th, om = self.prior_theta, self.prior_omega  # x̂[k+1|k]: under the torque applied now
         applied = self.applied  # u[k], applied over the next period
         fb_prev, integral = self.feedback_prev, self.integral
-        if held:  # the drive holds held[0] instead: its feedback part is the delay state
-            fb_prev += held[0] - applied
-            applied = held[0]
         fell = impact[0] if impact is not None else 0.0
         n_held = len(held)
         for i in range(len(feedforwards)):
@@ -481,8 +478,8 @@ class ControlLaw:
             et = th - rp
             ew = om - rv
             step = -kq * step_t * et
-            if i + 1 < n_held:
-                u = held[i + 1]  # a period the drive applies what it holds: integrate on
+            if i < n_held:
+                u = held[i]  # a period the drive applies what it holds: integrate on
             else:
                 raw = ff - (kt * et + kw * ew + ku * fb_prev) + integral
                 u = limit if raw > limit else -limit if raw < -limit else raw
